@@ -1,0 +1,1 @@
+"""The ``deltasync`` command line: one module per verb (design, simulate, launch, inspect)."""

@@ -1,0 +1,96 @@
+"""``deltasync design SCENARIO [--json]``: the synthesized protocol and the checked assumptions."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from deltasync_ros.cli.common import dump_json, load_and_design
+
+ASSUMPTION_LABELS = {
+    "noncollaborative": {
+        "stabilizable": "Assumption 1.1  (A, B) stabilizable",
+        "detectable": "Assumption 1.1  (C, A) detectable",
+        "im_E_in_im_B": "Assumption 1.2  Im E in Im B",
+        "relative_degree_one": "Assumption 1.3  relative degree one",
+        "left_invertible": "Assumption 1.4  left-invertible",
+        "minimum_phase": "Assumption 1.5  minimum-phase",
+    },
+    "collaborative": {
+        "stabilizable": "Assumption 2.1  (A, B) stabilizable",
+        "observable": "Assumption 2.1  (C, A) observable",
+        "right_invertible": "Assumption 2.2  right-invertible",
+        "minimum_phase": "Assumption 2.2  minimum-phase",
+        "uniform_rank": "Theorem 2       uniform rank",
+    },
+}
+
+
+def add_parser(verbs) -> None:
+    parser = verbs.add_parser("design", help="synthesize the protocol and check the assumptions")
+    parser.add_argument("scenario", help="scenario YAML file")
+    parser.add_argument("--json", action="store_true", help="print the design as JSON")
+    parser.set_defaults(run=run)
+
+
+def _matrix_text(name: str, M) -> str:
+    M = np.atleast_2d(np.asarray(M, float))
+    if M.size == 0:
+        return f"  {name} = [] ({M.shape[0]}x{M.shape[1]})"
+    rows = [" ".join(f"{v:10.4f}" for v in row) for row in M]
+    pad = " " * (len(name) + 5)
+    return f"  {name} = [" + ("\n" + pad).join(rows) + " ]"
+
+
+def _graph_lines(scenario) -> list:
+    from deltasync_ros.graphs import graph_summary
+
+    info = graph_summary(scenario.build_graph())
+    comps = info["basic_bicomponents"]
+    return [
+        f"graph: {scenario.graph['kind']}, N = {info['N']}, {info['edges']} edges, "
+        f"{'directed' if info['directed'] else 'undirected'}",
+        f"  directed spanning tree: {'yes' if info['has_directed_spanning_tree'] else 'no'}; "
+        f"basic bi-components: {len(comps)} (sizes {', '.join(str(len(c)) for c in comps)})",
+    ]
+
+
+def run(args) -> int:
+    scenario, design = load_and_design(args.scenario, "design")
+    data = design.to_json()
+    if args.json:
+        from deltasync_ros.graphs import graph_summary
+
+        data["graph"] = graph_summary(scenario.build_graph())
+        print(dump_json(data))
+        return 0
+    lines = [f"scenario: {scenario.name}", f"protocol: {design.kind}", "assumptions:"]
+    for key, label in ASSUMPTION_LABELS[design.kind].items():
+        lines.append(f"  {'✓' if data['assumptions'][key] else '✗'} {label}")
+    lines.append("design:")
+    if design.kind == "noncollaborative":
+        for name in ("S", "T", "A_tilde", "B_tilde", "C_tilde", "H1", "P", "PBBtP", "BtP"):
+            lines.append(_matrix_text(name, data[name]))
+        poles = np.round(np.linalg.eigvals(design.A11 + design.H1 @ design.C1), 6).tolist()
+        lines.append(f"  eig(A11 + H1 C1) = {poles}")
+        lines.append(f"  (eq-Riccati) relative residual = {design.riccati_residual:.2e}")
+        lines.append(
+            f"  lambda_min(P) = {design.lambda_min_P:.6g}, ||C S^-1|| = {design.norm_CSinv:.6g}"
+        )
+        rule = "delta = ||C S^-1|| sqrt(d / lambda_min(P))"
+    else:
+        lines.append(_matrix_text("Q", data["Q"]))
+        lines.append(f"  eta = {design.eta:g} (Q: {design.Q_source}), eps = {design.epsilon:g}")
+        lines.append(_matrix_text("Q C^T", data["QCt"]))
+        lines.append(
+            f"  (are0) largest residual entry = {design.are0_residual:.3g}, "
+            f"largest eigenvalue = {design.are0_residual_max_eig:+.3g}"
+        )
+        rule = "delta = 2 sqrt(d)  (dchoice2)"
+    lines.append(f"guarantee: d = {design.d:.6g} gives delta = {design.delta:.6g}   [{rule}]")
+    if design.delta_requested is not None:
+        lines.append(
+            f"  (delta requested {design.delta_requested:g}; d chosen with a 10 % margin)"
+        )
+    lines.extend(_graph_lines(scenario))
+    print("\n".join(lines))
+    return 0

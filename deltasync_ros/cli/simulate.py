@@ -1,0 +1,95 @@
+"""``deltasync simulate SCENARIO``: the in-process reference engine (lock-step or continuous)."""
+
+from __future__ import annotations
+
+import sys
+
+from deltasync_ros.cli.common import (
+    TerminalProgress,
+    check_output_path,
+    dump_json,
+    load_and_design,
+)
+from deltasync_ros.errors import InputError
+
+
+def add_parser(verbs) -> None:
+    parser = verbs.add_parser("simulate", help="run the in-process reference engine")
+    parser.add_argument("scenario", help="scenario YAML file")
+    parser.add_argument("--t-final", type=float, default=None, metavar="T",
+                        help="override simulation.t_final (seconds)")
+    parser.add_argument("--engine", choices=("lockstep", "continuous"), default="lockstep",
+                        help="lockstep (default; what the ROS runtime runs) or continuous "
+                             "(solve_ivp accuracy reference)")
+    parser.add_argument("--out", metavar="RUN.mcap", default=None, help="write an MCAP bag")
+    parser.add_argument("--plot", metavar="FIG.png", default=None, help="write a figure")
+    parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    parser.set_defaults(run=run)
+
+
+def human_summary(summary: dict, name: str) -> str:
+    """The run summary as a few lines of text."""
+    rho = summary["rho_final"]
+    lines = [
+        f"scenario {name}: {summary['protocol']}, N = {summary['N']}, "
+        f"{summary['steps']} steps of {summary['dt']:g} s (t_final = {summary['t_final']:g} s)",
+        f"  d = {summary['d']:.6g}, delta = {summary['delta']:.6g}",
+        f"  max ||zeta_i|| over the last 20 %: {summary['max_zeta_tail']:.6g}",
+    ]
+    if summary.get("max_czeta_tilde_tail") is not None:
+        czeta = summary["max_czeta_tilde_tail"]
+        lines.append(f"  max ||C zeta~_i|| over the last 20 %: {czeta:.6g}")
+    after = summary["coherent_after"]
+    lines.append(f"  coherent after: {'never' if after is None else f'{after:.4g} s'}")
+    verdict = "REACHED" if summary["coherent"] else "NOT reached"
+    lines.append(f"  verdict: delta-level coherence {verdict}")
+    lines.append(f"  rho_final in [{min(rho):.6g}, {max(rho):.6g}]")
+    if summary.get("alpha_final") is not None:
+        alpha = summary["alpha_final"]
+        lines.append(f"  alpha_final in [{min(alpha):.6g}, {max(alpha):.6g}]")
+    rate = summary.get("steps_per_s")
+    lines.append(f"  wall {summary['wall_s']:.3f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))
+    return "\n".join(lines)
+
+
+def run(args) -> int:
+    check_output_path(args.plot, "--plot", (".png",))
+    check_output_path(args.out, "--out", (".mcap",))
+    if args.t_final is not None and not args.t_final > 0:
+        raise InputError(f"--t-final: expected a number > 0, found {args.t_final}")
+    scenario, design = load_and_design(args.scenario, "simulate")
+    progress = TerminalProgress(scenario.simulation.dt)
+    if args.engine == "continuous":
+        from deltasync_ros.engine.continuous import run_continuous
+
+        if args.out:
+            raise InputError("--out: bags are written by the lockstep engine only")
+        result = run_continuous(scenario, design, t_final=args.t_final, progress=progress)
+    else:
+        from deltasync_ros.engine.reference import run_lockstep
+
+        sink = None
+        if args.out:
+            from deltasync_ros.bag import BagWriter
+
+            sink = BagWriter.for_run(args.out, scenario, design, engine="lockstep")
+        try:
+            result = run_lockstep(scenario, design, t_final=args.t_final, progress=progress,
+                                  sink=sink)
+        finally:
+            if sink is not None:
+                sink.close_with(locals().get("result"))
+    summary = result.summary
+    if args.plot and result.trajectory is not None:
+        from deltasync_ros.figures import panel_groups, plot_run
+
+        plot_run(args.plot, result.trajectory.arrays(), summary, title=scenario.name,
+                 groups=panel_groups(scenario.build_graph()))
+    if args.json:
+        print(dump_json(summary))
+    else:
+        print(human_summary(summary, scenario.name))
+    if result.failure is not None:
+        raise result.failure
+    sys.stdout.flush()
+    return 0

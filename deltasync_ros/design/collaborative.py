@@ -1,0 +1,316 @@
+"""Synthesis of the collaborative adaptive protocol, boxes (protocol2.1)-(protocol2.4), Section 4.
+
+It checks Assumption 2 and the uniform rank of Theorem 2, picks eta and Q > 0 of (are0), picks
+eps of (are) and sets up the fast P_alpha solver. A published Q that does not solve (are0) can
+still be used as an explicit override, if it satisfies the Riccati inequality that the proof of
+Lemma (lem1col) actually uses; a warning says so.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import scipy.linalg as sla
+
+from deltasync_ros.design.common import DELTA_SAFETY, as_list, max_real_eig, relative_tol
+from deltasync_ros.design.riccati import PAlphaSolver, care_residual
+from deltasync_ros.errors import AssumptionError, DesignError
+from deltasync_ros.model import (
+    AgentModel,
+    analyze,
+    is_minimum_phase,
+    is_stabilizable,
+    unstable_zeros,
+)
+
+# eta is chosen this far above the smallest admissible value 2 max_i(-Re lambda_i(A)).
+ETA_MARGIN = 1.0
+# eps is this fraction of the distance to the nearest obstruction (a zero or an uncontrollable
+# mode of A + eps I reaching the imaginary axis), and at most EPSILON_MAX.
+EPSILON_FRACTION = 0.5
+EPSILON_MAX = 0.1
+
+
+@dataclass(frozen=True, eq=False)
+class CollaborativeDesign:
+    """Everything the collaborative protocol needs: Q and eta of (are0), eps of (are), d."""
+
+    model: AgentModel
+    Q: np.ndarray
+    eta: float
+    epsilon: float
+    QCt: np.ndarray
+    d: float
+    delta: float
+    are0_residual: float
+    are0_residual_max_eig: float
+    assumptions: dict
+    uniform_rank_order: int
+    rho0: float = 0.0
+    alpha0: float = 1.0
+    warnings: tuple = field(default=())
+    Q_source: str = "are0"
+    delta_requested: float | None = None
+
+    kind = "collaborative"
+
+    def p_alpha_solver(self) -> PAlphaSolver:
+        """A solver for P_alpha of (are) with this design's eps."""
+        return PAlphaSolver(self.model.A, self.model.B, self.model.C, self.epsilon)
+
+    def to_json(self) -> dict:
+        """The ``design --json`` object (ARCHITECTURE.md section 4)."""
+        solver = self.p_alpha_solver()
+        sample = {}
+        for alpha in (self.alpha0 if self.alpha0 > 0 else 1.0, 10.0):
+            P = solver.cold(alpha)
+            sample[f"{alpha:g}"] = as_list(P)
+        out = {
+            "protocol": self.kind,
+            "assumptions": dict(self.assumptions),
+            "Q": as_list(self.Q),
+            "eta": self.eta,
+            "epsilon": self.epsilon,
+            "d": self.d,
+            "delta": self.delta,
+            "QCt": as_list(self.QCt),
+            "Q_source": self.Q_source,
+            "are0_residual": self.are0_residual,
+            "are0_residual_max_eig": self.are0_residual_max_eig,
+            "uniform_rank_order": self.uniform_rank_order,
+            "rho0": self.rho0,
+            "alpha0": self.alpha0,
+            "P_alpha_samples": sample,
+            "warnings": list(self.warnings),
+        }
+        if self.delta_requested is not None:
+            out["delta_requested"] = self.delta_requested
+        return out
+
+
+def collaborative_assumptions(model: AgentModel):
+    """Assumption 2.1-2.2 and uniform rank, under the ``design --json`` key names."""
+    report = analyze(model)
+    return {
+        "stabilizable": report.stabilizable,
+        "observable": report.observable,
+        "right_invertible": report.right_invertible,
+        "minimum_phase": report.minimum_phase,
+        "uniform_rank": report.uniform_rank,
+    }, report
+
+
+def check_assumption_2(model: AgentModel):
+    """Raise ``AssumptionError`` for the first violated item of Assumption 2 / Theorem 2."""
+    flags, report = collaborative_assumptions(model)
+    if not flags["stabilizable"]:
+        raise AssumptionError("Assumption 2.1 (stabilizable)", "(A, B) is not stabilizable")
+    if not flags["observable"]:
+        raise AssumptionError("Assumption 2.1 (observable)", "(C, A) is not observable")
+    if not flags["right_invertible"]:
+        raise AssumptionError(
+            "Assumption 2.2 (right-invertible)", "the transfer matrix has normal rank below p"
+        )
+    if not flags["minimum_phase"]:
+        z = unstable_zeros(model.A, model.B, model.C)[0]
+        text = f"{z.real:+.6g}" if abs(z.imag) < 1e-12 else f"{z.real:+.6g}{z.imag:+.6g}j"
+        raise AssumptionError("Assumption 2.2 (minimum-phase)", f"invariant zero at {text}")
+    if not flags["uniform_rank"]:
+        raise AssumptionError(
+            "Theorem 2 (uniform rank)",
+            "the agent is not uniform rank; Theorem 2a's precompensator is required, "
+            "which deltasync_ros does not provide yet",
+        )
+    return flags, report
+
+
+def smallest_eta(A: np.ndarray) -> float:
+    """The infimum of the eta for which (are0) has a solution Q > 0: 2 max_i(-Re lambda_i(A)).
+
+    With X = Q^-1, (are0) is (A + eta/2 I)^T X + X (A + eta/2 I) = C^T C. For (C, A)
+    observable it has a solution X > 0 exactly when A + eta/2 I is anti-stable (every
+    eigenvalue in the open right half plane), i.e. eta > 2 max_i(-Re lambda_i(A)).
+    """
+    return max(0.0, -2.0 * float(np.min(np.linalg.eigvals(A).real)))
+
+
+def are0_solution(A: np.ndarray, C: np.ndarray, eta: float) -> np.ndarray:
+    """Q > 0 of (are0), A Q + Q A^T - Q C^T C Q + eta Q = 0, via its Lyapunov form.
+
+    Raises
+    ------
+    DesignError
+        When eta is not above ``smallest_eta(A)``, so that no positive definite Q exists.
+    """
+    bound = smallest_eta(A)
+    if not eta > bound:
+        raise DesignError(
+            f"protocol.eta: (are0) has no positive definite solution for eta={eta:g}; expected "
+            f"eta > {bound:.6g} (A + eta/2 I must be anti-stable)"
+        )
+    M = A + 0.5 * eta * np.eye(A.shape[0])
+    X = sla.solve_continuous_lyapunov(-M.T, -C.T @ C)  # (-M)^T X + X (-M) = -C^T C
+    X = 0.5 * (X + X.T)
+    Q = np.linalg.inv(X)
+    return 0.5 * (Q + Q.T)
+
+
+def are0_residual(A, C, Q, eta) -> np.ndarray:
+    """The left-hand side of (are0) at Q."""
+    return A @ Q + Q @ A.T - Q @ C.T @ C @ Q + eta * Q
+
+
+def choose_epsilon(model: AgentModel, zeros) -> float:
+    """eps of (are): (A + eps I, B, C) stays minimum-phase and right-invertible.
+
+    The invariant zeros of (A + eps I, B, C) are those of (A, B, C) shifted by +eps, and the
+    normal rank (hence right-invertibility) does not change, so eps must stay below the
+    distance of the zeros to the imaginary axis; (A + eps I, B) must also stay stabilizable
+    for P_alpha to exist. Rule: eps = min(EPSILON_MAX, EPSILON_FRACTION * that distance),
+    halved until (A + eps I, B) is stabilizable.
+    """
+    distance = min([-z.real for z in zeros], default=np.inf)
+    epsilon = float(min(EPSILON_MAX, EPSILON_FRACTION * distance))
+    for _ in range(60):
+        if is_stabilizable(model.A + epsilon * np.eye(model.n), model.B):
+            return epsilon
+        epsilon *= 0.5
+    raise DesignError("protocol.epsilon: no eps > 0 keeps (A + eps I, B) stabilizable")
+
+
+def _validate_epsilon(model: AgentModel, epsilon: float) -> None:
+    shifted = model.A + epsilon * np.eye(model.n)
+    if not is_minimum_phase(shifted, model.B, model.C):
+        worst = max(z.real for z in unstable_zeros(shifted, model.B, model.C))
+        raise DesignError(
+            f"protocol.epsilon: expected (A + eps I, B, C) minimum-phase, found an invariant "
+            f"zero at real part {worst:+.6g} for eps={epsilon:g}"
+        )
+    if not is_stabilizable(shifted, model.B):
+        raise DesignError(
+            f"protocol.epsilon: expected (A + eps I, B) stabilizable, found it is not for "
+            f"eps={epsilon:g}"
+        )
+
+
+def synthesize_collaborative(
+    model: AgentModel,
+    *,
+    d: float | None = None,
+    delta: float | None = None,
+    eta: float | None = None,
+    epsilon: float | None = None,
+    Q=None,
+    rho0: float = 0.0,
+    alpha0: float = 1.0,
+) -> CollaborativeDesign:
+    """Synthesize boxes (protocol2.1)-(protocol2.4) for an agent satisfying Assumption 2.
+
+    Parameters
+    ----------
+    model : AgentModel
+    d, delta : float
+        Exactly one; (dchoice2) 0 < 4 d < delta^2, and delta = 2 sqrt(d) is reported. Given
+        delta, d = (0.9 delta / 2)^2.
+    eta : float, optional
+        eta of (are0). Default: smallest_eta(A) + 1, the rule documented in ``smallest_eta``.
+    epsilon : float, optional
+        eps of (are), validated; default from ``choose_epsilon``.
+    Q : ndarray, optional
+        A published Q, used as given when symmetric positive definite and satisfying the
+        Riccati inequality A Q + Q A^T - Q C^T C Q + eta Q <= 0 (a warning says whether it
+        solves (are0) itself).
+    rho0, alpha0 : float
+        Initial adaptive gains; alpha0 = 0 needs A + eps I Hurwitz (P_0 then is a Lyapunov
+        solution, and the input is zero until alpha grows).
+
+    Raises
+    ------
+    AssumptionError, DesignError
+    """
+    if (d is None) == (delta is None):
+        raise DesignError("protocol: expected exactly one of d and delta")
+    flags, report = check_assumption_2(model)
+    A, C = model.A, model.C
+    warnings = []
+    source = "are0"
+    if Q is None:
+        if eta is None:
+            eta = smallest_eta(A) + ETA_MARGIN
+        Q = are0_solution(A, C, float(eta))
+    else:
+        Q = np.asarray(Q, float)
+        if eta is None:
+            raise DesignError("protocol.Q: an override of Q needs protocol.eta")
+        tol = relative_tol(A, Q)
+        if np.max(np.abs(Q - Q.T)) > tol:
+            raise DesignError("protocol.Q: expected a symmetric matrix, found an asymmetric one")
+        if np.linalg.eigvalsh(0.5 * (Q + Q.T))[0] <= 0:
+            raise DesignError(
+                "protocol.Q: expected a positive definite matrix, found one that is not"
+            )
+        res = are0_residual(A, C, Q, eta)
+        top = float(np.linalg.eigvalsh(0.5 * (res + res.T))[-1])
+        if top > tol:
+            raise DesignError(
+                f"protocol.Q: expected a solution of (are0), or of the Riccati inequality "
+                f"A Q + Q A^T - Q C^T C Q + eta Q <= 0 that Lemma lem1col needs, found the "
+                f"largest eigenvalue of the left-hand side {top:+.4g} for eta={eta:g}"
+            )
+        if np.max(np.abs(res)) > tol:
+            source = "override (Riccati inequality)"
+            warnings.append(
+                f"protocol.Q is an override that does not solve (are0) for eta={eta:g} "
+                f"(largest residual entry {np.max(np.abs(res)):.3g}); it satisfies the Riccati "
+                f"inequality (largest eigenvalue {top:+.4g}), which the proof of Lemma lem1col "
+                f"uses, so it is used as given"
+            )
+            bound = smallest_eta(A)
+            if not eta > bound:
+                warnings.append(
+                    f"(are0) has no positive definite solution at all for eta={eta:g}: that "
+                    f"needs eta > {bound:.6g}"
+                )
+        else:
+            source = "override (solves are0)"
+    res = are0_residual(A, C, Q, eta)
+    res_max_eig = float(np.linalg.eigvalsh(0.5 * (res + res.T))[-1])
+    zeros = list(report.invariant_zeros)
+    if epsilon is None:
+        epsilon = choose_epsilon(model, zeros)
+    else:
+        _validate_epsilon(model, float(epsilon))
+    if alpha0 == 0 and max_real_eig(A + epsilon * np.eye(model.n)) >= 0:
+        raise DesignError(
+            "protocol.alpha0: alpha0 = 0 needs A + eps I Hurwitz (P_0 of (are) is then a Lyapunov "
+            "solution); expected alpha0 > 0 for this agent"
+        )
+    delta_requested = None
+    if d is None:
+        delta_requested = float(delta)
+        d = (DELTA_SAFETY * delta / 2.0) ** 2
+    design = CollaborativeDesign(
+        model=model,
+        Q=Q,
+        eta=float(eta),
+        epsilon=float(epsilon),
+        QCt=Q @ C.T,
+        d=float(d),
+        delta=float(2.0 * np.sqrt(d)),
+        are0_residual=float(np.max(np.abs(res))),
+        are0_residual_max_eig=res_max_eig,
+        assumptions=flags,
+        uniform_rank_order=int(report.uniform_rank_order),
+        rho0=float(rho0),
+        alpha0=float(alpha0),
+        warnings=tuple(warnings),
+        Q_source=source,
+        delta_requested=delta_requested,
+    )
+    if alpha0 > 0:  # the first P_alpha must exist: (A + eps I, sqrt(alpha) B) stabilizable
+        solver = design.p_alpha_solver()
+        P = solver.cold(alpha0)
+        if care_residual(solver.A_eps, np.sqrt(alpha0) * model.B, solver.CtC, P) > 1e-8:
+            raise DesignError(f"protocol.alpha0: P_alpha of (are) is inaccurate at {alpha0:g}")
+    return design

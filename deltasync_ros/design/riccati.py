@@ -1,0 +1,110 @@
+"""Riccati and Lyapunov solves of the paper: (eq-Riccati), (are0) and the family (are) in alpha.
+
+(eq-Riccati) and the first solve of (are) use scipy.linalg. The collaborative engines need
+P_alpha of (are) again whenever an agent's alpha_i has moved, so ``PAlphaSolver`` refines the
+agent's previous P_alpha by Newton-Kleinman iterations, batched over agents, exact per agent
+whatever the batch (elementwise products plus numpy's per-matrix LAPACK solve).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg as sla
+
+from deltasync_ros.linalg import batch_matmul
+
+NEWTON_RTOL = 1e-13
+NEWTON_MAX_ITER = 50
+
+
+def care(A: np.ndarray, B: np.ndarray, Qw: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+    """Stabilizing solution of A^T P + P A - P B R^{-1} B^T P + Qw = 0 (scipy.linalg)."""
+    R = np.eye(B.shape[1]) if R is None else R
+    P = sla.solve_continuous_are(A, B, Qw, R)
+    return 0.5 * (P + P.T)
+
+
+def care_residual(A, B, Qw, P, R=None) -> float:
+    """Relative Frobenius residual of the CARE at P."""
+    R = np.eye(B.shape[1]) if R is None else R
+    res = A.T @ P + P @ A - P @ B @ np.linalg.solve(R, B.T) @ P + Qw
+    scale = max(1.0, np.linalg.norm(A.T @ P, "fro"), np.linalg.norm(Qw, "fro"))
+    return float(np.linalg.norm(res, "fro") / scale)
+
+
+def _lyapunov_batch(F: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Solve F[b]^T X + X F[b] = -W[b] for a batch, via the Kronecker form (row-major vec).
+
+    The operator is kron(F^T, I) + kron(I, F^T); it is assembled with elementwise operations
+    and solved with numpy's gufunc, which calls LAPACK on each matrix independently.
+    """
+    k, n, _ = F.shape
+    eye = np.eye(n)
+    Ft = np.swapaxes(F, 1, 2)
+    left = Ft[:, :, None, :, None] * eye[None, None, :, None, :]
+    right = eye[None, :, None, :, None] * Ft[:, None, :, None, :]
+    op = (left + right).reshape(k, n * n, n * n)
+    X = np.linalg.solve(op, -W.reshape(k, n * n, 1)).reshape(k, n, n)
+    return 0.5 * (X + np.swapaxes(X, 1, 2))
+
+
+class PAlphaSolver:
+    """P_alpha of (are): A^T P + P A - alpha P B B^T P + 2 eps P + C^T C = 0, for alpha > 0.
+
+    With A_eps = A + eps I this is the standard CARE with input matrix sqrt(alpha) B. The first
+    solve of an agent uses scipy.linalg; later ones start Newton-Kleinman from that agent's last
+    P_alpha. alpha_i is nondecreasing under (protocol2.3), and a P_alpha' with alpha' <= alpha
+    is stabilizing for alpha (A_eps - alpha B B^T P_alpha' has P_alpha' as Lyapunov function),
+    so the iteration converges quadratically from there.
+
+    Parameters
+    ----------
+    A, B, C : ndarray
+        The agent model.
+    epsilon : float
+        The eps > 0 of (are).
+    """
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, C: np.ndarray, epsilon: float):
+        self.A_eps = np.asarray(A, float) + epsilon * np.eye(A.shape[0])
+        self.B = np.asarray(B, float)
+        self.BBt = self.B @ self.B.T
+        self.CtC = np.asarray(C, float).T @ np.asarray(C, float)
+        self.epsilon = float(epsilon)
+
+    def cold(self, alpha: float) -> np.ndarray:
+        """P_alpha from scratch (scipy.linalg.solve_continuous_are)."""
+        if not alpha > 0:
+            raise ValueError(f"P_alpha needs alpha > 0, found {alpha!r}")
+        return care(self.A_eps, np.sqrt(alpha) * self.B, self.CtC)
+
+    def refine(self, alpha: np.ndarray, P_start: np.ndarray) -> np.ndarray:
+        """Newton-Kleinman for a batch: alpha shape (k,), P_start shape (k, n, n).
+
+        Each agent's iterates depend only on its own alpha and P_start, so a batch of one gives
+        the same bits as the same agent inside a batch of many.
+        """
+        alpha = np.asarray(alpha, float)
+        P = np.array(P_start, float)
+        active = np.ones(alpha.shape[0], dtype=bool)
+        a3 = alpha[:, None, None]
+        for _ in range(NEWTON_MAX_ITER):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            Pk = P[idx]
+            ak = a3[idx]
+            gain = batch_matmul(self.BBt, Pk)  # B B^T P
+            F = self.A_eps[None] - ak * gain
+            W = self.CtC[None] + ak * batch_matmul(Pk, gain)  # C^T C + alpha P B B^T P
+            Pn = _lyapunov_batch(F, W)
+            change = np.max(np.abs(Pn - Pk), axis=(1, 2))
+            scale = np.max(np.abs(Pn), axis=(1, 2))
+            P[idx] = Pn
+            done = ~(change > NEWTON_RTOL * scale)
+            bad = ~np.isfinite(scale)
+            if np.any(bad):
+                for b in idx[bad]:
+                    P[b] = self.cold(float(alpha[b]))
+            active[idx[done | bad]] = False
+        return P

@@ -1,0 +1,159 @@
+"""The reference engine in lock-step mode: all N kernels in one process, stepped together.
+
+It follows the exchange rule of the ROS runtime exactly (ARCHITECTURE.md section 5): at each
+t_k every agent "publishes" y_i (and x_hat_i), every agent forms its neighbour sums from its
+own adjacency row, the disturbance samples of step k are drawn, and ``kernel.step`` advances all
+agents at once. Because the kernel is batch-exact, this equals the distributed run bit for bit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deltasync_ros.engine.wiring import Wiring
+from deltasync_ros.errors import DivergenceError
+from deltasync_ros.kernel import make_kernel, step_time, step_times
+from deltasync_ros.metrics import SummaryAccumulator
+
+DIVERGENCE_HINT = "try a smaller simulation.dt or more simulation.substeps"
+
+
+@dataclass
+class Trajectory:
+    """Per-sample records kept in memory (for figures and tests): arrays of shape (K+1, N, ...)."""
+
+    t: list = field(default_factory=list)
+    zeta: list = field(default_factory=list)
+    zeta_norm: list = field(default_factory=list)
+    rho: list = field(default_factory=list)
+    alpha: list = field(default_factory=list)
+    czeta_tilde_norm: list = field(default_factory=list)
+    y: list = field(default_factory=list)
+
+    def add(self, t: float, outputs: dict, telemetry: dict) -> None:
+        self.t.append(t)
+        self.zeta.append(telemetry["zeta"])
+        self.zeta_norm.append(telemetry["zeta_norm"])
+        self.rho.append(telemetry["rho"])
+        if "alpha" in telemetry:
+            self.alpha.append(telemetry["alpha"])
+            self.czeta_tilde_norm.append(telemetry["czeta_tilde_norm"])
+        self.y.append(outputs["y"])
+
+    def arrays(self) -> dict:
+        out = {"t": np.asarray(self.t)}
+        for name in ("zeta", "zeta_norm", "rho", "alpha", "czeta_tilde_norm", "y"):
+            values = getattr(self, name)
+            out[name] = np.asarray(values) if values else None
+        return out
+
+
+@dataclass
+class RunResult:
+    """What an engine run returns: the summary, and the trajectory when it was kept."""
+
+    summary: dict
+    trajectory: Trajectory | None
+    final_state: dict
+    failure: Exception | None = None
+
+
+class Progress:
+    """Calls ``report(k, steps, wall)`` at most every ``interval`` seconds."""
+
+    def __init__(self, report, interval: float = 0.5):
+        self.report, self.interval = report, interval
+        self.last = 0.0
+
+    def __call__(self, k: int, steps: int, wall: float) -> None:
+        if self.report is not None and (wall - self.last >= self.interval or k == steps):
+            self.last = wall
+            self.report(k, steps, wall)
+
+
+def run_lockstep(
+    scenario,
+    design,
+    *,
+    t_final: float | None = None,
+    keep_trajectory=True,
+    sink=None,
+    progress=None,
+) -> RunResult:
+    """Run the scenario in the lock-step reference engine.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    design : NoncollaborativeDesign or CollaborativeDesign
+    t_final : float, optional
+        Overrides simulation.t_final (rounded to a whole number of steps).
+    keep_trajectory : bool
+        Keep per-sample arrays in memory (figures, tests).
+    sink : object, optional
+        Gets ``sample(k, t, outputs, telemetry)`` at every t_k and ``disturbance(k, times,
+        w_nodes)`` for every step (the bag recorder).
+    progress : callable, optional
+        ``progress(k, steps, wall_seconds)``.
+
+    Returns
+    -------
+    RunResult
+        With ``failure`` set (and the summary of what completed) when an agent diverged.
+    """
+    sim = scenario.simulation
+    dt, substeps = sim.dt, sim.substeps
+    horizon = sim.t_final if t_final is None else float(t_final)
+    steps = max(1, int(round(horizon / dt)))
+    horizon = steps * dt
+    wiring = Wiring.from_graph(scenario.build_graph())
+    disturbance = scenario.build_disturbance()
+    kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+    state = kernel.initial_state(scenario.initial_states())
+    acc = SummaryAccumulator(
+        n_agents=scenario.n_agents,
+        protocol=design.kind,
+        steps=steps,
+        dt=dt,
+        d=design.d,
+        delta=design.delta,
+    )
+    trajectory = Trajectory() if keep_trajectory else None
+    ticker = Progress(progress)
+    start = time.perf_counter()
+    failure = None
+    k = 0
+    while True:
+        t = step_time(k, dt)
+        outputs = kernel.outputs(state)
+        sums = wiring.sums(outputs)
+        telemetry = kernel.telemetry(state, wiring.degree, sums)
+        acc.update(k, telemetry)
+        if trajectory is not None:
+            trajectory.add(t, outputs, telemetry)
+        if sink is not None:
+            sink.sample(k, t, outputs, telemetry)
+        if k == steps:
+            break
+        times = step_times(k, dt, substeps)
+        w_nodes = np.stack([disturbance.sample_all(tau) for tau in times], axis=1)
+        if sink is not None:
+            sink.disturbance(k, times, w_nodes)
+        stepped = kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps)
+        bad = kernel.divergence(stepped, sim.divergence_bound)
+        if bad is not None:
+            # the diverged state is neither logged nor summarized: the run ends at t_k
+            agent, detail = bad
+            failure = DivergenceError(agent + 1, step_time(k + 1, dt), detail, DIVERGENCE_HINT)
+            break
+        state = stepped
+        k += 1
+        ticker(k, steps, time.perf_counter() - start)
+    wall = time.perf_counter() - start
+    summary = acc.summary(
+        rho_final=kernel.rho(state), alpha_final=kernel.alpha(state), t_final=horizon, wall_s=wall
+    )
+    return RunResult(summary, trajectory, state, failure)

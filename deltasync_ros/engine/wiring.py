@@ -1,0 +1,46 @@
+"""Graph wiring for the kernel: each agent's own adjacency row, as neighbour slots.
+
+An agent only ever gets its own row (in-neighbours sorted by id, and their weights). The
+reference engine stacks all rows into padded arrays so that one batched ``weighted_sum`` does
+exactly what every agent node does with its own row.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from deltasync_ros.graphs import in_neighbours
+from deltasync_ros.kernel import in_degree, weighted_sum
+
+
+@dataclass(frozen=True, eq=False)
+class Wiring:
+    """Padded neighbour slots: index (N, s) of 0-based neighbour rows, weights, mask."""
+
+    index: np.ndarray
+    weights: np.ndarray
+    mask: np.ndarray
+    degree: np.ndarray
+    rows: tuple  # per agent: tuple of (neighbour id 1..N, weight)
+
+    @classmethod
+    def from_graph(cls, graph) -> Wiring:
+        n_agents = graph.number_of_nodes()
+        rows = tuple(tuple(in_neighbours(graph, i)) for i in range(1, n_agents + 1))
+        slots = max([len(r) for r in rows] + [1])
+        index = np.zeros((n_agents, slots), dtype=np.int64)
+        weights = np.zeros((n_agents, slots))
+        mask = np.zeros((n_agents, slots), dtype=bool)
+        for i, row in enumerate(rows):
+            for s, (j, a) in enumerate(row):
+                index[i, s], weights[i, s], mask[i, s] = j - 1, a, True
+        return cls(index, weights, mask, in_degree(weights, mask), rows)
+
+    def sums(self, values: dict) -> dict:
+        """sum_j a_ij v_j for every exchanged signal (y, and x_hat when collaborative)."""
+        return {
+            name: weighted_sum(self.weights, v[self.index], self.mask)
+            for name, v in values.items()
+        }

@@ -1,0 +1,60 @@
+"""Exception types shared by the core and the command line.
+
+Every user-facing error is one line: what is wrong, where (key path or matrix name), and
+what was expected. The CLI maps ``InputError`` subclasses to exit code 2 and
+``RunFailed`` subclasses to exit code 1.
+"""
+
+
+class InputError(ValueError):
+    """Bad input: a scenario, a matrix, a parameter or a violated assumption (exit code 2)."""
+
+
+class ScenarioError(InputError):
+    """A scenario file that does not follow the schema."""
+
+
+class ModelError(InputError):
+    """Matrices of an agent model with inconsistent shapes or non-finite entries."""
+
+
+class GraphError(InputError):
+    """A graph specification that cannot be built."""
+
+
+class DisturbanceError(InputError):
+    """A disturbance specification that cannot be built, or a non-finite sample."""
+
+
+class AssumptionError(InputError):
+    """An assumption of the paper that the agent model violates.
+
+    Parameters
+    ----------
+    assumption : str
+        The paper's label, e.g. ``"Assumption 1.5 (minimum-phase)"``.
+    detail : str
+        Why it fails, e.g. ``"invariant zero at +0.5"``.
+    """
+
+    def __init__(self, assumption: str, detail: str):
+        self.assumption = assumption
+        self.detail = detail
+        super().__init__(f"{assumption} fails: {detail}")
+
+
+class DesignError(InputError):
+    """A design override (S, T, H1, eta, epsilon, Q) that lacks its defining property."""
+
+
+class RunFailed(RuntimeError):
+    """A run that failed: divergence, a lost agent, a missing sample (exit code 1)."""
+
+
+class DivergenceError(RunFailed):
+    """An agent state that became non-finite or exceeded the divergence bound."""
+
+    def __init__(self, agent: int, t: float, detail: str, hint: str):
+        self.agent = agent
+        self.t = t
+        super().__init__(f"agent {agent} diverged at t={t:.6g}: {detail}; {hint}")

@@ -1,0 +1,403 @@
+"""Per-agent kernel: one agent's plant and protocol state, and the lock-step step t_k -> t_k+1.
+
+This is the single step function of the project: the ROS agent node calls it for the agent(s)
+it hosts, and the reference engine calls it for all N agents at once. It is batch-exact (every
+operation is elementwise, see ``deltasync_ros.linalg``), so both give the same bits.
+
+Within a step the neighbours' samples are held at their t_k values, as is the collaborative
+feedback gain alpha_i B^T P_alpha_i, while the agent's own plant and protocol evolve under
+classical RK4 with ``substeps`` sub-steps. RK4 because the held-sample scheme is first-order in
+dt anyway: RK4's O(h^4) leaves the hold as the only discretization effect, at four right-hand
+side evaluations a sub-step. The disturbance is sampled at the RK4 nodes t_k + j h/2.
+
+Internally the state of k agents is one component-major array ``Z`` of shape (dim, k); the
+public methods take and return agent-major arrays (k, ...).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deltasync_ros.linalg import LinearMap, batch_matmul, colnorm, colsum
+
+
+def step_time(k: int, dt: float) -> float:
+    """t_k = k dt (computed from k, never accumulated, so that every process agrees)."""
+    return k * dt
+
+
+def step_times(k: int, dt: float, substeps: int) -> np.ndarray:
+    """The 2 substeps + 1 RK4 nodes of step k: t_k + j dt / (2 substeps), j = 0..2 substeps."""
+    half = dt / (2 * substeps)
+    return np.array([k * dt + j * half for j in range(2 * substeps + 1)])
+
+
+def weighted_sum(weights: np.ndarray, samples: np.ndarray, mask: np.ndarray | None = None):
+    """sum_j a_ij v_j over the in-neighbours, in the order of the neighbour slots.
+
+    Parameters
+    ----------
+    weights : ndarray, shape (k, s)
+        a_ij of each agent's neighbour slots, sorted by neighbour id.
+    samples : ndarray, shape (k, s, dim)
+        The neighbours' samples v_j in the same slots.
+    mask : ndarray of bool, shape (k, s), optional
+        Which slots are real (agents with fewer in-neighbours are padded); all by default.
+
+    Returns
+    -------
+    ndarray, shape (k, dim)
+    """
+    k, slots = weights.shape
+    acc = np.zeros((k, samples.shape[2]))
+    for s in range(slots):
+        term = acc + weights[:, s : s + 1] * samples[:, s, :]
+        acc = term if mask is None else np.where(mask[:, s : s + 1], term, acc)
+    return acc
+
+
+def in_degree(weights: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+    """d_i = sum_j a_ij, accumulated in slot order (shape (k,))."""
+    return weighted_sum(weights, np.ones(weights.shape + (1,)), mask)[:, 0]
+
+
+@dataclass
+class AgentState:
+    """State of a batch of k agents: Z (dim, k) and, collaborative, the held gain."""
+
+    Z: np.ndarray
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def k(self) -> int:
+        return self.Z.shape[1]
+
+
+def _rk4(rhs, Z: np.ndarray, w_nodes: np.ndarray, dt: float, substeps: int) -> np.ndarray:
+    """Classical RK4 with ``substeps`` sub-steps; w_nodes is (2 substeps + 1, q, k)."""
+    h = dt / substeps
+    half, sixth = 0.5 * h, h / 6.0
+    for j in range(substeps):
+        k1 = rhs(Z, w_nodes[2 * j])
+        k2 = rhs(Z + half * k1, w_nodes[2 * j + 1])
+        k3 = rhs(Z + half * k2, w_nodes[2 * j + 1])
+        k4 = rhs(Z + h * k3, w_nodes[2 * j + 2])
+        Z = Z + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
+    return Z
+
+
+class _KernelBase:
+    kind = ""
+    exchanged = ("y",)
+
+    def __init__(self, model):
+        self.model = model
+        self.n, self.m, self.p, self.q = model.n, model.m, model.p, model.q
+        self.out_C = LinearMap(model.C)
+        self.dims = {"y": model.p}
+
+    def _w(self, w_nodes: np.ndarray) -> np.ndarray:
+        """Agent-major (k, nodes, q) disturbance samples to component-major (nodes, q, k)."""
+        return np.ascontiguousarray(np.transpose(np.asarray(w_nodes, float), (1, 2, 0)))
+
+    def outputs(self, state: AgentState) -> dict:
+        """What the agent publishes at t_k: y_i = C x_i (agent-major, (k, p))."""
+        return {"y": self.out_C(state.Z[: self.n]).T.copy()}
+
+    def step(
+        self, state: AgentState, degree, sums: dict, w_nodes, dt: float, substeps: int
+    ) -> AgentState:
+        """Advance the batch from t_k to t_k+1 with the neighbour sums of t_k held.
+
+        Parameters
+        ----------
+        state : AgentState
+        degree : ndarray (k,)
+            d_i = sum_j a_ij.
+        sums : dict
+            sum_j a_ij y_j(t_k) (k, p), and sum_j a_ij x_hat_j(t_k) (k, n) when collaborative.
+        w_nodes : ndarray (k, 2 substeps + 1, q)
+            w_i at ``step_times(k, dt, substeps)``.
+        """
+        state = self.prepare(state)
+        rhs = self._rhs_factory(state, np.asarray(degree, float), sums)
+        return AgentState(_rk4(rhs, state.Z, self._w(w_nodes), dt, substeps), state.extra)
+
+    def derivatives(self, state: AgentState, degree, sums: dict, w) -> np.ndarray:
+        """dZ/dt (dim, k) with the given neighbour sums and w (k, q) (continuous engine)."""
+        rhs = self._rhs_factory(state, np.asarray(degree, float), sums)
+        return rhs(state.Z, np.ascontiguousarray(np.asarray(w, float).T))
+
+    def prepare(self, state: AgentState) -> AgentState:
+        return state
+
+    def rho(self, state: AgentState) -> np.ndarray:
+        return state.Z[self.rho_row].copy()
+
+    def alpha(self, state: AgentState):
+        return None
+
+    def divergence(self, state: AgentState, bound: float):
+        """(agent index, detail) of the first agent whose state is non-finite or > bound."""
+        Z = state.Z
+        if np.all(np.isfinite(Z)) and np.max(np.abs(Z)) <= bound:
+            return None
+        wrong = ~np.all(np.isfinite(Z), axis=0) | np.any(np.abs(Z) > bound, axis=0)
+        i = int(np.flatnonzero(wrong)[0])
+        finite = bool(np.all(np.isfinite(Z[:, i])))
+        for name, rows in self.layout.items():
+            block = Z[rows, i]
+            if not np.all(np.isfinite(block)) or (finite and np.any(np.abs(block) > bound)):
+                return i, (f"{name} exceeds {bound:g}" if finite else f"{name} is not finite")
+        return i, "state is not finite"
+
+    def state_dict(self, state: AgentState) -> dict:
+        """The dynamic state as agent-major arrays by name (x, xi1 / xhat, rho, alpha)."""
+        return {name: state.Z[rows].T.copy() for name, rows in self.layout.items()}
+
+
+class NoncollaborativeKernel(_KernelBase):
+    """Plant (agent-g-noise) with protocol (protocol): state x_i, xi_hat_1i and rho_i.
+
+    Published samples: y_i. Within a step zeta_i(t) = d_i y_i(t) - sum_j a_ij y_j(t_k).
+    With xs = d_i x_i and V = [xs; xi_hat_1], everything linear in the protocol is one map:
+    xi_hat, P xi_hat, B~^T P xi_hat and the linear part of xi_hat_1' are rows of W V - c,
+    where c collects the held neighbour sums (once per step).
+    """
+
+    kind = "noncollaborative"
+
+    def __init__(self, design, rho0: float = 0.0):
+        super().__init__(design.model)
+        self.design = design
+        n, m, p = self.n, self.m, self.p
+        n1, p1 = design.n1, design.p1
+        self.n1, self.p1, self.d, self.rho0 = n1, p1, design.d, float(rho0)
+        TC = design.T @ design.model.C
+        T1C, T2C = TC[:p1], TC[p1:]
+        # xi_hat = [xi1; zeta2] with zeta = T (C xs - s): G V - [0; T2 s]
+        G = np.zeros((n, n + n1))
+        G[:n1, n:] = np.eye(n1)
+        G[n1:, :n] = T2C
+        H1C1 = design.H1 @ design.C1
+        xi1_lin = np.hstack([design.A12 @ T2C - design.H1 @ T1C, design.A11 + H1C1])
+        W = np.vstack([G, design.P @ G, design.BtP @ G, xi1_lin])
+        self.W = LinearMap(W)
+        # the same rows applied to the held sums: c = Wc (T s)
+        Gc = np.zeros((n, p))
+        Gc[n1:, p1:] = np.eye(m)
+        xi1_c = np.hstack([-design.H1, design.A12])  # acts on T s = [T1 s; T2 s]
+        self.Wc = LinearMap(np.vstack([Gc, design.P @ Gc, design.BtP @ Gc, xi1_c]) @ design.T)
+        self.rows = {
+            "xi_hat": slice(0, n),
+            "Pxi": slice(n, 2 * n),
+            "g": slice(2 * n, 2 * n + m),
+            "xi1_dot": slice(2 * n + m, 2 * n + m + n1),
+        }
+        self.AB = LinearMap(np.hstack([design.model.A, design.model.B, design.model.E]))
+        self.layout = {"x": slice(0, n), "xi1": slice(n, n + n1), "rho": slice(n + n1, n + n1 + 1)}
+        self.rho_row = n + n1
+        self.Tmap = LinearMap(design.T)
+
+    def initial_state(self, x0: np.ndarray) -> AgentState:
+        """x_i(0) = x0 (k, n), xi_hat_1i(0) = 0, rho_i(0) = rho0."""
+        x0 = np.asarray(x0, float)
+        k = x0.shape[0]
+        Z = np.vstack([x0.T, np.zeros((self.n1, k)), np.full((1, k), self.rho0)])
+        return AgentState(np.ascontiguousarray(Z))
+
+    def _rhs_factory(self, state, degree, sums):
+        n, n1 = self.n, self.n1
+        held = self.Wc(np.ascontiguousarray(np.asarray(sums["y"], float).T))  # c, once a step
+        rows, W, AB, d = self.rows, self.W, self.AB, self.d
+
+        def rhs(Z, w):
+            V = np.concatenate([degree * Z[:n], Z[n : n + n1]])
+            L = W(V) - held
+            xi_hat, Pxi, g = L[rows["xi_hat"]], L[rows["Pxi"]], L[rows["g"]]
+            level = colsum(xi_hat * Pxi)  # xi_hat^T P xi_hat
+            rho = Z[n + n1]
+            rho_dot = np.where(level >= d, colsum(g * g), 0.0)  # (protocol): rho_i'
+            u = -rho * g  # u_i = -rho_i B~^T P xi_hat_i
+            x_dot = AB(np.concatenate([Z[:n], u, w]))  # A x + B u + E w
+            return np.concatenate([x_dot, L[rows["xi1_dot"]], rho_dot[None]])
+
+        return rhs
+
+    def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
+        """Logged at t_k (agent-major): zeta_i, ||zeta_i||, rho_i, xi_hat_i^T P xi_hat_i."""
+        n, n1 = self.n, self.n1
+        s = np.ascontiguousarray(np.asarray(sums["y"], float).T)
+        zeta = self.out_C(np.asarray(degree, float) * state.Z[:n]) - s
+        V = np.concatenate([np.asarray(degree, float) * state.Z[:n], state.Z[n : n + n1]])
+        L = self.W(V) - self.Wc(s)
+        level = colsum(L[self.rows["xi_hat"]] * L[self.rows["Pxi"]])
+        return {
+            "zeta": zeta.T.copy(),
+            "zeta_norm": colnorm(zeta),
+            "rho": self.rho(state),
+            "level": level,
+        }
+
+
+class CollaborativeKernel(_KernelBase):
+    """Plant with protocol (protocol2.1)-(protocol2.4): state x_i, x_hat_i, rho_i, alpha_i.
+
+    Published samples: y_i and x_hat_i. The feedback gain K_i = alpha_i B^T P_alpha_i of
+    (protocol2.4) is refreshed at each step boundary from alpha_i(t_k), only for the agents
+    whose alpha_i moved, and held within the step like the neighbours' samples.
+    """
+
+    kind = "collaborative"
+    exchanged = ("y", "xhat")
+
+    def __init__(self, design):
+        super().__init__(design.model)
+        self.design = design
+        model = design.model
+        n, p = self.n, self.p
+        self.d = design.d
+        self.Bt = model.B.T.copy()
+        self.solver = design.p_alpha_solver()
+        self.dims = {"y": p, "xhat": n}
+        self._P0 = self.solver.cold(design.alpha0) if design.alpha0 > 0 else None
+        # [C zeta~; e~] = [[0, C], [-C, C]] [xs; xhat_s] - [C s_x; C s_x - s_y]
+        self.E_map = LinearMap(np.block([[np.zeros((p, n)), model.C], [-model.C, model.C]]))
+        self.E_held = LinearMap(np.block([[np.zeros((p, p)), model.C], [-np.eye(p), model.C]]))
+        self.QCt = LinearMap(design.QCt)
+        self.A_map = LinearMap(model.A)
+        self.B_map = LinearMap(model.B)
+        self.AE = LinearMap(np.hstack([model.A, model.E]))
+        self.layout = {
+            "x": slice(0, n),
+            "xhat": slice(n, 2 * n),
+            "rho": slice(2 * n, 2 * n + 1),
+            "alpha": slice(2 * n + 1, 2 * n + 2),
+        }
+        self.rho_row, self.alpha_row = 2 * n, 2 * n + 1
+
+    def initial_state(self, x0: np.ndarray) -> AgentState:
+        """x_i(0) = x0, x_hat_i(0) = 0, rho_i(0) = rho0, alpha_i(0) = alpha0."""
+        x0 = np.asarray(x0, float)
+        k, n = x0.shape
+        Z = np.vstack(
+            [
+                x0.T,
+                np.zeros((n, k)),
+                np.full((1, k), self.design.rho0),
+                np.full((1, k), self.design.alpha0),
+            ]
+        )
+        extra = {
+            "gain_alpha": np.full(k, np.nan),
+            "P": np.full((k, n, n), np.nan),
+            "K": np.zeros((self.m, n, k)),
+        }
+        return self.prepare(AgentState(np.ascontiguousarray(Z), extra))
+
+    def alpha(self, state: AgentState) -> np.ndarray:
+        return state.Z[self.alpha_row].copy()
+
+    def outputs(self, state: AgentState) -> dict:
+        """What the agent publishes at t_k: y_i = C x_i and x_hat_i (agent-major)."""
+        out = super().outputs(state)
+        out["xhat"] = state.Z[self.layout["xhat"]].T.copy()
+        return out
+
+    def gains(self, alpha: np.ndarray, P_prev: np.ndarray):
+        """P_alpha and K = alpha B^T P_alpha for a batch, warm-started from P_prev (k, n, n).
+
+        alpha = 0 gives K = 0 (u_i = 0) and keeps P_prev; an agent without a previous P_alpha
+        (nan) starts from scipy's solve, the one for alpha0 being shared by all agents.
+        """
+        P = P_prev.copy()
+        positive = np.flatnonzero(alpha > 0)
+        warm = [i for i in positive if np.isfinite(P[i, 0, 0])]
+        for i in positive:
+            if not np.isfinite(P[i, 0, 0]):
+                same = self._P0 is not None and alpha[i] == self.design.alpha0
+                P[i] = self._P0 if same else self.solver.cold(float(alpha[i]))
+        if warm:
+            warm = np.array(warm)
+            P[warm] = self.solver.refine(alpha[warm], P[warm])
+        K = np.zeros((alpha.shape[0], self.m, self.n))
+        if positive.size:
+            K[positive] = alpha[positive][:, None, None] * batch_matmul(self.Bt, P[positive])
+        return P, K
+
+    def prepare(self, state: AgentState) -> AgentState:
+        """Refresh P_alpha_i and K_i where alpha_i moved since the last refresh."""
+        alpha = state.Z[self.alpha_row]
+        stale = np.flatnonzero(~(state.extra["gain_alpha"] == alpha))
+        if stale.size == 0:
+            return state
+        extra = {name: value.copy() for name, value in state.extra.items()}
+        P, K = self.gains(alpha[stale], extra["P"][stale])
+        extra["P"][stale] = P
+        extra["K"][:, :, stale] = np.transpose(K, (1, 2, 0))
+        extra["gain_alpha"][stale] = alpha[stale]
+        return AgentState(state.Z, extra)
+
+    def with_gain_at(self, state: AgentState, alpha: np.ndarray) -> AgentState:
+        """The state with K evaluated at the given alpha (continuous engine; not held)."""
+        P, K = self.gains(np.maximum(alpha, 0.0), state.extra["P"])
+        extra = dict(state.extra)
+        extra["P"], extra["K"] = P, np.transpose(K, (1, 2, 0)).copy()
+        return AgentState(state.Z, extra)
+
+    def _rhs_factory(self, state, degree, sums):
+        n = self.n
+        s_y = np.ascontiguousarray(np.asarray(sums["y"], float).T)
+        s_x = np.ascontiguousarray(np.asarray(sums["xhat"], float).T)
+        held_e = self.E_held(np.concatenate([s_y, s_x]))  # [C s_x; C s_x - s_y], once a step
+        K = state.extra["K"]  # (m, n, k)
+        p, d = self.p, self.d
+        E_map, QCt, A_map, B_map, AE = self.E_map, self.QCt, self.A_map, self.B_map, self.AE
+
+        def rhs(Z, w):
+            x, xhat = Z[:n], Z[n : 2 * n]
+            xhat_s = degree * xhat
+            L = E_map(np.concatenate([degree * x, xhat_s])) - held_e
+            c_zeta_tilde, e_tilde = L[:p], L[p:]
+            v = xhat + (xhat_s - s_x)  # x_hat_i + zeta~_i
+            u = K[:, 0] * v[0]  # K_i v_i, summed over the state components in order
+            for j in range(1, n):
+                u = u + K[:, j] * v[j]
+            u = -u  # (protocol2.4): u_i = -alpha_i B^T P_alpha_i (x_hat_i + zeta~_i)
+            Bu = B_map(u)
+            xhat_dot = A_map(xhat) + Bu - Z[2 * n] * QCt(e_tilde)  # (protocol2.1)
+            ee = colsum(e_tilde * e_tilde)
+            rho_dot = np.where(ee >= d, ee, 0.0)  # (protocol2.2)
+            cc = colsum(c_zeta_tilde * c_zeta_tilde)
+            alpha_dot = np.where(cc >= 1.0, 1.0, np.where(cc >= d, cc, 0.0))  # (protocol2.3)
+            x_dot = AE(np.concatenate([x, w])) + Bu
+            return np.concatenate([x_dot, xhat_dot, rho_dot[None], alpha_dot[None]])
+
+        return rhs
+
+    def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
+        """Logged at t_k: zeta_i, ||zeta_i||, ||C zeta~_i||, ||e~_i||, rho_i, alpha_i."""
+        n, p = self.n, self.p
+        degree = np.asarray(degree, float)
+        s_y = np.ascontiguousarray(np.asarray(sums["y"], float).T)
+        s_x = np.ascontiguousarray(np.asarray(sums["xhat"], float).T)
+        zeta = self.out_C(degree * state.Z[:n]) - s_y
+        L = self.E_map(np.concatenate([degree * state.Z[:n], degree * state.Z[n : 2 * n]]))
+        L = L - self.E_held(np.concatenate([s_y, s_x]))
+        return {
+            "zeta": zeta.T.copy(),
+            "zeta_norm": colnorm(zeta),
+            "czeta_tilde_norm": colnorm(L[:p]),
+            "e_tilde_norm": colnorm(L[p:]),
+            "rho": self.rho(state),
+            "alpha": self.alpha(state),
+        }
+
+
+def make_kernel(design, rho0: float = 0.0):
+    """The kernel for a synthesized design (either protocol)."""
+    if design.kind == "noncollaborative":
+        return NoncollaborativeKernel(design, rho0=rho0)
+    return CollaborativeKernel(design)

@@ -1,0 +1,435 @@
+"""Scenario files: the YAML schema of ARCHITECTURE.md section 3, validated as a whole.
+
+``load_scenario`` reads a file, checks every key of every section (even those that only later
+stages consume) and returns frozen dataclasses. Every problem is one ``ScenarioError`` line
+naming the key path, what was expected and what was found.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from types import MappingProxyType
+from typing import Any
+
+import numpy as np
+import yaml
+
+from deltasync_ros.errors import DisturbanceError, GraphError, ModelError, ScenarioError
+
+PROTOCOL_KINDS = ("noncollaborative", "collaborative")
+TOP_LEVEL_KEYS = ("name", "description", "model", "protocol", "graph", "disturbance", "simulation")
+REQUIRED_SECTIONS = ("model", "protocol", "graph", "disturbance")
+MODEL_KEYS = ("A", "B", "C", "E")
+PROTOCOL_KEYS = {
+    "noncollaborative": ("kind", "d", "delta", "S", "T", "H1", "rho0"),
+    "collaborative": ("kind", "d", "delta", "eta", "epsilon", "Q", "rho0", "alpha0"),
+}
+GRAPH_KEYS = {
+    "vicsek": ("kind", "n", "directed"),
+    "circulant": ("kind", "n", "offsets", "directed"),
+    "disconnected": ("kind", "n"),
+    "edges": ("kind", "n", "edges", "directed"),
+}
+DISTURBANCE_KEYS = {
+    "chirp": ("kind",),
+    "sawtooth": ("kind",),
+    "zero": ("kind",),
+    "constant": ("kind", "value"),
+    "sinusoid": ("kind", "amplitude", "frequency", "phase", "phase_step"),
+    "random": ("kind", "amplitude", "bandwidth", "seed"),
+    "table": ("kind", "file"),
+}
+SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound")
+SIMULATION_DEFAULTS = MappingProxyType(
+    {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8}
+)
+
+
+def _describe(value: Any) -> str:
+    """Short description of a found value for error messages."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return f"boolean {value}"
+    if isinstance(value, (int, float)):
+        return f"{type(value).__name__} {value!r}"
+    if isinstance(value, str):
+        text = value if len(value) <= 30 else value[:27] + "..."
+        return f"string {text!r}"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    if isinstance(value, dict):
+        return "a mapping"
+    return type(value).__name__
+
+
+def _fail(path: str, expected: str, found: Any) -> ScenarioError:
+    return ScenarioError(f"{path}: expected {expected}, found {_describe(found)}")
+
+
+def _check_keys(section: dict, allowed: tuple[str, ...], path: str) -> None:
+    for key in section:
+        if key not in allowed:
+            raise ScenarioError(f"{path}.{key}: unknown key; expected one of {', '.join(allowed)}")
+
+
+def _mapping(value: Any, path: str) -> dict:
+    if not isinstance(value, dict):
+        raise _fail(path, "a mapping", value)
+    for key in value:
+        if not isinstance(key, str):
+            raise ScenarioError(f"{path}: keys must be strings, found {_describe(key)}")
+    return value
+
+
+def _number(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise _fail(path, "a number", value)
+    number = float(value)
+    if not math.isfinite(number):
+        raise _fail(path, "a finite number", value)
+    if positive and number <= 0:
+        raise _fail(path, "a number > 0", value)
+    if nonnegative and number < 0:
+        raise _fail(path, "a number >= 0", value)
+    return number
+
+
+def _integer(value: Any, path: str, *, minimum: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, "an integer", value)
+    if minimum is not None and value < minimum:
+        raise _fail(path, f"an integer >= {minimum}", value)
+    return int(value)
+
+
+def _boolean(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise _fail(path, "true or false", value)
+    return value
+
+
+def matrix(
+    value: Any, path: str, shape: tuple[int | None, int | None] = (None, None)
+) -> np.ndarray:
+    """Parse a list of rows of finite numbers into a read-only float64 matrix.
+
+    Parameters
+    ----------
+    value : Any
+        The YAML value: a list of equally long lists of numbers.
+    path : str
+        Key path used in error messages, e.g. ``"model.A"``.
+    shape : tuple
+        Expected (rows, columns); ``None`` accepts any size.
+
+    Raises
+    ------
+    ScenarioError
+        With the key path, the expected shape and what was found.
+    """
+    if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+        raise _fail(path, "a non-empty list of rows (lists of numbers)", value)
+    widths = {len(row) for row in value}
+    if len(widths) != 1 or 0 in widths:
+        raise ScenarioError(
+            f"{path}: expected rows of equal, non-zero length, found lengths {sorted(widths)}"
+        )
+    for r, row in enumerate(value):
+        for c, entry in enumerate(row):
+            if isinstance(entry, bool) or not isinstance(entry, (int, float)):
+                raise _fail(f"{path}[{r}][{c}]", "a number", entry)
+            if not math.isfinite(float(entry)):
+                raise _fail(f"{path}[{r}][{c}]", "a finite number", entry)
+    array = np.array(value, dtype=np.float64)
+    rows, cols = shape
+    if (rows is not None and array.shape[0] != rows) or (
+        cols is not None and array.shape[1] != cols
+    ):
+        want = f"({'any' if rows is None else rows}, {'any' if cols is None else cols})"
+        raise ScenarioError(f"{path}: expected shape {want}, found {array.shape}")
+    array.setflags(write=False)
+    return array
+
+
+@dataclass(frozen=True)
+class ProtocolSpec:
+    """The ``protocol`` section: which box of the paper, d or delta, and validated overrides."""
+
+    kind: str
+    d: float | None
+    delta: float | None
+    rho0: float = 0.0
+    alpha0: float = 1.0
+    S: np.ndarray | None = None
+    T: np.ndarray | None = None
+    H1: np.ndarray | None = None
+    eta: float | None = None
+    epsilon: float | None = None
+    Q: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class SimulationSpec:
+    """The ``simulation`` section: horizon, communication step, integrator sub-steps, x0."""
+
+    t_final: float
+    dt: float
+    seed: int
+    substeps: int
+    divergence_bound: float
+    x0: np.ndarray | None = None
+
+    @property
+    def steps(self) -> int:
+        """Number of communication steps, round(t_final / dt)."""
+        return int(round(self.t_final / self.dt))
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. ``graph`` and ``disturbance`` keep their (validated) raw specs."""
+
+    name: str
+    model: Any  # deltasync_ros.model.AgentModel
+    protocol: ProtocolSpec
+    graph: MappingProxyType
+    disturbance: MappingProxyType
+    simulation: SimulationSpec
+    n_agents: int
+    source: str | None = None
+    text: str = field(default="", repr=False)
+    base_dir: str | None = None
+
+    def initial_states(self) -> np.ndarray:
+        """x_i(0) for i = 1..N, shape (N, n): the given x0, else N(0, I) from simulation.seed."""
+        if self.simulation.x0 is not None:
+            return np.array(self.simulation.x0, dtype=np.float64)
+        rng = np.random.default_rng(self.simulation.seed)
+        return rng.standard_normal((self.n_agents, self.model.n))
+
+    def build_graph(self):
+        """The networkx DiGraph of the scenario (nodes 1..N)."""
+        from deltasync_ros.graphs import build_graph
+
+        return build_graph(dict(self.graph))
+
+    def build_disturbance(self):
+        """The disturbance generator w_i(t) of the scenario."""
+        from deltasync_ros.disturbances import build_disturbance
+
+        return build_disturbance(
+            dict(self.disturbance), self.n_agents, self.model.q, base_dir=self.base_dir
+        )
+
+
+def _parse_model(section: Any):
+    from deltasync_ros.model import AgentModel
+
+    section = _mapping(section, "model")
+    _check_keys(section, MODEL_KEYS, "model")
+    for key in MODEL_KEYS:
+        if key not in section:
+            raise ScenarioError(f"model.{key}: missing; expected a list of rows")
+    A = matrix(section["A"], "model.A")
+    n = A.shape[0]
+    if A.shape != (n, n):
+        raise ScenarioError(f"model.A: expected a square matrix, found shape {A.shape}")
+    B = matrix(section["B"], "model.B", (n, None))
+    C = matrix(section["C"], "model.C", (None, n))
+    E = matrix(section["E"], "model.E", (n, None))
+    try:
+        return AgentModel.from_matrices(A, B, C, E)
+    except ModelError as exc:
+        raise ScenarioError(f"model: {exc}") from None
+
+
+def _parse_protocol(section: Any, model) -> ProtocolSpec:
+    section = _mapping(section, "protocol")
+    if "kind" not in section:
+        raise ScenarioError(f"protocol.kind: missing; expected one of {', '.join(PROTOCOL_KINDS)}")
+    kind = section["kind"]
+    if kind not in PROTOCOL_KINDS:
+        raise _fail("protocol.kind", f"one of {', '.join(PROTOCOL_KINDS)}", kind)
+    _check_keys(section, PROTOCOL_KEYS[kind], "protocol")
+    has_d, has_delta = "d" in section, "delta" in section
+    if has_d == has_delta:
+        found = "both" if has_d else "neither"
+        raise ScenarioError(f"protocol: expected exactly one of d and delta, found {found}")
+    d = _number(section["d"], "protocol.d", positive=True) if has_d else None
+    delta = _number(section["delta"], "protocol.delta", positive=True) if has_delta else None
+    rho0 = _number(section.get("rho0", 0.0), "protocol.rho0", nonnegative=True)
+    n, m, p = model.n, model.m, model.p
+    if kind == "noncollaborative":
+        S = matrix(section["S"], "protocol.S", (n, n)) if "S" in section else None
+        T = matrix(section["T"], "protocol.T", (p, p)) if "T" in section else None
+        H1 = None
+        if "H1" in section:
+            H1 = matrix(section["H1"], "protocol.H1", (n - m, p - m))
+        return ProtocolSpec(kind, d, delta, rho0=rho0, S=S, T=T, H1=H1)
+    alpha0 = _number(section.get("alpha0", 1.0), "protocol.alpha0", nonnegative=True)
+    eta = _number(section["eta"], "protocol.eta", positive=True) if "eta" in section else None
+    epsilon = None
+    if "epsilon" in section:
+        epsilon = _number(section["epsilon"], "protocol.epsilon", positive=True)
+    Q = matrix(section["Q"], "protocol.Q", (n, n)) if "Q" in section else None
+    if Q is not None and eta is None:
+        raise ScenarioError("protocol.Q: an override of Q needs protocol.eta, the eta it is for")
+    return ProtocolSpec(kind, d, delta, rho0=rho0, alpha0=alpha0, eta=eta, epsilon=epsilon, Q=Q)
+
+
+def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:
+    from deltasync_ros.graphs import build_graph
+
+    section = _mapping(section, "graph")
+    kind = section.get("kind")
+    if kind not in GRAPH_KEYS:
+        raise _fail("graph.kind", f"one of {', '.join(GRAPH_KEYS)}", kind)
+    _check_keys(section, GRAPH_KEYS[kind], "graph")
+    if "n" not in section:
+        raise ScenarioError("graph.n: missing; expected the number of agents")
+    _integer(section["n"], "graph.n", minimum=1)
+    if "directed" in section:
+        _boolean(section["directed"], "graph.directed")
+    try:
+        graph = build_graph(dict(section))
+    except GraphError as exc:
+        message = str(exc)
+        raise ScenarioError(
+            message if message.startswith("graph") else f"graph: {message}"
+        ) from None
+    return MappingProxyType(dict(section)), graph.number_of_nodes()
+
+
+def _parse_disturbance(section: Any, n_agents: int, q: int, base_dir: str | None):
+    from deltasync_ros.disturbances import build_disturbance
+
+    section = _mapping(section, "disturbance")
+    kind = section.get("kind")
+    if kind not in DISTURBANCE_KEYS:
+        raise _fail("disturbance.kind", f"one of {', '.join(DISTURBANCE_KEYS)}", kind)
+    _check_keys(section, DISTURBANCE_KEYS[kind], "disturbance")
+    try:
+        generator = build_disturbance(dict(section), n_agents, q, base_dir=base_dir)
+        sample = generator.sample_all(0.0)
+    except DisturbanceError as exc:
+        message = str(exc)
+        prefix = "" if message.startswith("disturbance") else "disturbance: "
+        raise ScenarioError(prefix + message) from None
+    if np.shape(sample) != (n_agents, q):
+        raise ScenarioError(
+            f"disturbance: expected samples of shape ({n_agents}, {q}), found {np.shape(sample)}"
+        )
+    return MappingProxyType(dict(section))
+
+
+def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
+    section = _mapping({} if section is None else section, "simulation")
+    _check_keys(section, SIMULATION_KEYS, "simulation")
+    values = dict(SIMULATION_DEFAULTS)
+    values.update(section)
+    t_final = _number(values["t_final"], "simulation.t_final", positive=True)
+    dt = _number(values["dt"], "simulation.dt", positive=True)
+    if dt > t_final:
+        raise ScenarioError(f"simulation.dt: expected at most t_final={t_final}, found {dt}")
+    steps = t_final / dt
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        raise ScenarioError(
+            f"simulation.dt: expected a divisor of t_final={t_final}, found {dt} "
+            f"(t_final/dt = {steps:.6g})"
+        )
+    seed = _integer(values["seed"], "simulation.seed", minimum=0)
+    substeps = _integer(values["substeps"], "simulation.substeps", minimum=1)
+    bound = _number(values["divergence_bound"], "simulation.divergence_bound", positive=True)
+    x0 = None
+    if "x0" in section:
+        x0 = matrix(section["x0"], "simulation.x0", (n_agents, n))
+    return SimulationSpec(t_final, dt, seed, substeps, bound, x0)
+
+
+def parse_scenario(
+    data: Any, *, name: str, source: str | None = None, text: str = "", base_dir: str | None = None
+) -> Scenario:
+    """Validate an already-parsed YAML document. See ``load_scenario``."""
+    data = _mapping(data, "scenario")
+    _check_keys(data, TOP_LEVEL_KEYS, "scenario")
+    for section in REQUIRED_SECTIONS:
+        if section not in data:
+            raise ScenarioError(f"{section}: missing section; expected a mapping")
+    if "name" in data:
+        if not isinstance(data["name"], str) or not data["name"].strip():
+            raise _fail("name", "a non-empty string", data["name"])
+        name = data["name"]
+    if "description" in data and not isinstance(data["description"], str):
+        raise _fail("description", "a string", data["description"])
+    model = _parse_model(data["model"])
+    protocol = _parse_protocol(data["protocol"], model)
+    graph, n_agents = _parse_graph(data["graph"])
+    disturbance = _parse_disturbance(data["disturbance"], n_agents, model.q, base_dir)
+    simulation = _parse_simulation(data.get("simulation"), n_agents, model.n)
+    return Scenario(
+        name=name,
+        model=model,
+        protocol=protocol,
+        graph=graph,
+        disturbance=disturbance,
+        simulation=simulation,
+        n_agents=n_agents,
+        source=source,
+        text=text,
+        base_dir=base_dir,
+    )
+
+
+def load_scenario(path: str | os.PathLike) -> Scenario:
+    """Read and validate a scenario YAML file.
+
+    Parameters
+    ----------
+    path : path-like
+        The scenario file. ``name`` defaults to the file's stem.
+
+    Returns
+    -------
+    Scenario
+
+    Raises
+    ------
+    ScenarioError
+        One line: the file or key path, what was expected and what was found.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8") as handle:
+            text = handle.read()
+    except FileNotFoundError:
+        raise ScenarioError(f"{path}: no such scenario file") from None
+    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
+        raise ScenarioError(f"{path}: cannot read the scenario ({type(exc).__name__})") from None
+    return loads_scenario(
+        text,
+        name=os.path.splitext(os.path.basename(path))[0],
+        source=os.path.abspath(path),
+        base_dir=os.path.dirname(os.path.abspath(path)),
+    )
+
+
+def loads_scenario(
+    text: str, *, name: str = "scenario", source: str | None = None, base_dir: str | None = None
+) -> Scenario:
+    """Validate a scenario given as YAML text (as stored in a bag's attachment)."""
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
+        problem = getattr(exc, "problem", None) or "syntax error"
+        raise ScenarioError(f"{source or name}: not valid YAML{where}: {problem}") from None
+    if data is None:
+        raise ScenarioError(
+            f"{source or name}: empty scenario; expected a mapping with sections "
+            f"{', '.join(REQUIRED_SECTIONS)}"
+        )
+    return parse_scenario(data, name=name, source=source, text=text, base_dir=base_dir)

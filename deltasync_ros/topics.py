@@ -1,0 +1,100 @@
+"""Topic names, message layouts and QoS of the project: the one source of truth for both.
+
+Pure data (no rclpy): ``deltasync_ros.ros`` turns the QoS descriptions into rclpy profiles and
+``deltasync_ros.bag`` writes the recorded topics. Agents are numbered 1..N everywhere.
+
+Runtime topics live under the run namespace ``/deltasync/<run_id>``; recorded topics are the
+same relative names under ``/``, so that a bag reads like the run it came from.
+"""
+
+from __future__ import annotations
+
+import re
+
+NAMESPACE_ROOT = "/deltasync"
+RUN_ID_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")
+
+# Reliable, keep-all, volatile: lock-step exchange must lose nothing, and every sample carries
+# its step index, so a late joiner never needs history (discovery is handshaked before step 0).
+QOS_EXCHANGE = {
+    "reliability": "reliable",
+    "history": "keep_all",
+    "durability": "volatile",
+    "depth": 0,
+}
+# The start handshake and the run plan are latched: a node that comes up late still gets them.
+QOS_LATCHED = {
+    "reliability": "reliable",
+    "history": "keep_last",
+    "durability": "transient_local",
+    "depth": 1,
+}
+
+
+def run_namespace(run_id: str) -> str:
+    """The namespace of one run: /deltasync/<run_id> (run_id: a letter, then [A-Za-z0-9_])."""
+    if not RUN_ID_PATTERN.match(run_id):
+        raise ValueError(f"run id {run_id!r}: expected a letter followed by letters, digits or _")
+    return f"{NAMESPACE_ROOT}/{run_id}"
+
+
+def agent_prefix(agent: int) -> str:
+    """agent_<i>, the relative prefix of agent i's topics."""
+    return f"agent_{int(agent)}"
+
+
+# Runtime exchange (relative to the run namespace) -------------------------------------------
+def output_topic(agent: int) -> str:
+    """y_i(t_k): sensor_msgs/JointState, stamp t_k, frame_id 'k=<step>', name y1..yp."""
+    return f"{agent_prefix(agent)}/y"
+
+
+def xhat_topic(agent: int) -> str:
+    """x_hat_i(t_k) (collaborative): sensor_msgs/JointState, name xhat1..xhatn."""
+    return f"{agent_prefix(agent)}/xhat"
+
+
+def disturbance_topic(agent: int) -> str:
+    """w_i at the RK4 nodes of step k, supervisor -> agent: sensor_msgs/JointState."""
+    return f"{agent_prefix(agent)}/w"
+
+
+def telemetry_topic(agent: int) -> str:
+    """zeta_i, rho_i, alpha_i, ... at t_k, agent -> supervisor: sensor_msgs/JointState."""
+    return f"{agent_prefix(agent)}/telemetry"
+
+
+STATUS_TOPIC = "status"  # agents -> supervisor: std_msgs/String (JSON: ready, error, bye)
+CONTROL_TOPIC = "control"  # supervisor -> agents: std_msgs/String (JSON: start, stop)
+
+# Recorded topics (bag), relative names under "/" ---------------------------------------------
+RECORDED_SCALARS = ("rho", "alpha", "zeta_norm", "czeta_tilde_norm")  # std_msgs/msg/Float64
+RECORDED_VECTORS = ("zeta", "y", "w", "xhat")  # sensor_msgs/msg/JointState
+
+
+def recorded_topic(agent: int, signal: str) -> str:
+    """/agent_<i>/<signal> in a bag."""
+    return f"/{agent_prefix(agent)}/{signal}"
+
+
+EVENTS_TOPIC = "/deltasync/events"  # std_msgs/msg/String (JSON): faults, intrusions, stop
+
+
+def component_labels(prefix: str, size: int) -> list:
+    """JointState names for a vector signal: <prefix>1..<prefix><size>."""
+    return [f"{prefix}{j}" for j in range(1, size + 1)]
+
+
+def step_frame_id(k: int) -> str:
+    """header.frame_id of a runtime sample: the explicit step index, 'k=<step>'."""
+    return f"k={int(k)}"
+
+
+def parse_step_frame_id(frame_id: str) -> int | None:
+    """The step index of a runtime sample, or None when frame_id is not 'k=<int>'."""
+    if not frame_id.startswith("k="):
+        return None
+    try:
+        return int(frame_id[2:])
+    except ValueError:
+        return None

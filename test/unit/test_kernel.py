@@ -1,0 +1,189 @@
+"""The shared step function: the boxed equations, batch exactness, determinism."""
+
+import numpy as np
+import pytest
+
+from deltasync_ros.cli.common import load_and_design
+from deltasync_ros.engine.reference import run_lockstep
+from deltasync_ros.engine.wiring import Wiring
+from deltasync_ros.kernel import (
+    AgentState,
+    in_degree,
+    make_kernel,
+    step_times,
+    weighted_sum,
+)
+
+NONCOLLAB = "config/paper/noncollab_vicsek_n25.yaml"
+COLLAB = "config/paper/collab_vicsek_n25.yaml"
+
+
+def _naive_noncollab(design, x, xi1, rho, zeta, w):
+    """(agent-g-noise) with (protocol), transcribed literally with plain numpy."""
+    Tz = design.T @ zeta
+    p1 = design.p1
+    z1, z2 = Tz[:p1], Tz[p1:]
+    xi_hat = np.concatenate([xi1, z2])
+    level = xi_hat @ design.P @ xi_hat
+    rho_dot = xi_hat @ design.PBBtP @ xi_hat if level >= design.d else 0.0
+    u = -rho * design.BtP @ xi_hat
+    xi1_dot = design.A11 @ xi1 + design.A12 @ z2 + design.H1 @ (design.C1 @ xi1 - z1)
+    M = design.model
+    return M.A @ x + M.B @ u + M.E @ w, xi1_dot, rho_dot
+
+
+def _naive_collab(design, solver, x, xhat, rho, alpha, zeta, zeta_tilde, w):
+    """(protocol2.1)-(protocol2.4) with P_alpha at the given alpha."""
+    M = design.model
+    P = solver.cold(alpha)
+    u = -alpha * M.B.T @ P @ (xhat + zeta_tilde)
+    e = M.C @ zeta_tilde - zeta
+    xhat_dot = M.A @ xhat + M.B @ u - rho * design.Q @ M.C.T @ e
+    rho_dot = e @ e if e @ e >= design.d else 0.0
+    c = M.C @ zeta_tilde
+    cc = c @ c
+    alpha_dot = 1.0 if cc >= 1 else (cc if cc >= design.d else 0.0)
+    return M.A @ x + M.B @ u + M.E @ w, xhat_dot, rho_dot, alpha_dot
+
+
+def test_noncollaborative_rhs_is_the_box():
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    kernel = make_kernel(design)
+    rng = np.random.default_rng(3)
+    k = 7
+    state = kernel.initial_state(rng.standard_normal((k, design.model.n)))
+    state.Z[kernel.layout["xi1"]] = rng.standard_normal((design.n1, k))
+    state.Z[kernel.rho_row] = rng.uniform(0, 3, k)
+    degree = rng.integers(0, 3, k).astype(float)
+    sums = {"y": rng.standard_normal((k, design.model.p))}
+    w = rng.standard_normal((k, design.model.q))
+    state.Z[kernel.layout["xi1"], 0] = 0.01  # agent 1 near consensus: below d, rho_1' = 0
+    degree[0], sums["y"][0] = 0.0, 0.0
+    rates = kernel.derivatives(state, degree, sums, w)
+    for i in range(k):
+        x = state.Z[:4, i]
+        zeta = degree[i] * (design.model.C @ x) - sums["y"][i]
+        want = _naive_noncollab(design, x, state.Z[4:7, i], state.Z[7, i], zeta, w[i])
+        assert np.allclose(rates[:4, i], want[0], rtol=1e-12, atol=1e-12)
+        assert np.allclose(rates[4:7, i], want[1], rtol=1e-12, atol=1e-12)
+        assert rates[7, i] == pytest.approx(want[2], rel=1e-12, abs=1e-14)
+    assert np.any(rates[7] > 0) and np.any(rates[7] == 0)  # both branches of rho_i'
+
+
+def test_collaborative_rhs_is_the_box_with_the_box_sign():
+    """(protocol2.1) uses C zeta~ - zeta; the printed (protocol-example2) has a + (a typo)."""
+    scenario, design = load_and_design(COLLAB, "test")
+    kernel = make_kernel(design)
+    rng = np.random.default_rng(4)
+    k, n = 6, design.model.n
+    state = kernel.initial_state(rng.standard_normal((k, n)))
+    state.Z[kernel.layout["xhat"]] = rng.standard_normal((n, k))
+    state.Z[kernel.rho_row] = rng.uniform(0, 3, k)
+    state.Z[kernel.alpha_row] = rng.uniform(0.5, 4, k)
+    state = kernel.prepare(state)
+    degree = rng.integers(0, 3, k).astype(float)
+    sums = {"y": 0.3 * rng.standard_normal((k, 1)), "xhat": 0.3 * rng.standard_normal((k, n))}
+    w = rng.standard_normal((k, design.model.q))
+    rates = kernel.derivatives(state, degree, sums, w)
+    for i in range(k):
+        x, xhat = state.Z[:n, i], state.Z[n : 2 * n, i]
+        zeta = degree[i] * (design.model.C @ x) - sums["y"][i]
+        zeta_tilde = degree[i] * xhat - sums["xhat"][i]
+        want = _naive_collab(
+            design,
+            kernel.solver,
+            x,
+            xhat,
+            state.Z[2 * n, i],
+            state.Z[2 * n + 1, i],
+            zeta,
+            zeta_tilde,
+            w[i],
+        )
+        assert np.allclose(rates[:n, i], want[0], rtol=1e-9, atol=1e-11)
+        assert np.allclose(rates[n : 2 * n, i], want[1], rtol=1e-9, atol=1e-11)
+        assert rates[2 * n, i] == pytest.approx(want[2], rel=1e-12, abs=1e-14)
+        assert rates[2 * n + 1, i] == pytest.approx(want[3], rel=1e-12, abs=1e-14)
+
+
+def _step_all(kernel, wiring, state, w_nodes, dt, substeps):
+    outputs = kernel.outputs(state)
+    sums = wiring.sums(outputs)
+    return kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps)
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        NONCOLLAB,
+        COLLAB,
+        "config/paper/noncollab_disconnected_n24.yaml",
+        "config/paper/collab_circulant_n25.yaml",
+    ],
+)
+def test_batch_of_all_agents_equals_each_agent_alone(path):
+    """The reference engine's batched step is bit-identical to N single-agent steps."""
+    scenario, design = load_and_design(path, "test")
+    kernel = make_kernel(design)
+    graph = scenario.build_graph()
+    wiring = Wiring.from_graph(graph)
+    disturbance = scenario.build_disturbance()
+    dt, substeps = 0.05, 2
+    batch = kernel.initial_state(scenario.initial_states())
+    singles = [
+        kernel.initial_state(scenario.initial_states()[i : i + 1])
+        for i in range(scenario.n_agents)
+    ]
+    for k in range(12):
+        times = step_times(k, dt, substeps)
+        w_nodes = np.stack([disturbance.sample_all(t) for t in times], axis=1)
+        outputs = [kernel.outputs(s) for s in singles]
+        new = []
+        for i, single in enumerate(singles):
+            row = wiring.rows[i]  # the agent's own row only
+            weights = np.array([[a for _, a in row]]) if row else np.zeros((1, 0))
+            sums = {}
+            for name in kernel.exchanged:
+                samples = np.array([[outputs[j - 1][name][0] for j, _ in row]])
+                samples = samples.reshape(1, len(row), -1) if row else np.zeros((1, 0, 1))
+                sums[name] = (
+                    weighted_sum(weights, samples) if row else np.zeros((1, kernel.dims[name]))
+                )
+            degree = in_degree(weights) if row else np.zeros(1)
+            new.append(kernel.step(single, degree, sums, w_nodes[i : i + 1], dt, substeps))
+        singles = new
+        batch = _step_all(kernel, wiring, batch, w_nodes, dt, substeps)
+        stacked = np.concatenate([s.Z for s in singles], axis=1)
+        assert np.array_equal(stacked, batch.Z), f"step {k}"
+    if design.kind == "collaborative":
+        assert np.any(batch.Z[kernel.alpha_row] > design.alpha0)  # gains were refreshed
+
+
+def test_weighted_sum_mask_equals_unpadded():
+    rng = np.random.default_rng(1)
+    weights = rng.uniform(0.5, 2, (1, 3))
+    samples = rng.standard_normal((1, 3, 2))
+    padded_w = np.concatenate([weights, np.zeros((1, 2))], axis=1)
+    padded_s = np.concatenate([samples, rng.standard_normal((1, 2, 2))], axis=1)
+    mask = np.array([[True, True, True, False, False]])
+    assert np.array_equal(weighted_sum(weights, samples), weighted_sum(padded_w, padded_s, mask))
+
+
+@pytest.mark.parametrize(
+    "path", ["config/paper/noncollab_vicsek_n5.yaml", "config/paper/collab_vicsek_n5.yaml"]
+)
+def test_lockstep_is_deterministic(path):
+    scenario, design = load_and_design(path, "test")
+    a = run_lockstep(scenario, design, t_final=3.0).trajectory.arrays()
+    b = run_lockstep(scenario, design, t_final=3.0).trajectory.arrays()
+    for name in ("zeta", "rho", "y"):
+        assert np.array_equal(a[name], b[name])
+
+
+def test_step_times_are_rk4_nodes():
+    assert np.array_equal(step_times(3, 0.01, 2), 3 * 0.01 + np.arange(5) * (0.01 / 4))
+
+
+def test_state_container():
+    state = AgentState(np.zeros((3, 4)))
+    assert state.k == 4
