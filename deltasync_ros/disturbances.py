@@ -108,6 +108,15 @@ class Disturbance:
             self._last_all = cached = (key, values)
         return cached[1].copy()
 
+    def sample_nodes(self, times: np.ndarray) -> np.ndarray:
+        """w_i at several times for every agent, shape (N, len(times), q), in one evaluation.
+
+        The same elementwise formula as ``sample_all``, so ``out[:, j]`` equals
+        ``sample_all(times[j])`` bit for bit (the engines use it for the RK4 nodes of a step).
+        """
+        values = self._checked(self._all_agents, self._times(times))
+        return np.ascontiguousarray(np.transpose(values, (1, 0, 2)))
+
     def sample(self, agent: int, t: float | np.ndarray) -> np.ndarray:
         """w_agent(t).
 

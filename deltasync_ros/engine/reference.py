@@ -139,7 +139,7 @@ def run_lockstep(
         if k == steps:
             break
         times = step_times(k, dt, substeps)
-        w_nodes = np.stack([disturbance.sample_all(tau) for tau in times], axis=1)
+        w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
         if sink is not None:
             sink.disturbance(k, times, w_nodes)
         stepped = kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps)

@@ -255,3 +255,18 @@ def test_sample_errors():
         build_disturbance({"kind": "zero"}, 0, 1)
     with pytest.raises(DisturbanceError, match=r"disturbance: q must be an integer >= 1"):
         build_disturbance({"kind": "zero"}, 2, 0)
+
+
+@pytest.mark.parametrize("spec", [{"kind": "chirp"}, {"kind": "sawtooth"},
+                                  {"kind": "random", "amplitude": 0.5, "bandwidth": 3.0, "seed": 4},
+                                  {"kind": "sinusoid", "amplitude": 1.0, "frequency": 2.0}])
+def test_sample_nodes_equals_sample_all_bit_for_bit(spec):
+    from deltasync_ros.kernel import step_times
+
+    dist = build_disturbance(spec, 7, 2)
+    for k in (0, 1, 999, 123456):
+        times = step_times(k, 0.01, 2)
+        nodes = dist.sample_nodes(times)
+        assert nodes.shape == (7, 5, 2)
+        for j, t in enumerate(times):
+            assert np.array_equal(nodes[:, j], dist.sample_all(float(t)))
