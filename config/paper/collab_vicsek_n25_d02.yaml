@@ -1,6 +1,7 @@
 # Paper experiment: Figure Col_Vicsek_d02_N25, collaborative (example 2).
 # directed Vicsek fractal, N = 25, d = 0.2. Horizon and initial states are ours (the paper gives neither): x_i(0) ~ N(0, I)
-# from simulation.seed, observer states 0, rho_i(0) = 0, alpha_i(0) = 1.
+# from simulation.seed, observer states 0, rho_i(0) = 0, alpha_i(0) = 1. Horizon 400 s: at
+# 100 s rho_i and alpha_i are still adapting (delta not yet reached); see README.
 name: collab_vicsek_n25_d02
 description: "collaborative (example 2): directed Vicsek fractal, N = 25, d = 0.2"
 model:                      # (agent-g-noise-Example2), Section 5.2
@@ -23,6 +24,6 @@ graph:
 disturbance:
   kind: chirp                   # (w_i): w_i = sin(0.1 i t + 0.01 t^2)
 simulation:
-  t_final: 100.0
+  t_final: 400.0
   dt: 0.01
   seed: 1

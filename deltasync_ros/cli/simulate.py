@@ -80,15 +80,22 @@ def run(args) -> int:
             if sink is not None:
                 sink.close_with(locals().get("result"))
     summary = result.summary
+    from deltasync_ros.graphs import graph_summary
+
+    graph_info = graph_summary(scenario.build_graph())
     if args.plot and result.trajectory is not None:
         from deltasync_ros.figures import panel_groups, plot_run
 
         plot_run(args.plot, result.trajectory.arrays(), summary, title=scenario.name,
                  groups=panel_groups(scenario.build_graph()))
     if args.json:
-        print(dump_json(summary))
+        print(dump_json(dict(summary, engine=args.engine, graph=graph_info)))
     else:
         print(human_summary(summary, scenario.name))
+        comps = graph_info["basic_bicomponents"]
+        tree = "yes" if graph_info["has_directed_spanning_tree"] else "no"
+        print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
+              f"basic bi-components: {len(comps)}")
     if result.failure is not None:
         raise result.failure
     sys.stdout.flush()

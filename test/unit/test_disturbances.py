@@ -257,9 +257,15 @@ def test_sample_errors():
         build_disturbance({"kind": "zero"}, 2, 0)
 
 
-@pytest.mark.parametrize("spec", [{"kind": "chirp"}, {"kind": "sawtooth"},
-                                  {"kind": "random", "amplitude": 0.5, "bandwidth": 3.0, "seed": 4},
-                                  {"kind": "sinusoid", "amplitude": 1.0, "frequency": 2.0}])
+NODE_SPECS = [
+    {"kind": "chirp"},
+    {"kind": "sawtooth"},
+    {"kind": "random", "amplitude": 0.5, "bandwidth": 3.0, "seed": 4},
+    {"kind": "sinusoid", "amplitude": 1.0, "frequency": 2.0},
+]
+
+
+@pytest.mark.parametrize("spec", NODE_SPECS)
 def test_sample_nodes_equals_sample_all_bit_for_bit(spec):
     from deltasync_ros.kernel import step_times
 
