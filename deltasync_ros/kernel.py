@@ -75,17 +75,32 @@ class AgentState:
         return self.Z.shape[1]
 
 
-def _rk4(rhs, Z: np.ndarray, w_nodes: np.ndarray, dt: float, substeps: int) -> np.ndarray:
-    """Classical RK4 with ``substeps`` sub-steps; w_nodes is (2 substeps + 1, q, k)."""
+def _rk4(rhs, Z: np.ndarray, w_nodes: np.ndarray, dt: float, substeps: int,
+         first=None) -> np.ndarray:
+    """Classical RK4 with ``substeps`` sub-steps; w_nodes is (2 substeps + 1, q, k).
+
+    ``first``, when given, is rhs(Z, w_nodes[0]) already evaluated (by ``advance``).
+    """
     h = dt / substeps
     half, sixth = 0.5 * h, h / 6.0
     for j in range(substeps):
-        k1 = rhs(Z, w_nodes[2 * j])
+        k1 = first if (j == 0 and first is not None) else rhs(Z, w_nodes[2 * j])
         k2 = rhs(Z + half * k1, w_nodes[2 * j + 1])
         k3 = rhs(Z + half * k2, w_nodes[2 * j + 1])
         k4 = rhs(Z + h * k3, w_nodes[2 * j + 2])
         Z = Z + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return Z
+
+
+class _Field:
+    """The right-hand side within one step: ``signals(Z)`` (the linear maps, shared with the
+    telemetry) and ``rates(Z, w, signals)``; ``rhs(Z, w)`` composes them."""
+
+    def __init__(self, signals, rates):
+        self.signals, self.rates = signals, rates
+
+    def rhs(self, Z, w):
+        return self.rates(Z, w, self.signals(Z))
 
 
 class _KernelBase:
@@ -122,13 +137,33 @@ class _KernelBase:
             w_i at ``step_times(k, dt, substeps)``.
         """
         state = self.prepare(state)
-        rhs = self._rhs_factory(state, np.asarray(degree, float), sums)
-        return AgentState(_rk4(rhs, state.Z, self._w(w_nodes), dt, substeps), state.extra)
+        field = self._field(state, np.asarray(degree, float), sums)
+        return AgentState(_rk4(field.rhs, state.Z, self._w(w_nodes), dt, substeps), state.extra)
+
+    def advance(self, state: AgentState, degree, sums: dict, w_nodes, dt: float,
+                substeps: int):
+        """``(telemetry(state, ...), step(state, ...))`` in one go, bit for bit the same.
+
+        The telemetry at t_k and the first RK4 stage share their linear maps, which saves the
+        engine a fifth of its work per step.
+        """
+        state = self.prepare(state)
+        field = self._field(state, np.asarray(degree, float), sums)
+        w = self._w(w_nodes)
+        signals = field.signals(state.Z)
+        first = field.rates(state.Z, w[0], signals)
+        stepped = _rk4(field.rhs, state.Z, w, dt, substeps, first=first)
+        return self._telemetry(state, signals), AgentState(stepped, state.extra)
+
+    def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
+        """Signals logged at t_k, agent-major (see the subclasses for the keys)."""
+        field = self._field(state, np.asarray(degree, float), sums)
+        return self._telemetry(state, field.signals(state.Z))
 
     def derivatives(self, state: AgentState, degree, sums: dict, w) -> np.ndarray:
         """dZ/dt (dim, k) with the given neighbour sums and w (k, q) (continuous engine)."""
-        rhs = self._rhs_factory(state, np.asarray(degree, float), sums)
-        return rhs(state.Z, np.ascontiguousarray(np.asarray(w, float).T))
+        field = self._field(state, np.asarray(degree, float), sums)
+        return field.rhs(state.Z, np.ascontiguousarray(np.asarray(w, float).T))
 
     def prepare(self, state: AgentState) -> AgentState:
         return state
@@ -183,23 +218,25 @@ class NoncollaborativeKernel(_KernelBase):
         G[n1:, :n] = T2C
         H1C1 = design.H1 @ design.C1
         xi1_lin = np.hstack([design.A12 @ T2C - design.H1 @ T1C, design.A11 + H1C1])
-        W = np.vstack([G, design.P @ G, design.BtP @ G, xi1_lin])
+        zeta_rows = np.hstack([design.model.C, np.zeros((p, n1))])  # zeta = C xs - s
+        W = np.vstack([zeta_rows, G, design.P @ G, design.BtP @ G, xi1_lin])
         self.W = LinearMap(W)
-        # the same rows applied to the held sums: c = Wc (T s)
+        # the same rows applied to the held sums: c = Wc s (zeta: s itself; the rest via T s)
         Gc = np.zeros((n, p))
         Gc[n1:, p1:] = np.eye(m)
         xi1_c = np.hstack([-design.H1, design.A12])  # acts on T s = [T1 s; T2 s]
-        self.Wc = LinearMap(np.vstack([Gc, design.P @ Gc, design.BtP @ Gc, xi1_c]) @ design.T)
+        via_T = np.vstack([Gc, design.P @ Gc, design.BtP @ Gc, xi1_c]) @ design.T
+        self.Wc = LinearMap(np.vstack([np.eye(p), via_T]))
         self.rows = {
-            "xi_hat": slice(0, n),
-            "Pxi": slice(n, 2 * n),
-            "g": slice(2 * n, 2 * n + m),
-            "xi1_dot": slice(2 * n + m, 2 * n + m + n1),
+            "zeta": slice(0, p),
+            "xi_hat": slice(p, p + n),
+            "Pxi": slice(p + n, p + 2 * n),
+            "g": slice(p + 2 * n, p + 2 * n + m),
+            "xi1_dot": slice(p + 2 * n + m, p + 2 * n + m + n1),
         }
         self.AB = LinearMap(np.hstack([design.model.A, design.model.B, design.model.E]))
         self.layout = {"x": slice(0, n), "xi1": slice(n, n + n1), "rho": slice(n + n1, n + n1 + 1)}
         self.rho_row = n + n1
-        self.Tmap = LinearMap(design.T)
 
     def initial_state(self, x0: np.ndarray) -> AgentState:
         """x_i(0) = x0 (k, n), xi_hat_1i(0) = 0, rho_i(0) = rho0."""
@@ -208,38 +245,33 @@ class NoncollaborativeKernel(_KernelBase):
         Z = np.vstack([x0.T, np.zeros((self.n1, k)), np.full((1, k), self.rho0)])
         return AgentState(np.ascontiguousarray(Z))
 
-    def _rhs_factory(self, state, degree, sums):
+    def _field(self, state, degree, sums) -> _Field:
         n, n1 = self.n, self.n1
-        held = self.Wc(np.ascontiguousarray(np.asarray(sums["y"], float).T))  # c, once a step
+        held = self.Wc(np.ascontiguousarray(np.asarray(sums["y"], float).T))  # once a step
         rows, W, AB, d = self.rows, self.W, self.AB, self.d
 
-        def rhs(Z, w):
+        def signals(Z):
             V = np.concatenate([degree * Z[:n], Z[n : n + n1]])
             L = W(V) - held
-            xi_hat, Pxi, g = L[rows["xi_hat"]], L[rows["Pxi"]], L[rows["g"]]
-            level = colsum(xi_hat * Pxi)  # xi_hat^T P xi_hat
-            rho = Z[n + n1]
+            level = colsum(L[rows["xi_hat"]] * L[rows["Pxi"]])  # xi_hat^T P xi_hat
+            return L, level
+
+        def rates(Z, w, sig):
+            L, level = sig
+            g = L[rows["g"]]  # B~^T P xi_hat
             rho_dot = np.where(level >= d, colsum(g * g), 0.0)  # (protocol): rho_i'
-            u = -rho * g  # u_i = -rho_i B~^T P xi_hat_i
+            u = -Z[n + n1] * g  # u_i = -rho_i B~^T P xi_hat_i
             x_dot = AB(np.concatenate([Z[:n], u, w]))  # A x + B u + E w
             return np.concatenate([x_dot, L[rows["xi1_dot"]], rho_dot[None]])
 
-        return rhs
+        return _Field(signals, rates)
 
-    def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
+    def _telemetry(self, state: AgentState, signals) -> dict:
         """Logged at t_k (agent-major): zeta_i, ||zeta_i||, rho_i, xi_hat_i^T P xi_hat_i."""
-        n, n1 = self.n, self.n1
-        s = np.ascontiguousarray(np.asarray(sums["y"], float).T)
-        zeta = self.out_C(np.asarray(degree, float) * state.Z[:n]) - s
-        V = np.concatenate([np.asarray(degree, float) * state.Z[:n], state.Z[n : n + n1]])
-        L = self.W(V) - self.Wc(s)
-        level = colsum(L[self.rows["xi_hat"]] * L[self.rows["Pxi"]])
-        return {
-            "zeta": zeta.T.copy(),
-            "zeta_norm": colnorm(zeta),
-            "rho": self.rho(state),
-            "level": level,
-        }
+        L, level = signals
+        zeta = L[self.rows["zeta"]]
+        return {"zeta": zeta.T.copy(), "zeta_norm": colnorm(zeta), "rho": self.rho(state),
+                "level": level}
 
 
 class CollaborativeKernel(_KernelBase):
@@ -263,9 +295,13 @@ class CollaborativeKernel(_KernelBase):
         self.solver = design.p_alpha_solver()
         self.dims = {"y": p, "xhat": n}
         self._P0 = self.solver.cold(design.alpha0) if design.alpha0 > 0 else None
-        # [C zeta~; e~] = [[0, C], [-C, C]] [xs; xhat_s] - [C s_x; C s_x - s_y]
-        self.E_map = LinearMap(np.block([[np.zeros((p, n)), model.C], [-model.C, model.C]]))
-        self.E_held = LinearMap(np.block([[np.zeros((p, p)), model.C], [-np.eye(p), model.C]]))
+        # [zeta; C zeta~; e~] = [[C, 0], [0, C], [-C, C]] [xs; xhat_s]
+        #                       - [s_y; C s_x; C s_x - s_y]
+        zero_pn, zero_pp = np.zeros((p, n)), np.zeros((p, p))
+        self.E_map = LinearMap(np.block([[model.C, zero_pn], [zero_pn, model.C],
+                                         [-model.C, model.C]]))
+        self.E_held = LinearMap(np.block([[np.eye(p), np.zeros((p, n))], [zero_pp, model.C],
+                                          [-np.eye(p), model.C]]))
         self.QCt = LinearMap(design.QCt)
         self.A_map = LinearMap(model.A)
         self.B_map = LinearMap(model.B)
@@ -347,20 +383,24 @@ class CollaborativeKernel(_KernelBase):
         extra["P"], extra["K"] = P, np.transpose(K, (1, 2, 0)).copy()
         return AgentState(state.Z, extra)
 
-    def _rhs_factory(self, state, degree, sums):
+    def _field(self, state, degree, sums) -> _Field:
         n = self.n
         s_y = np.ascontiguousarray(np.asarray(sums["y"], float).T)
         s_x = np.ascontiguousarray(np.asarray(sums["xhat"], float).T)
-        held_e = self.E_held(np.concatenate([s_y, s_x]))  # [C s_x; C s_x - s_y], once a step
-        K = state.extra["K"]  # (m, n, k)
+        held_e = self.E_held(np.concatenate([s_y, s_x]))  # once a step
+        K = state.extra["K"]  # (m, n, k), held within the step
         p, d = self.p, self.d
         E_map, QCt, A_map, B_map, AE = self.E_map, self.QCt, self.A_map, self.B_map, self.AE
 
-        def rhs(Z, w):
+        def signals(Z):
+            xhat_s = degree * Z[n : 2 * n]
+            L = E_map(np.concatenate([degree * Z[:n], xhat_s])) - held_e
+            return L, xhat_s
+
+        def rates(Z, w, sig):
+            L, xhat_s = sig
             x, xhat = Z[:n], Z[n : 2 * n]
-            xhat_s = degree * xhat
-            L = E_map(np.concatenate([degree * x, xhat_s])) - held_e
-            c_zeta_tilde, e_tilde = L[:p], L[p:]
+            c_zeta_tilde, e_tilde = L[p : 2 * p], L[2 * p :]
             v = xhat + (xhat_s - s_x)  # x_hat_i + zeta~_i
             u = K[:, 0] * v[0]  # K_i v_i, summed over the state components in order
             for j in range(1, n):
@@ -375,25 +415,16 @@ class CollaborativeKernel(_KernelBase):
             x_dot = AE(np.concatenate([x, w])) + Bu
             return np.concatenate([x_dot, xhat_dot, rho_dot[None], alpha_dot[None]])
 
-        return rhs
+        return _Field(signals, rates)
 
-    def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
+    def _telemetry(self, state: AgentState, signals) -> dict:
         """Logged at t_k: zeta_i, ||zeta_i||, ||C zeta~_i||, ||e~_i||, rho_i, alpha_i."""
-        n, p = self.n, self.p
-        degree = np.asarray(degree, float)
-        s_y = np.ascontiguousarray(np.asarray(sums["y"], float).T)
-        s_x = np.ascontiguousarray(np.asarray(sums["xhat"], float).T)
-        zeta = self.out_C(degree * state.Z[:n]) - s_y
-        L = self.E_map(np.concatenate([degree * state.Z[:n], degree * state.Z[n : 2 * n]]))
-        L = L - self.E_held(np.concatenate([s_y, s_x]))
-        return {
-            "zeta": zeta.T.copy(),
-            "zeta_norm": colnorm(zeta),
-            "czeta_tilde_norm": colnorm(L[:p]),
-            "e_tilde_norm": colnorm(L[p:]),
-            "rho": self.rho(state),
-            "alpha": self.alpha(state),
-        }
+        L, _ = signals
+        p = self.p
+        zeta = L[:p]
+        return {"zeta": zeta.T.copy(), "zeta_norm": colnorm(zeta),
+                "czeta_tilde_norm": colnorm(L[p : 2 * p]), "e_tilde_norm": colnorm(L[2 * p :]),
+                "rho": self.rho(state), "alpha": self.alpha(state)}
 
 
 def make_kernel(design, rho0: float = 0.0):

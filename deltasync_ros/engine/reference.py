@@ -130,7 +130,15 @@ def run_lockstep(
         t = step_time(k, dt)
         outputs = kernel.outputs(state)
         sums = wiring.sums(outputs)
-        telemetry = kernel.telemetry(state, wiring.degree, sums)
+        if k < steps:
+            times = step_times(k, dt, substeps)
+            w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
+            # telemetry at t_k and the step share their first RK4 stage (same bits as
+            # kernel.telemetry followed by kernel.step, which the agent node may call)
+            telemetry, stepped = kernel.advance(state, wiring.degree, sums, w_nodes, dt,
+                                                substeps)
+        else:
+            telemetry = kernel.telemetry(state, wiring.degree, sums)
         acc.update(k, telemetry)
         if trajectory is not None:
             trajectory.add(t, outputs, telemetry)
@@ -138,11 +146,8 @@ def run_lockstep(
             sink.sample(k, t, outputs, telemetry)
         if k == steps:
             break
-        times = step_times(k, dt, substeps)
-        w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
         if sink is not None:
             sink.disturbance(k, times, w_nodes)
-        stepped = kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps)
         bad = kernel.divergence(stepped, sim.divergence_bound)
         if bad is not None:
             # the diverged state is neither logged nor summarized: the run ends at t_k

@@ -187,3 +187,25 @@ def test_step_times_are_rk4_nodes():
 def test_state_container():
     state = AgentState(np.zeros((3, 4)))
     assert state.k == 4
+
+
+@pytest.mark.parametrize("path", [NONCOLLAB, COLLAB])
+def test_advance_is_telemetry_then_step_bit_for_bit(path):
+    """The engine's fused call equals the agent node's two calls."""
+    scenario, design = load_and_design(path, "test")
+    kernel = make_kernel(design)
+    wiring = Wiring.from_graph(scenario.build_graph())
+    disturbance = scenario.build_disturbance()
+    a = kernel.initial_state(scenario.initial_states())
+    b = kernel.initial_state(scenario.initial_states())
+    for k in range(20):
+        w_nodes = disturbance.sample_nodes(step_times(k, 0.02, 1))
+        sums_a = wiring.sums(kernel.outputs(a))
+        tel_a, a = kernel.advance(a, wiring.degree, sums_a, w_nodes, 0.02, 1)
+        sums_b = wiring.sums(kernel.outputs(b))
+        tel_b = kernel.telemetry(b, wiring.degree, sums_b)
+        b = kernel.step(b, wiring.degree, sums_b, w_nodes, 0.02, 1)
+        assert np.array_equal(a.Z, b.Z)
+        assert tel_a.keys() == tel_b.keys()
+        for name in tel_a:
+            assert np.array_equal(tel_a[name], tel_b[name]), name
