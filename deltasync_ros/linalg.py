@@ -29,9 +29,9 @@ class LinearMap:
         if not self.columns:
             return np.zeros((self.shape[0], v.shape[1]))
         j, col = self.columns[0]
-        out = col * v[j]
+        out = col * v[j]  # a fresh array, so accumulating in place is safe (same rounding)
         for j, col in self.columns[1:]:
-            out = out + col * v[j]
+            out += col * v[j]
         return out
 
 
