@@ -12,11 +12,9 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from deltasync_ros.engine.reference import RunResult, Trajectory
-from deltasync_ros.engine.wiring import Wiring
+from deltasync_ros.engine.reference import RunResult, RunSetup, Trajectory
 from deltasync_ros.errors import DivergenceError
-from deltasync_ros.kernel import AgentState, make_kernel, step_time
-from deltasync_ros.metrics import SummaryAccumulator
+from deltasync_ros.kernel import AgentState, step_time
 
 RTOL, ATOL = 1e-10, 1e-12
 
@@ -35,15 +33,9 @@ def run_continuous(
 
     Parameters are those of ``run_lockstep``; ``rtol``/``atol`` are solve_ivp's tolerances.
     """
-    sim = scenario.simulation
-    dt = sim.dt
-    horizon = sim.t_final if t_final is None else float(t_final)
-    steps = max(1, int(round(horizon / dt)))
-    horizon = steps * dt
-    wiring = Wiring.from_graph(scenario.build_graph())
-    disturbance = scenario.build_disturbance()
-    kernel = make_kernel(design, rho0=scenario.protocol.rho0)
-    state0 = kernel.initial_state(scenario.initial_states())
+    run = RunSetup.build(scenario, design, t_final)
+    sim, dt, steps, horizon = run.sim, run.dt, run.steps, run.horizon
+    wiring, disturbance, kernel, state0 = run.wiring, run.disturbance, run.kernel, run.state0
     shape = state0.Z.shape
     collaborative = design.kind == "collaborative"
     cache = {"state": state0}
@@ -76,14 +68,7 @@ def run_continuous(
         atol=atol,
         max_step=max(dt, 1e-3),
     )
-    acc = SummaryAccumulator(
-        n_agents=scenario.n_agents,
-        protocol=design.kind,
-        steps=steps,
-        dt=dt,
-        d=design.d,
-        delta=design.delta,
-    )
+    acc = run.accumulator
     trajectory = Trajectory() if keep_trajectory else None
     failure = None
     last = state0

@@ -74,6 +74,34 @@ class Progress:
             self.report(k, steps, wall)
 
 
+@dataclass
+class RunSetup:
+    """What every engine builds before its first step: grid, wiring, kernel, initial state."""
+
+    sim: object
+    dt: float
+    steps: int
+    horizon: float
+    wiring: Wiring
+    disturbance: object
+    kernel: object
+    state0: object
+    accumulator: SummaryAccumulator
+
+    @classmethod
+    def build(cls, scenario, design, t_final: float | None) -> RunSetup:
+        """The run of ``scenario``; t_final (or simulation.t_final) rounded to whole steps."""
+        sim = scenario.simulation
+        horizon = sim.t_final if t_final is None else float(t_final)
+        steps = max(1, int(round(horizon / sim.dt)))
+        kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+        accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
+                                         steps=steps, dt=sim.dt, d=design.d, delta=design.delta)
+        return cls(sim, sim.dt, steps, steps * sim.dt, Wiring.from_graph(scenario.build_graph()),
+                   scenario.build_disturbance(), kernel,
+                   kernel.initial_state(scenario.initial_states()), accumulator)
+
+
 def run_lockstep(
     scenario,
     design,
@@ -104,23 +132,10 @@ def run_lockstep(
     RunResult
         With ``failure`` set (and the summary of what completed) when an agent diverged.
     """
-    sim = scenario.simulation
-    dt, substeps = sim.dt, sim.substeps
-    horizon = sim.t_final if t_final is None else float(t_final)
-    steps = max(1, int(round(horizon / dt)))
-    horizon = steps * dt
-    wiring = Wiring.from_graph(scenario.build_graph())
-    disturbance = scenario.build_disturbance()
-    kernel = make_kernel(design, rho0=scenario.protocol.rho0)
-    state = kernel.initial_state(scenario.initial_states())
-    acc = SummaryAccumulator(
-        n_agents=scenario.n_agents,
-        protocol=design.kind,
-        steps=steps,
-        dt=dt,
-        d=design.d,
-        delta=design.delta,
-    )
+    run = RunSetup.build(scenario, design, t_final)
+    sim, dt, substeps, steps, horizon = run.sim, run.dt, run.sim.substeps, run.steps, run.horizon
+    wiring, disturbance, kernel, state, acc = (run.wiring, run.disturbance, run.kernel,
+                                               run.state0, run.accumulator)
     trajectory = Trajectory() if keep_trajectory else None
     ticker = Progress(progress)
     start = time.perf_counter()
