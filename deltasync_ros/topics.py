@@ -29,6 +29,14 @@ QOS_LATCHED = {
     "durability": "transient_local",
     "depth": 1,
 }
+# Readers of the latched topics keep all: history depth counts per instance, across writers, so a
+# depth-1 reader of the N agents' status writers would keep only the newest sample of a burst.
+QOS_LATCHED_READER = {
+    "reliability": "reliable",
+    "history": "keep_all",
+    "durability": "transient_local",
+    "depth": 0,
+}
 
 
 def run_namespace(run_id: str) -> str:
@@ -83,6 +91,25 @@ EVENTS_TOPIC = "/deltasync/events"  # std_msgs/msg/String (JSON): faults, intrus
 def component_labels(prefix: str, size: int) -> list:
     """JointState names for a vector signal: <prefix>1..<prefix><size>."""
     return [f"{prefix}{j}" for j in range(1, size + 1)]
+
+
+# Start handshake (deltasync_ros.ros): before step 0 every runtime writer repeats a "hello"
+# sample (JointState: this frame_id, no values; String: JSON {"kind": "hello"}) until "start".
+HELLO_FRAME_ID = "hello"
+
+
+def disturbance_labels(nodes: int, q: int) -> list:
+    """JointState names of a w sample: w<c>@<j>, position[j q + c - 1] = component c at node j."""
+    return [f"w{c}@{j}" for j in range(int(nodes)) for c in range(1, int(q) + 1)]
+
+
+def signal_labels(fields) -> list:
+    """JointState names of a packed sample: for (name, width), name if width is None (a scalar)
+    else name1..name<width> (the telemetry topic packs the kernel telemetry, then y, x_hat)."""
+    labels = []
+    for name, width in fields:
+        labels.extend([name] if width is None else component_labels(name, width))
+    return labels
 
 
 def step_frame_id(k: int) -> str:

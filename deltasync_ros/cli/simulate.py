@@ -72,7 +72,8 @@ def run(args) -> int:
         if args.out:
             from deltasync_ros.bag import BagWriter
 
-            sink = BagWriter.for_run(args.out, scenario, design, engine="lockstep")
+            sink = BagWriter.for_run(args.out, scenario, design, engine="lockstep",
+                                     t_final=args.t_final, handle_signals=True)
         try:
             result = run_lockstep(scenario, design, t_final=args.t_final, progress=progress,
                                   sink=sink)
