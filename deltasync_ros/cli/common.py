@@ -14,12 +14,32 @@ def warn(verb: str, message: str) -> None:
     print(f"deltasync {verb}: warning: {message}", file=sys.stderr)
 
 
-def load_and_design(path: str, verb: str):
-    """Load a scenario and synthesize its protocol; warnings go to stderr."""
-    from deltasync_ros.design import synthesize
+def load_scenario_or_bag(path: str):
+    """A scenario file, or the scenario stored in a bag (RUN.mcap) with the bag's horizon."""
     from deltasync_ros.scenario import load_scenario
 
-    scenario = load_scenario(path)
+    if not str(path).lower().endswith(".mcap"):
+        return load_scenario(path)
+    import dataclasses
+
+    from deltasync_ros.bag import load_stored_scenario, read_bag
+
+    scenario = load_stored_scenario(path)
+    horizon = read_bag(path, decode=False, stop_after_attachments=True).metadata.get("t_final")
+    if horizon:
+        sim = dataclasses.replace(scenario.simulation, t_final=float(horizon))
+        scenario = dataclasses.replace(scenario, simulation=sim)
+    return scenario
+
+
+def load_and_design(path: str, verb: str):
+    """Load a scenario (or a bag's stored scenario) and synthesize its protocol.
+
+    Warnings go to stderr.
+    """
+    from deltasync_ros.design import synthesize
+
+    scenario = load_scenario_or_bag(path)
     design = synthesize(scenario.model, scenario.protocol)
     for message in design.warnings:
         warn(verb, message)

@@ -153,3 +153,15 @@ def test_bad_output_path_exits_2_before_running():
 def test_usage_error_exits_2():
     assert deltasync("simulate").returncode == 2
     assert deltasync("frobnicate", "x").returncode == 2
+
+
+def test_simulate_reruns_a_scenario_from_its_bag_alone(tmp_path):
+    bag = tmp_path / "run.mcap"
+    first = deltasync("simulate", "config/paper/collab_vicsek_n5.yaml", "--t-final", "1.5",
+                      "--out", str(bag), "--json")
+    assert first.returncode == 0, first.stderr
+    again = deltasync("simulate", str(bag), "--json")
+    assert again.returncode == 0, again.stderr
+    a, b = json.loads(first.stdout), json.loads(again.stdout)
+    for key in set(a) - {"wall_s", "steps_per_s"}:
+        assert a[key] == b[key], key
