@@ -112,6 +112,43 @@ def signal_labels(fields) -> list:
     return labels
 
 
+# Batched topics of a process hosting several agents (deltasync_ros.ros): the supervisor sends
+# one w sample per process and step and gets one telemetry sample back. For a single agent they
+# are exactly disturbance_topic(i) and telemetry_topic(i) with the per-agent layout.
+def group_prefix(agents) -> str:
+    """agent_<i> for one agent; group_<runs> for several, runs of ids as <a>to<b> or <a>."""
+    ids = sorted(int(i) for i in agents)
+    if not ids or len(set(ids)) != len(ids):
+        raise ValueError(f"agents {ids}: expected distinct ids")
+    if len(ids) == 1:
+        return agent_prefix(ids[0])
+    runs, start = [], ids[0]
+    for prev, cur in zip(ids, ids[1:] + [None], strict=True):
+        if cur is None or cur != prev + 1:
+            runs.append(str(start) if start == prev else f"{start}to{prev}")
+            start = cur
+    return "group_" + "_".join(runs)
+
+
+def group_disturbance_topic(agents) -> str:
+    """w of every agent of a process at the RK4 nodes of step k, supervisor -> process."""
+    return f"{group_prefix(agents)}/w"
+
+
+def group_telemetry_topic(agents) -> str:
+    """The telemetry of every agent of a process at t_k, process -> supervisor."""
+    return f"{group_prefix(agents)}/telemetry"
+
+
+def group_labels(agents, labels) -> list:
+    """JointState names of a batched sample: the per-agent labels for one agent, else
+    agent_<i>/<label> for each agent in id order (the values are agent-major)."""
+    ids = sorted(int(i) for i in agents)
+    if len(ids) == 1:
+        return list(labels)
+    return [f"{agent_prefix(i)}/{label}" for i in ids for label in labels]
+
+
 def step_frame_id(k: int) -> str:
     """header.frame_id of a runtime sample: the explicit step index, 'k=<step>'."""
     return f"k={int(k)}"

@@ -1,0 +1,624 @@
+"""Launcher of a distributed run: spawns the supervisor and the agent processes, watches them.
+
+Process layout. One supervisor process and ``ceil(N / K)`` agent processes, K agents per
+process (one rclpy context, hence one DDS participant, per process). The threshold is P, the
+number of CPU cores clamped to 2..MAX_AGENT_PROCESSES (32): K = 1 while N <= P, above that
+K = ceil(N / P), so there are at most P agent processes and P + 1 participants, far below the
+~100 at which Fast DDS gives up on one host. ``agents_per_process`` overrides it. Why cores:
+a process steps its agents in one batched kernel call and sends one w and one telemetry sample
+per step, so processes beyond the cores only add per-message and per-call overhead (measured
+on 2 cores, noncollaborative N = 25, steps/s for K = 1/4/13/25 agents per process: ~140/229/
+642/1072; N = 5, K = 1/3/5: 415/824/1664). Each agent process gets only its agents'
+adjacency rows, in its own params file.
+
+Isolation. Every run gets a unique namespace ``/deltasync/<run_id>`` (run_id = pid + random)
+and a ROS domain of its own: the first free id in DOMAIN_RANGE, starting from a hash of the
+pid, claimed by an exclusive ``flock`` on ``/tmp/deltasync-domains/<id>.lock`` held for the
+run (the kernel drops it when the launcher dies, so a crash never leaks a domain). Discovery
+is ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless ``discovery="subnet"``.
+
+Transport. By default the run's processes talk UDPv4 on loopback only
+(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``): no shared-memory segments, so a killed process leaves
+nothing in /dev/shm, and Fast DDS's SHM port files, which all participants on the machine
+share whatever their domain (fastdds_port7000, ...), are never contended. Measured here it
+costs nothing that matters (N = 5/25/121 default layout: 822/642/333 steps/s against 991/682/
+354 with shared memory). ``transport="shm"`` keeps Fast DDS's default (SHM + UDP).
+
+Watching. A child that exits before the supervisor's result is a lost agent: the supervisor is
+told on its stdin at once (it fails the run naming the agents and still closes the bag);
+SIGINT/SIGTERM are forwarded (supervisor first, so it finalizes the bag), and children that do
+not exit within the grace period get SIGTERM, then SIGKILL. Children die with the launcher
+(PR_SET_PDEATHSIG). Afterwards the /dev/shm/fastdds_* files that appeared during the run, or
+that our processes were seen to map (the shared port files may predate the run), and whose
+segment no live process maps or holds open any more (left by our dead processes) are removed
+(with the default UDP transport there are none).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import fcntl
+import json
+import math
+import os
+import secrets
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass, field
+
+from deltasync_ros import topics
+from deltasync_ros.errors import InputError
+
+MAX_AGENT_PROCESSES = 32
+TRANSPORTS = ("udp", "shm")
+MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host (ROS2_ON_PIP.md)
+DOMAIN_RANGE = range(1, 102)  # 0 is everyone's default; > 101 collides with ephemeral ports
+DOMAIN_LOCK_DIR = "/tmp/deltasync-domains"
+SHUTDOWN_GRACE_S = 3.0
+KILL_GRACE_S = 2.0
+POLL_S = 0.05
+RSS_INTERVAL_S = 0.25
+SHM_SAMPLE_S = 2.0
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+
+
+def grouping_threshold() -> int:
+    """P: the most agent processes by default (the CPU cores, clamped to 2..32)."""
+    return max(2, min(MAX_AGENT_PROCESSES, os.cpu_count() or 2))
+
+
+def plan_hosts(n_agents: int, agents_per_process: int | None = None) -> list:
+    """Agent ids 1..N in contiguous groups, one group per agent process."""
+    if agents_per_process is None:
+        agents_per_process = math.ceil(n_agents / grouping_threshold())
+    if agents_per_process < 1:
+        raise InputError(f"--agents-per-process: expected an integer >= 1, found "
+                         f"{agents_per_process}")
+    size = min(agents_per_process, n_agents)
+    hosts = [list(range(start, min(start + size, n_agents + 1)))
+             for start in range(1, n_agents + 1, size)]
+    if len(hosts) + 1 > MAX_PARTICIPANTS:
+        raise InputError(f"--agents-per-process {agents_per_process}: {len(hosts) + 1} DDS "
+                         f"participants on one host, at most {MAX_PARTICIPANTS} are allowed "
+                         f"(Fast DDS fails near 100); use at least "
+                         f"{math.ceil(n_agents / (MAX_PARTICIPANTS - 1))}")
+    return hosts
+
+
+class DomainLock:
+    """An exclusive claim on a ROS domain id among deltasync runs on this machine."""
+
+    def __init__(self, requested: int | None = None):
+        os.makedirs(DOMAIN_LOCK_DIR, exist_ok=True)
+        if requested is not None:
+            if not 0 <= requested <= 232:
+                raise InputError(f"--domain-id: expected 0..232, found {requested}")
+            if not self._try(requested):
+                raise InputError(f"--domain-id {requested}: in use by another deltasync run")
+            return
+        ids = list(DOMAIN_RANGE)
+        start = (os.getpid() * 2654435761) % len(ids)
+        for offset in range(len(ids)):
+            if self._try(ids[(start + offset) % len(ids)]):
+                return
+        raise InputError(f"no free ROS domain in {DOMAIN_RANGE.start}..{DOMAIN_RANGE.stop - 1}: "
+                         f"every one is held by a running deltasync run")
+
+    def _try(self, domain: int) -> bool:
+        path = os.path.join(DOMAIN_LOCK_DIR, f"{domain}.lock")
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            return False
+        self.domain_id, self.fd = domain, fd
+        return True
+
+    def release(self) -> None:
+        if getattr(self, "fd", None) is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+# --- /dev/shm hygiene -------------------------------------------------------------------------
+SHM_DIR = "/dev/shm"
+
+
+def _is_fastdds(name: str) -> bool:
+    return name.startswith("fastdds_") or name.startswith("sem.fastdds_")
+
+
+def shm_snapshot() -> set:
+    """The Fast DDS files in /dev/shm now."""
+    try:
+        return {name for name in os.listdir(SHM_DIR) if _is_fastdds(name)}
+    except OSError:
+        return set()
+
+
+def _shm_in_use() -> set:
+    """Names of /dev/shm files some live process maps or holds open."""
+    used = set()
+    prefix = SHM_DIR + "/"
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            with open(f"/proc/{pid}/maps", encoding="utf-8", errors="replace") as handle:
+                for line in handle:
+                    at = line.find(prefix)
+                    if at >= 0:
+                        used.add(line[at + len(prefix):].split()[0])
+        except OSError:
+            pass
+        try:
+            for fd in os.listdir(f"/proc/{pid}/fd"):
+                try:
+                    target = os.readlink(f"/proc/{pid}/fd/{fd}")
+                except OSError:
+                    continue
+                if target.startswith(prefix):
+                    used.add(target[len(prefix):].split()[0])
+        except OSError:
+            pass
+    return used
+
+
+def _shm_base(name: str) -> str:
+    """The segment a Fast DDS file belongs to: fastdds_X for fastdds_X_el, sem.fastdds_X_mutex.
+
+    Only the segment itself stays mapped while its owner lives (the named mutex is opened and
+    closed around each use), so a file is in use when its segment is."""
+    if name.startswith("sem."):
+        name = name[4:]
+        if name.endswith("_mutex"):
+            name = name[:-6]
+    if name.endswith("_el"):
+        name = name[:-3]
+    return name
+
+
+def shm_mapped_by(pids) -> set:
+    """The Fast DDS files of /dev/shm that these processes map or hold open now."""
+    used = set()
+    prefix = SHM_DIR + "/"
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/maps", encoding="utf-8", errors="replace") as handle:
+                for line in handle:
+                    at = line.find(prefix)
+                    if at >= 0:
+                        used.add(line[at + len(prefix):].split()[0])
+        except OSError:
+            continue
+    return {name for name in used if _is_fastdds(name)}
+
+
+def stale_shm(before: set, ours: set = frozenset()) -> list:
+    """Fast DDS files, created since ``before`` or mapped by our processes (``ours``: a port
+    file all participants share may predate the run), that no live process maps or opens."""
+    present = shm_snapshot()
+    candidates = (present - before) | {
+        name for name in present if _shm_base(name) in {_shm_base(n) for n in ours}}
+    if not candidates:
+        return []
+    used = _shm_in_use()
+    return sorted(name for name in candidates
+                  if name not in used and _shm_base(name) not in used)
+
+
+def clean_shm(before: set, ours: set = frozenset()) -> list:
+    """Remove ``stale_shm(before, ours)``: the files our run's dead processes left."""
+    removed = []
+    for name in stale_shm(before, ours):
+        try:
+            os.unlink(os.path.join(SHM_DIR, name))
+            removed.append(name)
+        except OSError:
+            pass
+    return removed
+
+
+# --- processes --------------------------------------------------------------------------------
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+    os.setsid()
+
+
+def _rss_bytes(pid: int) -> int:
+    try:
+        with open(f"/proc/{pid}/status", encoding="ascii") as handle:
+            for line in handle:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError):
+        pass
+    return 0
+
+
+def _describe_exit(code: int) -> str:
+    if code < 0:
+        try:
+            return f"killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"killed by signal {-code}"
+    return f"exited with code {code}"
+
+
+def _tail(path: str, lines: int = 3) -> list:
+    try:
+        with open(path, encoding="utf-8", errors="replace") as handle:
+            text = handle.read()[-4000:]
+    except OSError:
+        return []
+    return [line for line in text.splitlines() if line.strip()][-lines:]
+
+
+def _yaml_scalar(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        return repr(value)  # exact round trip; always has '.', 'e' or is inf/nan
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_yaml_scalar(v) for v in value) + "]"
+    return json.dumps(str(value))
+
+
+def write_params(path: str, sections: dict) -> None:
+    """A ROS 2 params file: {fully qualified node name: {param: value}}; empty lists omitted."""
+    lines = []
+    for node_name, params in sections.items():
+        lines.append(f"{node_name}:")
+        lines.append("  ros__parameters:")
+        for key, value in params.items():
+            if isinstance(value, (list, tuple)) and not value:
+                continue  # rcl cannot type an empty list; the node's default is empty
+            lines.append(f"    {key}: {_yaml_scalar(value)}")
+    with open(path, "w", encoding="utf-8") as handle:
+        handle.write("\n".join(lines) + "\n")
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen
+    log: str
+    agents: list = field(default_factory=list)
+    reported: bool = False
+
+
+@dataclass
+class LaunchResult:
+    """What a launch returns: status ok/failed/interrupted, the summary and runtime figures."""
+
+    status: str
+    code: int
+    reason: str | None
+    summary: dict | None
+    run_id: str
+    domain_id: int
+    processes: int
+    agents_per_process: int
+    startup_s: float | None
+    peak_rss_bytes: int
+    log_tail: list = field(default_factory=list)
+    shm_removed: list = field(default_factory=list)
+
+    def runtime(self) -> dict:
+        return {"status": self.status, "reason": self.reason, "run_id": self.run_id,
+                "domain_id": self.domain_id, "processes": self.processes,
+                "agents_per_process": self.agents_per_process, "startup_s": self.startup_s,
+                "peak_rss_mb": round(self.peak_rss_bytes / 2**20, 1)}
+
+
+class Launch:
+    """One distributed run of a scenario (see the module docstring)."""
+
+    def __init__(self, scenario, *, t_final: float | None = None, out: str | None = None,
+                 agents_per_process: int | None = None, domain_id: int | None = None,
+                 discovery: str = "localhost", window: int = 8, progress_timeout: float = 10.0,
+                 startup_timeout: float | None = None, progress=None, faults=None,
+                 keep_logs: bool = False, python: str | None = None, transport: str = "udp"):
+        if discovery not in ("localhost", "subnet"):
+            raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
+        if transport not in TRANSPORTS:
+            raise InputError(f"--transport: expected {' or '.join(TRANSPORTS)}, found "
+                             f"{transport!r}")
+        self.transport = transport
+        if window < 1:
+            raise InputError(f"--window: expected an integer >= 1, found {window}")
+        if not (progress_timeout > 0 and math.isfinite(progress_timeout)):
+            raise InputError(f"--progress-timeout: expected a number > 0, found "
+                             f"{progress_timeout}")
+        if startup_timeout is not None and not (startup_timeout > 0
+                                                and math.isfinite(startup_timeout)):
+            raise InputError(f"--startup-timeout: expected a number > 0, found "
+                             f"{startup_timeout}")
+        if scenario.source is None or not os.path.isfile(scenario.source):
+            raise InputError("launch: the scenario must come from a file (agents load it)")
+        self.scenario = scenario
+        sim = scenario.simulation
+        horizon = sim.t_final if t_final is None else float(t_final)
+        self.steps = max(1, int(round(horizon / sim.dt)))
+        self.out = None if out is None else os.path.abspath(out)
+        self.hosts = plan_hosts(scenario.n_agents, agents_per_process)
+        self.discovery, self.window = discovery, int(window)
+        self.progress_timeout = float(progress_timeout)
+        self.startup_timeout = (float(startup_timeout) if startup_timeout is not None
+                                else 30.0 + 0.25 * scenario.n_agents)
+        self.progress = progress
+        self.faults = dict(faults or {})  # agent id -> "kind@step"
+        for agent in self.faults:
+            if not 1 <= agent <= scenario.n_agents:
+                raise InputError(f"--inject-fault: agent {agent} out of range 1.."
+                                 f"{scenario.n_agents}")
+        self.keep_logs = keep_logs
+        self.python = python or sys.executable
+        self.domain = DomainLock(domain_id)
+        self.run_id = f"run_{os.getpid()}_{secrets.token_hex(3)}"
+        self.namespace = topics.run_namespace(self.run_id)
+
+    # -- set-up ------------------------------------------------------------------------------
+    def _env(self) -> dict:
+        env = dict(os.environ)
+        env["ROS_DOMAIN_ID"] = str(self.domain.domain_id)
+        env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = self.discovery.upper()
+        env.pop("ROS_LOCALHOST_ONLY", None)
+        env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+        if self.transport == "udp":
+            env["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
+        env["PYTHONUNBUFFERED"] = "1"
+        return env
+
+    def _params(self, run_dir: str) -> tuple:
+        from deltasync_ros.graphs import in_neighbours
+
+        graph = self.scenario.build_graph()
+        source = os.path.abspath(self.scenario.source)
+        files = []
+        for h, agents in enumerate(self.hosts):
+            sections = {}
+            for i in agents:
+                row = in_neighbours(graph, i)
+                params = {"agent_id": i, "neighbours": [j for j, _ in row],
+                          "weights": [float(a) for _, a in row], "scenario": source,
+                          "steps": self.steps}
+                if i in self.faults:
+                    params["fault"] = self.faults[i]
+                sections[f"{self.namespace}/{topics.agent_prefix(i)}"] = params
+            path = os.path.join(run_dir, f"host_{h}.yaml")
+            write_params(path, sections)
+            files.append(path)
+        supervisor = os.path.join(run_dir, "supervisor.yaml")
+        write_params(supervisor, {f"{self.namespace}/supervisor": {
+            "scenario": source, "steps": self.steps,
+            "groups": ";".join(",".join(map(str, agents)) for agents in self.hosts),
+            "window": self.window,
+            "progress_timeout": self.progress_timeout, "startup_timeout": self.startup_timeout,
+            "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True}})
+        return supervisor, files
+
+    def _spawn(self, name: str, module: str, extra: list, params: str, run_dir: str, env,
+               stdin=None, stdout=None) -> Child:
+        log = os.path.join(run_dir, f"{name}.log")
+        cmd = [self.python, "-m", module, *extra, "--ros-args", "-r",
+               f"__ns:={self.namespace}", "--params-file", params]
+        with open(log, "wb") as handle:
+            popen = subprocess.Popen(cmd, env=env, stdin=stdin,
+                                     stdout=stdout if stdout is not None else handle,
+                                     stderr=handle, preexec_fn=_die_with_parent, close_fds=True)
+        return Child(name, popen, log)
+
+    # -- the run -----------------------------------------------------------------------------
+    def run(self) -> LaunchResult:
+        t0 = time.monotonic()
+        shm_before = shm_snapshot()
+        run_dir = tempfile.mkdtemp(prefix=f"deltasync-{self.run_id}-")
+        env = self._env()
+        state = {"signal": None}
+        previous = {}
+        self._shm_ours = set()  # Fast DDS files our processes mapped (sampled while running)
+
+        def on_signal(signum, frame):
+            state["signal"] = signum
+
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                previous[signum] = signal.signal(signum, on_signal)
+        supervisor = None
+        hosts = []
+        events = []
+        try:
+            sup_params, host_params = self._params(run_dir)
+            supervisor = self._spawn("supervisor", "deltasync_ros.ros.supervisor_node", [],
+                                     sup_params, run_dir, env, stdin=subprocess.PIPE,
+                                     stdout=subprocess.PIPE)
+            for h, (agents, params) in enumerate(zip(self.hosts, host_params, strict=True)):
+                child = self._spawn(f"agents_{h}", "deltasync_ros.ros.agent_node",
+                                    ["--agents", ",".join(map(str, agents))], params, run_dir,
+                                    env)
+                child.agents = agents
+                hosts.append(child)
+            lock = threading.Lock()
+
+            def read_events():
+                for line in supervisor.popen.stdout:
+                    try:
+                        event = json.loads(line)
+                    except ValueError:
+                        continue
+                    with lock:
+                        events.append(event)
+
+            reader = threading.Thread(target=read_events, daemon=True)
+            reader.start()
+            outcome = self._watch(supervisor, hosts, events, lock, state, t0)
+            reader.join(timeout=2.0)
+        except BaseException:
+            if not self.keep_logs:
+                shutil.rmtree(run_dir, ignore_errors=True)
+            raise
+        finally:
+            everyone = ([supervisor] if supervisor else []) + hosts
+            self._reap(everyone)
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
+            # before the domain is free again: its port files cannot be a newer run's yet
+            removed = clean_shm(shm_before, self._shm_ours)
+            self.domain.release()
+        outcome.shm_removed = removed
+        if outcome.status != "ok":
+            outcome.log_tail = self._failure_tail(supervisor, hosts)
+        if self.keep_logs:
+            outcome.log_tail.append(f"logs kept in {run_dir}")
+        else:
+            shutil.rmtree(run_dir, ignore_errors=True)
+        return outcome
+
+    def _watch(self, supervisor: Child, hosts: list, events: list, lock, state, t0):
+        result = None
+        startup = None
+        peak = 0
+        next_rss = next_shm_sample = 0.0
+        forwarded = False
+        last_event = time.monotonic()
+        supervisor_deadline = None
+        steps = self.steps
+        while True:
+            with lock:
+                fresh, events[:] = list(events), []
+            for event in fresh:
+                last_event = time.monotonic()
+                kind = event.get("event")
+                if kind == "started":
+                    startup = time.monotonic() - t0
+                    next_rss = next_shm_sample = 0.0  # every participant is up: sample now
+                elif kind == "progress" and self.progress is not None:
+                    self.progress(int(event["k"]), steps, float(event["wall"]))
+                elif kind == "result":
+                    result = event
+            now = time.monotonic()
+            if now >= next_rss:
+                everyone = [supervisor] + hosts
+                alive = [c.popen.pid for c in everyone if c.popen.poll() is None]
+                peak = max(peak, _rss_bytes(os.getpid()) + sum(_rss_bytes(p) for p in alive))
+                next_rss = now + RSS_INTERVAL_S
+                if now >= next_shm_sample:  # which shared memory is ours, for the clean-up
+                    self._shm_ours |= shm_mapped_by(alive)
+                    next_shm_sample = now + SHM_SAMPLE_S
+            if state["signal"] is not None and not forwarded:
+                forwarded = True
+                self._send(supervisor, signal.SIGINT)
+                supervisor_deadline = now + SHUTDOWN_GRACE_S
+            sup_code = supervisor.popen.poll()
+            for child in hosts:
+                code = child.popen.poll()
+                if code is None or child.reported or result is not None or forwarded:
+                    continue
+                child.reported = True
+                tail = _tail(child.log, 1)
+                detail = f"its process (pid {child.popen.pid}) {_describe_exit(code)}"
+                if tail and code > 0:
+                    detail += f" ({tail[-1].strip()[:200]})"
+                self._note(supervisor, {"kind": "lost", "agents": child.agents,
+                                        "detail": detail})
+            if sup_code is not None:
+                break
+            # a wedged supervisor: it has its own timeouts, this is the last resort
+            limit = self.startup_timeout if startup is None else self.progress_timeout
+            if now - last_event > limit + 30.0 and supervisor_deadline is None:
+                self._send(supervisor, signal.SIGTERM)
+                supervisor_deadline = now + KILL_GRACE_S
+            if supervisor_deadline is not None and now > supervisor_deadline:
+                self._send(supervisor, signal.SIGKILL)
+                supervisor_deadline = now + 60.0
+            time.sleep(POLL_S)
+        # the supervisor has exited: give the agents their grace, then make sure
+        time.sleep(0.1)
+        with lock:
+            for event in events:
+                if event.get("event") == "result":
+                    result = event
+        per_process = max(len(h) for h in self.hosts)
+        common = {"run_id": self.run_id, "domain_id": self.domain.domain_id,
+                  "processes": len(hosts) + 1, "agents_per_process": per_process,
+                  "startup_s": startup, "peak_rss_bytes": peak}
+        if result is None:
+            code = supervisor.popen.returncode
+            tail = _tail(supervisor.log, 1)
+            reason = f"the supervisor {_describe_exit(code)}"
+            if tail:
+                reason += f": {tail[-1].strip()[:300]}"
+            status = "interrupted" if state["signal"] is not None else "failed"
+            return LaunchResult(status, EXIT_INTERRUPTED if status == "interrupted"
+                                else EXIT_FAILED, reason, None, **common)
+        status = result.get("status", "failed")
+        code = int(result.get("exit", EXIT_FAILED))
+        if state["signal"] is not None and status == "ok":
+            status, code = "interrupted", EXIT_INTERRUPTED
+        return LaunchResult(status, code, result.get("reason"), result.get("summary"),
+                            **common)
+
+    def _reap(self, children: list) -> None:
+        """Wait for every child; SIGTERM, then SIGKILL, the ones that overstay."""
+        deadline = time.monotonic() + SHUTDOWN_GRACE_S
+        for stage in (None, signal.SIGTERM, signal.SIGKILL):
+            if stage is not None:
+                for child in children:
+                    if child.popen.poll() is None:
+                        self._send(child, stage)
+                deadline = time.monotonic() + KILL_GRACE_S
+            while time.monotonic() < deadline:
+                if all(child.popen.poll() is not None for child in children):
+                    break
+                time.sleep(POLL_S)
+            if all(child.popen.poll() is not None for child in children):
+                break
+        for child in children:
+            try:
+                child.popen.wait(timeout=5.0)
+            except subprocess.TimeoutExpired:
+                pass
+            for stream in (child.popen.stdin, child.popen.stdout):
+                if stream is not None:
+                    try:
+                        stream.close()
+                    except OSError:
+                        pass
+
+    @staticmethod
+    def _send(child: Child, signum: int) -> None:
+        if child.popen.poll() is None:
+            try:
+                child.popen.send_signal(signum)
+            except ProcessLookupError:
+                pass
+
+    @staticmethod
+    def _note(supervisor: Child, note: dict) -> None:
+        try:
+            supervisor.popen.stdin.write((json.dumps(note) + "\n").encode())
+            supervisor.popen.stdin.flush()
+        except (BrokenPipeError, OSError, ValueError):
+            pass
+
+    def _failure_tail(self, supervisor, hosts) -> list:
+        lines = []
+        for child in ([supervisor] if supervisor else []) + hosts:
+            code = child.popen.returncode
+            if code not in (0, None, EXIT_INTERRUPTED):
+                for line in _tail(child.log, 2):
+                    lines.append(f"{child.name}: {line.strip()[:300]}")
+        return lines[:12]

@@ -1,0 +1,644 @@
+"""Agent node: the shared kernel (deltasync_ros.kernel) stepped in lock-step over DDS.
+
+An agent knows only its id, the model/protocol/simulation sections of the scenario (it
+synthesizes the design itself), its own adjacency row (parameters ``neighbours``/``weights``),
+its own row of x(0) and its disturbance channel, which the supervisor feeds. One process can
+host several agents in one rclpy context (one DDS participant): an ``AgentHost`` drives its
+``AgentNode`` s together and calls the kernel once per step for all of them; the kernel is
+batch-exact, so every agent gets the bits it would get alone (k = 1).
+
+Topics (relative to the run namespace, names from ``deltasync_ros.topics``): each agent
+publishes ``agent_<i>/y`` (and ``agent_<i>/xhat``) and subscribes to its in-neighbours' ones;
+the process subscribes to its w and publishes its telemetry on ``agent_<i>/w`` and
+``agent_<i>/telemetry`` when it hosts one agent, on ``group_<ids>/w`` and
+``group_<ids>/telemetry`` (the same per-agent layout, agent after agent) when it hosts several;
+plus ``status`` (out) and ``control`` (in).
+
+Run one agent::
+
+    agent_node --ros-args -r __ns:=/deltasync/<run_id> -r __node:=agent_3 -p agent_id:=3 \\
+        -p neighbours:=[1,2] -p weights:=[1.0,1.0] -p scenario:=/path/scenario.yaml
+
+or several (one params file section ``/deltasync/<run_id>/agent_<i>`` per agent)::
+
+    agent_node --agents 3,4,5 --ros-args -r __ns:=/deltasync/<run_id> --params-file host.yaml
+
+Parameters (declared with these defaults, validated at start; a bad one is a one-line error and
+exit code 2): agent_id (int, 0 = unset), neighbours (int[], default empty: a root), weights
+(double[], one a_ij > 0 per neighbour), scenario (string, the YAML file), steps (int, 0 = the
+scenario's horizon), hello_period (double s, 0.2), idle_timeout (double s, 60: give up when
+nothing is heard that long), fault (string, testing only: "crash@K", "hang@K", "drop@K",
+"duplicate@K" act on this agent's y at step K).
+
+Exit codes: 0 after the supervisor's stop, 1 on a detected fault (gap, duplicate, divergence,
+silence), 2 on bad parameters, 130 on SIGINT/SIGTERM. SIGUSR1 dumps the stacks to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import faulthandler
+import json
+import math
+import os
+import signal
+import struct
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+import rclpy.executors
+from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from deltasync_ros import topics
+from deltasync_ros.errors import InputError
+from deltasync_ros.kernel import in_degree, make_kernel, step_time, weighted_sum
+from deltasync_ros.ros.qos import (
+    EXCHANGE,
+    LATCHED,
+    LATCHED_READER,
+    Inbox,
+    JointStateWire,
+    WireError,
+    pack_telemetry,
+    stamp_ns,
+    telemetry_fields,
+)
+
+FAULT_KINDS = ("crash", "hang", "drop", "duplicate")
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
+
+
+class ParameterError(InputError):
+    """A node parameter that is missing, of the wrong type or out of range."""
+
+
+def node_options() -> dict:
+    """Node options of the runtime nodes: no parameter, logger or type services, no rosout.
+
+    Each service is two more DDS endpoints per node to discover; with a hundred nodes that is
+    most of the discovery traffic, and nothing here needs them.
+    """
+    return {"start_parameter_services": False, "enable_rosout": False,
+            "parameter_overrides": [Parameter("start_type_description_service", value=False)]}
+
+
+def check_overrides(node: Node, declared) -> None:
+    """Refuse parameters given to the node that it does not declare (typos)."""
+    allowed = set(declared) | {"use_sim_time", "start_type_description_service"}
+    unknown = sorted(set(node._parameter_overrides) - allowed)
+    if unknown:
+        raise ParameterError(f"{node.get_name()}: unknown parameter {unknown[0]!r}; expected one "
+                             f"of {', '.join(sorted(declared))}")
+
+
+def _declare(node: Node, name: str, kind: int, default=None):
+    """Declare a typed parameter; arrays default to empty (ROS cannot type an empty [])."""
+    descriptor = ParameterDescriptor(type=kind)
+    if default is None:
+        descriptor.dynamic_typing = True
+        node.declare_parameter(name, None, descriptor)
+    else:
+        node.declare_parameter(name, default, descriptor)
+    return node.get_parameter(name).value
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """The validated parameters of one agent."""
+
+    agent_id: int
+    neighbours: tuple
+    weights: tuple
+    scenario: str
+    steps: int
+    hello_period: float
+    idle_timeout: float
+    fault: tuple | None  # (kind, step)
+
+
+AGENT_PARAMETERS = ("agent_id", "neighbours", "weights", "scenario", "steps", "hello_period",
+                    "idle_timeout", "fault")
+
+
+class AgentNode(Node):
+    """One agent as a ROS node (agent_<i>): its validated parameters and its y/x_hat writers.
+
+    Its inputs (in-neighbours' y/x_hat, its w, control) and the telemetry/status writers belong
+    to the process and are created on its first node by ``AgentHost``, which also steps it."""
+
+    def __init__(self, agent_id: int | None = None, *, context=None):
+        name = "agent" if agent_id is None else f"agent_{int(agent_id)}"
+        super().__init__(name, context=context, **node_options())
+        self.config = self._read_parameters(agent_id)
+        self.agent_id = self.config.agent_id
+
+    def _read_parameters(self, expected_id) -> AgentConfig:
+        name = self.get_name()
+        try:
+            agent_id = _declare(self, "agent_id", ParameterType.PARAMETER_INTEGER, 0)
+            neighbours = _declare(self, "neighbours", ParameterType.PARAMETER_INTEGER_ARRAY)
+            weights = _declare(self, "weights", ParameterType.PARAMETER_DOUBLE_ARRAY)
+            scenario = _declare(self, "scenario", ParameterType.PARAMETER_STRING, "")
+            steps = _declare(self, "steps", ParameterType.PARAMETER_INTEGER, 0)
+            hello = _declare(self, "hello_period", ParameterType.PARAMETER_DOUBLE, 0.2)
+            idle = _declare(self, "idle_timeout", ParameterType.PARAMETER_DOUBLE, 60.0)
+            fault = _declare(self, "fault", ParameterType.PARAMETER_STRING, "")
+        except Exception as exc:  # rclpy's type errors: keep them one line
+            raise ParameterError(f"{name}: {exc}") from None
+        check_overrides(self, AGENT_PARAMETERS)
+        if expected_id is not None and agent_id in (0, expected_id):
+            agent_id = expected_id
+        if not isinstance(agent_id, int) or agent_id < 1:
+            raise ParameterError(f"{name}: agent_id: expected an integer >= 1, found "
+                                 f"{agent_id!r}")
+        if expected_id is not None and agent_id != expected_id:
+            raise ParameterError(f"{name}: agent_id {agent_id} contradicts --agents "
+                                 f"({expected_id})")
+        neighbours = [] if neighbours is None else list(neighbours)
+        weights = [] if weights is None else list(weights)
+        if not all(isinstance(j, int) and not isinstance(j, bool) for j in neighbours):
+            raise ParameterError(f"{name}: neighbours: expected integers, found {neighbours!r}")
+        if any(j < 1 for j in neighbours) or neighbours != sorted(set(neighbours)):
+            raise ParameterError(f"{name}: neighbours: expected distinct agent ids >= 1 in "
+                                 f"increasing order, found {neighbours}")
+        if not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in weights):
+            raise ParameterError(f"{name}: weights: expected numbers, found {weights!r}")
+        weights = [float(a) for a in weights]
+        if len(weights) != len(neighbours):
+            raise ParameterError(f"{name}: weights: expected one per neighbour "
+                                 f"({len(neighbours)}), found {len(weights)}")
+        if not all(math.isfinite(a) and a > 0 for a in weights):
+            raise ParameterError(f"{name}: weights: expected finite a_ij > 0, found {weights}")
+        if not scenario:
+            raise ParameterError(f"{name}: scenario: expected the path of the scenario file")
+        if not os.path.isfile(scenario):
+            raise ParameterError(f"{name}: scenario: no such file {scenario!r}")
+        if not isinstance(steps, int) or steps < 0:
+            raise ParameterError(f"{name}: steps: expected an integer >= 0, found {steps!r}")
+        for key, value in (("hello_period", hello), ("idle_timeout", idle)):
+            if not (isinstance(value, float) and math.isfinite(value) and value > 0):
+                raise ParameterError(f"{name}: {key}: expected a number > 0, found {value!r}")
+        return AgentConfig(agent_id, tuple(neighbours), tuple(weights), scenario, steps, hello,
+                           idle, parse_fault(fault, name))
+
+    def check_against(self, n_agents: int) -> None:
+        """Ids against the scenario's N (known once the scenario is loaded)."""
+        ids = (self.agent_id,) + self.config.neighbours
+        if max(ids) > n_agents:
+            raise ParameterError(f"{self.get_name()}: agent id {max(ids)} out of range 1.."
+                                 f"{n_agents} of the scenario")
+
+
+def parse_fault(text: str, where: str = "fault"):
+    """'' -> None; 'KIND@STEP' -> (kind, step)."""
+    if not text:
+        return None
+    kind, _, step = text.partition("@")
+    if kind not in FAULT_KINDS or not step.isdigit():
+        raise ParameterError(f"{where}: fault: expected KIND@STEP with KIND in "
+                             f"{', '.join(FAULT_KINDS)}, found {text!r}")
+    return kind, int(step)
+
+
+class _Input:
+    """One input subscription: its expected next step and the samples waiting for their step."""
+
+    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello")
+
+    def __init__(self, listeners, label: str, wire: JointStateWire):
+        self.listeners, self.label, self.wire = list(listeners), label, wire
+        self.expected = 0
+        self.queue = deque()
+        self.hello = False
+
+
+class AgentFault(Exception):
+    """A fault this host detected: reported on status, then the process exits 1."""
+
+    def __init__(self, agent: int, kind: str, message: str, **fields):
+        super().__init__(message)
+        self.agent, self.kind, self.fields = agent, kind, fields
+
+
+class _Stopped(Exception):
+    """The supervisor said stop (the run ended or failed elsewhere)."""
+
+
+class AgentHost:
+    """Drives the agents of one process: handshake, then the lock-step loop.
+
+    At step k (ARCHITECTURE.md section 5): publish y_i(t_k) (and x_hat_i); once every
+    in-neighbour's step-k sample is in, form the sums with ``weighted_sum`` over each agent's own
+    row (neighbours in id order) and publish the telemetry of t_k; once w_i of step k is in,
+    ``kernel.step`` to t_k+1. The hosted agents advance together (one kernel call per step).
+
+    Per process, not per agent: one subscription per in-neighbour topic (shared by the hosted
+    agents that listen to it), one w sample and one telemetry sample per step on the batched
+    topics ``topics.group_*`` (the per-agent ones for a single agent), one status writer and
+    one control reader.
+    """
+
+    def __init__(self, nodes: list, context):
+        from deltasync_ros.design import synthesize
+        from deltasync_ros.scenario import load_scenario
+
+        nodes = sorted(nodes, key=lambda node: node.agent_id)
+        self.nodes = nodes
+        self.context = context
+        first = nodes[0].config
+        for node in nodes[1:]:
+            if (node.config.scenario, node.config.steps) != (first.scenario, first.steps):
+                raise ParameterError(f"{node.get_name()}: scenario and steps must be those of "
+                                     f"{nodes[0].get_name()} (one process, one run)")
+        self.ids = [node.agent_id for node in nodes]
+        if len(set(self.ids)) != len(self.ids):
+            raise ParameterError(f"agents {self.ids}: an agent is hosted twice")
+        scenario = load_scenario(first.scenario)
+        design = synthesize(scenario.model, scenario.protocol)
+        for node in nodes:
+            node.check_against(scenario.n_agents)
+        sim = scenario.simulation
+        self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
+        self.steps = first.steps or max(1, int(round(sim.t_final / sim.dt)))
+        self.hello_period = min(n.config.hello_period for n in nodes)
+        self.idle_timeout = max(n.config.idle_timeout for n in nodes)
+        self.kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+        # only the hosted agents' rows of x(0) are used
+        self.state = self.kernel.initial_state(scenario.initial_states()[np.array(self.ids) - 1])
+        slots = max([len(n.config.neighbours) for n in nodes] + [1])
+        count = len(nodes)
+        self.weights = np.zeros((count, slots))
+        self.mask = np.zeros((count, slots), dtype=bool)
+        for a, node in enumerate(nodes):
+            for s, weight in enumerate(node.config.weights):
+                self.weights[a, s], self.mask[a, s] = weight, True
+        self.degree = in_degree(self.weights, self.mask)
+        self.fields = telemetry_fields(self.kernel)
+        self.wires = {name: JointStateWire(topics.component_labels(name, self.kernel.dims[name]))
+                      for name in self.kernel.exchanged}
+        self.telemetry_wire = JointStateWire(
+            topics.group_labels(self.ids, topics.signal_labels(self.fields)))
+        nodes_per_step = 2 * self.substeps + 1
+        self.w_shape = (count, nodes_per_step, scenario.model.q)
+        self.w_wire = JointStateWire(
+            topics.group_labels(self.ids, topics.disturbance_labels(nodes_per_step,
+                                                                    scenario.model.q)))
+        self.k = 0
+        self.started = False
+        self.stopped = None  # the stop message, once received
+        self.interrupted = False
+        self.control_hello = False
+        self._next_stall_report = 0.0
+        self.faults = {n.agent_id: n.config.fault for n in nodes if n.config.fault}
+        self._open_endpoints()
+
+    # -- endpoints ---------------------------------------------------------------------------
+    def _open_endpoints(self) -> None:
+        def unused(_msg):  # never called: the Inbox takes the samples
+            pass
+
+        topic_of = {"y": topics.output_topic, "xhat": topics.xhat_topic}
+        self.inbox = Inbox(self.context)
+        self.out_pubs = [{name: node.create_publisher(JointState, topic_of[name](node.agent_id),
+                                                      EXCHANGE)
+                          for name in self.kernel.exchanged} for node in self.nodes]
+        lead = self.nodes[0]  # owns the per-process endpoints
+        self.telemetry_pub = lead.create_publisher(
+            JointState, topics.group_telemetry_topic(self.ids), EXCHANGE)
+        self.status_pub = lead.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
+        # one subscription per in-neighbour topic; slots[name][a][s] is the input of slot s
+        self.inputs = {}
+        self.slots = {name: [] for name in self.kernel.exchanged}
+        for name in self.kernel.exchanged:
+            for node in self.nodes:
+                row = []
+                for j in node.config.neighbours:
+                    entry = self.inputs.get((name, j))
+                    if entry is None:
+                        entry = _Input([], topic_of[name](j), self.wires[name])
+                        sub = node.create_subscription(JointState, entry.label, unused,
+                                                       EXCHANGE, raw=True)
+                        self.inbox.add(sub, self._sample_handler(entry), raw=True)
+                        self.inputs[(name, j)] = entry
+                    entry.listeners.append(node.agent_id)
+                    row.append(entry)
+                self.slots[name].append(row)
+        self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
+        sub = lead.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
+                                       raw=True)
+        self.inbox.add(sub, self._sample_handler(self.w_input), raw=True)
+        control = lead.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
+        self.inbox.add(control, self._on_control, raw=False)
+
+    def _sample_handler(self, entry: _Input):
+        dt = self.dt
+        wire = entry.wire
+
+        def handle(buf):
+            k = entry.expected
+            values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
+            if values is None:  # a hello, or a fault: the slow path says which
+                values = self._check_sample(entry, buf)
+                if values is None:
+                    return
+            entry.expected = k + 1
+            entry.hello = True
+            entry.queue.append(values)
+
+        return handle
+
+    def _check_sample(self, entry: _Input, buf):
+        """The values of a sample that is not the expected one byte for byte, None for a hello;
+        raises AgentFault for a gap, duplicate, wrong stamp or wrong layout."""
+        me = entry.listeners[0]  # the (first hosted) agent that reads this topic
+        try:
+            frame, stamp, values = entry.wire.decode(buf)
+        except (WireError, ValueError, struct.error) as exc:
+            raise AgentFault(me, "bad_sample", f"agent {me}: bad sample on {entry.label}: "
+                             f"{exc}") from None
+        if values is None:
+            entry.hello = True
+            return None
+        k = topics.parse_step_frame_id(frame)
+        if k is None:
+            raise AgentFault(me, "bad_sample", f"agent {me}: sample on {entry.label} with "
+                             f"frame_id {frame!r}, expected 'k=<step>'")
+        if k != entry.expected:
+            what = "gap" if k > entry.expected else "duplicate or out-of-order sample"
+            raise AgentFault(me, "sequence", f"agent {me}: {what} on {entry.label}: expected "
+                             f"step k={entry.expected}, found k={k}", step=entry.expected,
+                             found=k)
+        expected = stamp_ns(step_time(k, self.dt))
+        if stamp != expected:
+            raise AgentFault(me, "bad_sample", f"agent {me}: sample k={k} on {entry.label} "
+                             f"stamped {stamp} ns, expected t_k = {expected} ns")
+        return values
+
+    def _on_control(self, msg) -> None:
+        try:
+            data = json.loads(msg.data)
+            kind = data["kind"]
+        except (ValueError, KeyError, TypeError):
+            return
+        if kind == "hello":
+            self.control_hello = True
+        elif kind == "start":
+            self.control_hello = True
+            if int(data.get("steps", self.steps)) != self.steps:
+                raise AgentFault(self.ids[0], "config", f"agents {self._id_text()}: the "
+                                 f"supervisor runs {data['steps']} steps, these {self.steps}")
+            self.started = True
+        elif kind == "stop":
+            self.stopped = data
+
+    def _status(self, kind: str, agents=None, **fields) -> None:
+        msg = String()
+        msg.data = json.dumps({"kind": kind, "agents": list(agents or self.ids), **fields})
+        self.status_pub.publish(msg)
+
+    # -- handshake ---------------------------------------------------------------------------
+    def _missing(self) -> list:
+        """The inputs that have not said hello yet."""
+        missing = [e.label for e in list(self.inputs.values()) + [self.w_input] if not e.hello]
+        if not self.control_hello:
+            missing.append(topics.CONTROL_TOPIC)
+        return missing
+
+    def _say_hello(self) -> None:
+        for pubs in self.out_pubs:
+            for name, pub in pubs.items():
+                pub.publish(self.wires[name].hello())
+        self.telemetry_pub.publish(self.telemetry_wire.hello())
+
+    def handshake(self) -> None:
+        """Hello on every writer until "start"; "ready" once every input said hello."""
+        next_hello = next_waiting = 0.0
+        last_heard = time.monotonic()
+        ready = False
+        while not self.started:
+            self._check_signals()
+            if self.stopped is not None:
+                return
+            now = time.monotonic()
+            if now >= next_hello:
+                self._say_hello()
+                next_hello = now + self.hello_period
+            if self.inbox.poll(min(self.hello_period, max(0.0, next_hello - now))):
+                last_heard = time.monotonic()
+            now = time.monotonic()
+            if not ready:
+                missing = self._missing()
+                if not missing:
+                    self._status("ready")
+                    ready = True
+                elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
+                    self._status("waiting", missing=missing)
+                    next_waiting = now + 1.0
+            if now - last_heard > self.idle_timeout:
+                raise AgentFault(self.ids[0], "timeout", f"agents {self._id_text()}: nothing "
+                                 f"heard for {self.idle_timeout:g} s before the start")
+
+    # -- lock-step loop ----------------------------------------------------------------------
+    def _publish_outputs(self, k: int, outputs: dict) -> None:
+        stamp = stamp_ns(step_time(k, self.dt))
+        for a, pubs in enumerate(self.out_pubs):
+            repeat = 1
+            fault = self.faults.get(self.ids[a])
+            if fault is not None and fault[1] == k:
+                repeat = self._apply_fault(fault[0])
+            for name, pub in pubs.items():
+                data = self.wires[name].encode(k, stamp, outputs[name][a])
+                for _ in range(repeat):
+                    pub.publish(data)
+
+    def _apply_fault(self, kind: str) -> int:
+        """Testing aid: how many copies of the sample to publish (or never return)."""
+        if kind == "crash":
+            os._exit(3)
+        if kind == "hang":
+            while True:  # alive and silent: the supervisor's progress timeout catches it
+                time.sleep(1.0)
+        return {"drop": 0, "duplicate": 2}[kind]
+
+    def _inputs_ready(self) -> bool:
+        for entry in self.inputs.values():
+            if not entry.queue:
+                return False
+        return True
+
+    def _sums(self) -> dict:
+        count, width = self.weights.shape
+        sums = {}
+        for name in self.kernel.exchanged:
+            samples = np.zeros((count, width, self.kernel.dims[name]))
+            for a, row in enumerate(self.slots[name]):
+                for s, entry in enumerate(row):
+                    samples[a, s] = entry.queue[0]
+            sums[name] = weighted_sum(self.weights, samples, self.mask)
+        for entry in self.inputs.values():
+            entry.queue.popleft()
+        return sums
+
+    def run_steps(self) -> None:
+        kernel, dt, substeps = self.kernel, self.dt, self.substeps
+        w_input = self.w_input
+        k = 0
+        outputs = kernel.outputs(self.state)
+        self._publish_outputs(0, outputs)
+        last_heard = time.monotonic()
+        while True:
+            # the telemetry of t_k, once every in-neighbour's step-k sample is in
+            while not self._inputs_ready():
+                last_heard = self._wait(last_heard)
+            sums = self._sums()
+            telemetry = kernel.telemetry(self.state, self.degree, sums)
+            rows = pack_telemetry(self.fields, telemetry, outputs)
+            self.telemetry_pub.publish(
+                self.telemetry_wire.encode(k, stamp_ns(step_time(k, dt)), rows))
+            if k == self.steps:
+                return
+            # to t_k+1 once w of step k is in
+            while not w_input.queue:
+                last_heard = self._wait(last_heard)
+            w_nodes = w_input.queue.popleft().reshape(self.w_shape)
+            stepped = kernel.step(self.state, self.degree, sums, w_nodes, dt, substeps)
+            bad = kernel.divergence(stepped, self.bound)
+            if bad is not None:
+                index, detail = bad
+                agent = self.ids[index]
+                raise AgentFault(agent, "diverged", f"agent {agent} diverged at "
+                                 f"t={step_time(k + 1, dt):.6g}: {detail}", step=k + 1,
+                                 t=step_time(k + 1, dt), detail=detail)
+            self.state = stepped
+            k += 1
+            self.k = k
+            outputs = kernel.outputs(self.state)
+            self._publish_outputs(k, outputs)
+
+    def _wait(self, last_heard: float) -> float:
+        """Deliver samples (blocking up to 0.25 s); raise on stop, signals or silence."""
+        delivered = self.inbox.poll(0.25)
+        self._check_signals()
+        if self.stopped is not None:
+            raise _Stopped()
+        if delivered:
+            return time.monotonic()
+        now = time.monotonic()
+        if now - last_heard > 1.0 and now >= self._next_stall_report:
+            # stalled: say on what (the supervisor's progress timeout quotes it)
+            missing = [e.label for e in self.inputs.values() if not e.queue]
+            if not self.w_input.queue:
+                missing.append(self.w_input.label)
+            self._status("waiting", k=self.k, missing=missing)
+            self._next_stall_report = now + 1.0
+        if now - last_heard > self.idle_timeout:
+            raise AgentFault(self.ids[0], "timeout", f"agents {self._id_text()}: nothing heard "
+                             f"for {self.idle_timeout:g} s at step k={self.k}")
+        return last_heard
+
+    def _check_signals(self) -> None:
+        if self.interrupted:
+            raise KeyboardInterrupt
+
+    def _id_text(self) -> str:
+        return ",".join(str(i) for i in self.ids)
+
+    def wait_for_stop(self, limit: float | None = None) -> None:
+        """Keep the endpoints alive until the supervisor's stop (so that it gets every sample)."""
+        deadline = None if limit is None else time.monotonic() + limit
+        last_heard = time.monotonic()
+        while self.stopped is None:
+            self._check_signals()
+            try:
+                if self.inbox.poll(0.25):
+                    last_heard = time.monotonic()
+            except AgentFault:
+                pass  # the run is over for this host; the first fault was reported
+            now = time.monotonic()
+            if deadline is not None and now > deadline:
+                return
+            if now - last_heard > self.idle_timeout:
+                return
+
+    def run(self) -> int:
+        """Handshake, steps, then wait for stop; the process exit code."""
+        try:
+            self.handshake()
+            if self.stopped is None:
+                self.run_steps()
+                self.wait_for_stop()
+            return EXIT_OK
+        except _Stopped:
+            return EXIT_OK
+        except AgentFault as fault:
+            print(f"agent_node: {fault}", file=sys.stderr, flush=True)
+            self._status("error", agents=[fault.agent], agent=fault.agent, fault=fault.kind,
+                         message=str(fault), **fault.fields)
+            self.wait_for_stop(STOP_LINGER_S)
+            return EXIT_FAILED
+
+
+def _parse_agents(text: str) -> list:
+    try:
+        ids = [int(part) for part in text.split(",") if part.strip()]
+    except ValueError:
+        raise ParameterError(f"--agents: expected ids like 3,4,5, found {text!r}") from None
+    if not ids or min(ids) < 1:
+        raise ParameterError(f"--agents: expected ids >= 1, found {text!r}")
+    return ids
+
+
+def main(args=None) -> int:
+    """Console script ``agent_node``: host one agent (parameters) or several (--agents)."""
+    argv = list(sys.argv if args is None else args)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    host = None
+    nodes = []
+    context = rclpy.get_default_context()
+
+    def interrupt(signum, frame):
+        if host is None:
+            raise KeyboardInterrupt
+        host.interrupted = True
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    faulthandler.register(signal.SIGUSR1)  # a stack dump of a hung agent, into its log
+    try:
+        parser = argparse.ArgumentParser(prog="agent_node", description=__doc__.splitlines()[0])
+        parser.add_argument("--agents", default=None,
+                            help="comma-separated ids of the agents this process hosts")
+        options = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+        ids = [None] if options.agents is None else _parse_agents(options.agents)
+        for agent_id in ids:
+            nodes.append(AgentNode(agent_id, context=context))
+        host = AgentHost(nodes, context)
+        return host.run()
+    except InputError as exc:
+        print(f"agent_node: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except rclpy.executors.ExternalShutdownException:
+        return EXIT_OK
+    finally:
+        for node in nodes:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,520 @@
+"""Supervisor node: the run's clock, disturbance injection, log and verdict.
+
+It waits until every agent has heard a hello on each of its inputs (and it has heard one on
+every telemetry topic), publishes "start", then drives the lock-step clock with flow control:
+w_i of step k goes to every agent only once every agent has reported step k - window. Each
+complete sample time t_k (the telemetry of all N agents) is fed to the run summary and the bag,
+followed by the w of step k exactly as it was injected. Faults end the run: an agent's error
+report (gap, duplicate, divergence), a telemetry sample out of sequence, no progress within
+``progress_timeout`` (a hung or lost agent, long before the 20 s DDS lease) or a lost process
+reported by the launcher on stdin. The bag is closed in every exit path.
+
+With ``report`` set it writes JSON lines on stdout for the launcher: started, progress, result.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import queue
+import signal
+import struct
+import sys
+import threading
+import time
+
+import numpy as np
+import rclpy
+from rcl_interfaces.msg import ParameterType
+from rclpy.duration import Duration
+from rclpy.node import Node
+from rclpy.signals import SignalHandlerOptions
+from sensor_msgs.msg import JointState
+from std_msgs.msg import String
+
+from deltasync_ros import topics
+from deltasync_ros.engine.reference import DIVERGENCE_HINT
+from deltasync_ros.errors import InputError
+from deltasync_ros.kernel import make_kernel, step_time, step_times
+from deltasync_ros.metrics import SummaryAccumulator
+from deltasync_ros.ros.agent_node import (
+    ParameterError,
+    _declare,
+    check_overrides,
+    node_options,
+)
+from deltasync_ros.ros.qos import (
+    EXCHANGE,
+    LATCHED,
+    LATCHED_READER,
+    Inbox,
+    JointStateWire,
+    WireError,
+    stamp_ns,
+    telemetry_fields,
+    unpack_telemetry,
+)
+
+EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same step
+PROGRESS_INTERVAL_S = 0.2
+SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
+                         "startup_timeout", "hello_period", "out", "run_id", "report",
+                         "watch_stdin")
+
+
+class RunFailure(Exception):
+    """The run failed: reason (one line) and the bag event describing it."""
+
+    def __init__(self, reason: str, kind: str = "fault", **fields):
+        super().__init__(reason)
+        self.kind, self.fields = kind, fields
+
+
+class SupervisorNode(Node):
+    """The supervisor: parameters and endpoints; ``run()`` is the whole run."""
+
+    def __init__(self, *, context=None):
+        super().__init__("supervisor", context=context, **node_options())
+        self._read_parameters()
+        from deltasync_ros.design import synthesize
+        from deltasync_ros.scenario import load_scenario
+
+        self.scenario = load_scenario(self.scenario_path)
+        self.design = synthesize(self.scenario.model, self.scenario.protocol)
+        sim = self.scenario.simulation
+        self.N = self.scenario.n_agents
+        self.dt, self.substeps = sim.dt, sim.substeps
+        self.steps = self.steps or max(1, int(round(sim.t_final / sim.dt)))
+        self.disturbance = self.scenario.build_disturbance()
+        self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
+        self.fields = telemetry_fields(self.kernel)
+        self.output_names = tuple(self.kernel.exchanged)
+        self.groups = parse_groups(self.groups_text, self.N)
+        labels = topics.signal_labels(self.fields)
+        self.width = len(labels)
+        self.telemetry_wires = [JointStateWire(topics.group_labels(g, labels))
+                                for g in self.groups]
+        nodes_per_step = 2 * self.substeps + 1
+        w_labels = topics.disturbance_labels(nodes_per_step, self.scenario.model.q)
+        self.w_wires = [JointStateWire(topics.group_labels(g, w_labels)) for g in self.groups]
+        self.group_index = [np.array(g) - 1 for g in self.groups]
+        self.interrupted = False
+        self._notes = queue.Queue()
+        self._open_endpoints()
+
+    def _read_parameters(self) -> None:
+        S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
+                      ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
+        try:
+            self.scenario_path = _declare(self, "scenario", S, "")
+            self.steps = _declare(self, "steps", I, 0)
+            self.groups_text = _declare(self, "groups", S, "")
+            self.window = _declare(self, "window", I, 8)
+            self.progress_timeout = _declare(self, "progress_timeout", D, 10.0)
+            self.startup_timeout = _declare(self, "startup_timeout", D, 60.0)
+            self.hello_period = _declare(self, "hello_period", D, 0.2)
+            self.out = _declare(self, "out", S, "")
+            self.run_id = _declare(self, "run_id", S, "")
+            self.report = _declare(self, "report", B, False)
+            self.watch_stdin = _declare(self, "watch_stdin", B, False)
+        except Exception as exc:
+            raise ParameterError(f"supervisor: {exc}") from None
+        check_overrides(self, SUPERVISOR_PARAMETERS)
+        if not self.scenario_path or not os.path.isfile(self.scenario_path):
+            raise ParameterError(f"supervisor: scenario: no such file {self.scenario_path!r}")
+        if self.steps < 0:
+            raise ParameterError(f"supervisor: steps: expected >= 0, found {self.steps}")
+        if self.window < 1:
+            raise ParameterError(f"supervisor: window: expected >= 1, found {self.window}")
+        for key in ("progress_timeout", "startup_timeout", "hello_period"):
+            value = getattr(self, key)
+            if not (math.isfinite(value) and value > 0):
+                raise ParameterError(f"supervisor: {key}: expected a number > 0, found {value}")
+        if self.out and not os.path.isdir(os.path.dirname(os.path.abspath(self.out))):
+            raise ParameterError(f"supervisor: out: folder of {self.out!r} does not exist")
+
+    def _open_endpoints(self) -> None:
+        def unused(_msg):
+            pass
+
+        self.inbox = Inbox(self.context)
+        self.w_pubs = [self.create_publisher(JointState, topics.group_disturbance_topic(g),
+                                             EXCHANGE) for g in self.groups]
+        self.control_pub = self.create_publisher(String, topics.CONTROL_TOPIC, LATCHED)
+        self.tel_expected = [0] * len(self.groups)
+        self.tel_hello = [False] * len(self.groups)
+        for h, group in enumerate(self.groups):
+            sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
+                                           unused, EXCHANGE, raw=True)
+            self.inbox.add(sub, self._telemetry_handler(h), raw=True)
+        status = self.create_subscription(String, topics.STATUS_TOPIC, unused, LATCHED_READER)
+        self.inbox.add(status, self._on_status, raw=False)
+        self.ready = [False] * self.N
+        self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
+        self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
+        self.errors = []  # (agent, status dict), in arrival order
+        self.divergences = []  # (step, agent, status dict)
+        self.pending = {}  # k -> [rows (N, width), processes in]
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _telemetry_handler(self, h: int):
+        group = self.groups[h]
+        label = topics.group_telemetry_topic(group)
+        wire, dt, index = self.telemetry_wires[h], self.dt, self.group_index[h]
+        shape = (len(group), self.width)
+
+        def handle(buf):
+            k = self.tel_expected[h]
+            values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
+            if values is None:
+                values = self._check_telemetry(h, buf, label)
+                if values is None:
+                    return
+            if k > self.steps:
+                raise RunFailure(f"agent {group[0]}: sample k={k} on {label} beyond the last "
+                                 f"step {self.steps}", agent=group[0])
+            self.tel_expected[h] = k + 1
+            self.tel_hello[h] = True
+            slot = self.pending.get(k)
+            if slot is None:
+                slot = self.pending[k] = [np.empty((self.N, self.width)), 0]
+            slot[0][index] = values.reshape(shape)
+            slot[1] += 1
+
+        return handle
+
+    def _check_telemetry(self, h: int, buf, label: str):
+        """Values of a telemetry sample that is not the expected one byte for byte (None for a
+        hello); raises RunFailure for a gap, duplicate, wrong stamp or wrong layout."""
+        agent = self.groups[h][0]
+        try:
+            frame, stamp, values = self.telemetry_wires[h].decode(buf)
+        except (WireError, ValueError, struct.error) as exc:
+            raise RunFailure(f"agent {agent}: bad sample on {label}: {exc}", agent=agent) \
+                from None
+        if values is None:
+            self.tel_hello[h] = True
+            return None
+        k = topics.parse_step_frame_id(frame)
+        expected = self.tel_expected[h]
+        if k is None:
+            raise RunFailure(f"agent {agent}: sample on {label} with frame_id {frame!r}, "
+                             f"expected 'k=<step>'", agent=agent)
+        if k != expected:
+            what = "gap" if k > expected else "duplicate or out-of-order sample"
+            raise RunFailure(f"agent {agent}: {what} on {label}: expected step k={expected}, "
+                             f"found k={k}", kind="sequence", agent=agent, step=expected,
+                             found=k)
+        if stamp != stamp_ns(step_time(k, self.dt)):
+            raise RunFailure(f"agent {agent}: sample k={k} on {label} stamped {stamp} ns, "
+                             f"expected {stamp_ns(step_time(k, self.dt))} ns", agent=agent)
+        return values
+
+    def _on_status(self, msg) -> None:
+        try:
+            data = json.loads(msg.data)
+            kind, agents = data["kind"], [int(i) for i in data["agents"]]
+        except (ValueError, KeyError, TypeError):
+            return
+        agents = [i for i in agents if 1 <= i <= self.N]
+        if not agents:
+            return
+        if kind == "ready":
+            for i in agents:
+                self.ready[i - 1] = True
+        elif kind == "waiting":
+            self.waiting[agents[0]] = list(data.get("missing", []))
+            if "k" in data:
+                self.stalled[agents[0]] = (int(data["k"]), list(data.get("missing", [])))
+        elif kind == "error":
+            agent = int(data.get("agent", agents[0]))
+            if data.get("fault") == "diverged":
+                self.divergences.append((int(data["step"]), agent, data))
+            else:
+                self.errors.append((agent, data))
+
+    def _stdin_reader(self) -> None:
+        for line in sys.stdin:
+            try:
+                self._notes.put(json.loads(line))
+            except ValueError:
+                continue
+        self._notes.put({"kind": "eof"})
+
+    def _check_notes(self, k: int) -> None:
+        """Launcher notes (a lost agent process), agents' error reports, signals."""
+        if self.interrupted:
+            raise KeyboardInterrupt
+        while True:
+            try:
+                note = self._notes.get_nowait()
+            except queue.Empty:
+                break
+            if note.get("kind") == "lost":
+                agents = [int(i) for i in note.get("agents", [])]
+                owed = [self.tel_expected[h] for h, g in enumerate(self.groups)
+                        if set(g) & set(agents)]
+                step = min(owed) if owed else k  # the first sample it never delivered
+                noun = "agent" if len(agents) == 1 else "agents"
+                raise RunFailure(f"{noun} {_ids(agents)} lost at step k={step}: "
+                                 f"{note.get('detail', '')}".rstrip(": "), kind="lost",
+                                 agents=agents, step=step)
+            if note.get("kind") == "eof":  # the launcher is gone
+                raise KeyboardInterrupt
+        if self.errors:
+            agent, data = self.errors[0]
+            raise RunFailure(data.get("message") or f"agent {agent} reported an error",
+                             kind=data.get("fault", "fault"), agent=agent,
+                             step=data.get("step"))
+
+    # -- output ------------------------------------------------------------------------------
+    def emit(self, event: str, **fields) -> None:
+        if self.report:
+            sys.stdout.write(json.dumps({"event": event, **fields}) + "\n")
+            sys.stdout.flush()
+
+    def _control(self, kind: str, **fields) -> None:
+        msg = String()
+        msg.data = json.dumps({"kind": kind, **fields})
+        self.control_pub.publish(msg)
+
+    def _send_w(self, k: int) -> tuple:
+        times = step_times(k, self.dt, self.substeps)
+        w_nodes = np.stack([self.disturbance.sample_all(tau) for tau in times], axis=1)
+        stamp = stamp_ns(step_time(k, self.dt))
+        for pub, wire, index in zip(self.w_pubs, self.w_wires, self.group_index, strict=True):
+            pub.publish(wire.encode(k, stamp, w_nodes[index]))
+        return times, w_nodes
+
+    # -- phases ------------------------------------------------------------------------------
+    def handshake(self) -> float:
+        """Hellos until every agent is ready and every telemetry topic said hello."""
+        start = time.monotonic()
+        next_hello = 0.0
+        while not (all(self.ready) and all(self.tel_hello)):
+            self._check_notes(0)
+            now = time.monotonic()
+            if now - start > self.startup_timeout:
+                missing = [i + 1 for i in range(self.N) if not self.ready[i]]
+                silent = [g[0] for h, g in enumerate(self.groups) if not self.tel_hello[h]]
+                what = (f"no 'ready' from agents {_ids(missing)}" if missing else
+                        f"no telemetry hello from agents {_ids(silent)}")
+                host = next((g for g in self.groups if missing and missing[0] in g), None)
+                if host is not None and self.waiting.get(host[0]):
+                    what += (f" (agent {missing[0]} has no hello on "
+                             f"{', '.join(self.waiting[host[0]][:5])})")
+                elif missing:
+                    what += f" (agent {missing[0]} never reported)"
+                raise RunFailure(f"startup: {what} after {self.startup_timeout:g} s",
+                                 kind="startup", agents=missing or silent)
+            if now >= next_hello:
+                for pub, wire in zip(self.w_pubs, self.w_wires, strict=True):
+                    pub.publish(wire.hello())
+                self._control("hello")
+                next_hello = now + self.hello_period
+            self.inbox.poll(min(self.hello_period, 0.05))
+        return time.monotonic() - start
+
+    def run(self) -> int:
+        bag = None
+        acc = SummaryAccumulator(n_agents=self.N, protocol=self.design.kind, steps=self.steps,
+                                 dt=self.dt, d=self.design.d, delta=self.design.delta)
+        last = {"k": -1, "telemetry": None}
+        wall0 = [time.perf_counter()]
+        status, reason, code = "ok", None, EXIT_OK
+
+        def summary():
+            tel = last["telemetry"]
+            if tel is None:
+                rho = [float("nan")] * self.N
+                alpha = None if self.design.kind != "collaborative" else [float("nan")] * self.N
+            else:
+                rho = tel["rho"]
+                alpha = tel.get("alpha")
+            return acc.summary(rho_final=rho, alpha_final=alpha, t_final=self.steps * self.dt,
+                               wall_s=time.perf_counter() - wall0[0])
+
+        try:
+            if self.out:
+                try:
+                    from deltasync_ros.bag import BagWriter
+                except ImportError:
+                    raise RunFailure("--out: the bag writer (deltasync_ros.bag) is not available",
+                                     kind="input") from None
+                bag = BagWriter.for_run(self.out, self.scenario, self.design, engine="ros2",
+                                        t_final=self.steps * self.dt,
+                                        extra_metadata={"run_id": self.run_id})
+            if self.watch_stdin:
+                threading.Thread(target=self._stdin_reader, daemon=True).start()
+            startup = self.handshake()
+            self._control("start", steps=self.steps)
+            wall0[0] = time.perf_counter()
+            self.emit("started", handshake_s=startup, steps=self.steps)
+            self._lockstep(bag, acc, last, wall0[0])
+        except RunFailure as failure:
+            status, reason, code = "failed", str(failure), EXIT_FAILED
+            if failure.kind == "input":
+                code = EXIT_INPUT
+            if bag is not None:
+                bag.event(max(last["k"], 0) * self.dt, failure.kind, reason=reason,
+                          **_jsonable(failure.fields))
+        except KeyboardInterrupt:
+            status, reason, code = "interrupted", "interrupted (SIGINT/SIGTERM)", EXIT_INTERRUPTED
+        except InputError as exc:  # e.g. a bag that cannot hold this many agents
+            status, reason, code = "failed", str(exc), EXIT_INPUT
+        except Exception as exc:  # a bug: still finalize the bag, say what happened
+            status, reason, code = "failed", f"supervisor: {type(exc).__name__}: {exc}", 1
+        result = summary()
+        try:
+            if bag is not None:
+                bag.close(result, status=status, reason=reason)
+        finally:
+            self.emit("result", status=status, reason=reason, exit=code,
+                      summary=_jsonable(result))
+            if not self.report:
+                print(json.dumps({"status": status, "reason": reason, **_jsonable(result)}))
+            try:  # agents exit on stop; make sure it left before this node goes
+                self._control("stop", status=status)
+                self.control_pub.wait_for_all_acked(Duration(seconds=1.0))
+            except Exception:
+                pass
+        return code
+
+    def _lockstep(self, bag, acc, last, wall0) -> None:
+        steps, window, dt = self.steps, self.window, self.dt
+        sent = {}  # k -> (times, w_nodes), until logged
+        for k in range(min(window, steps)):
+            sent[k] = self._send_w(k)
+        next_k = 0
+        last_progress = time.monotonic()
+        last_emit = 0.0
+        diverged_at = None
+        while next_k <= steps:
+            self.inbox.poll(0.1)
+            self._check_notes(next_k)
+            advanced = False
+            while True:
+                slot = self.pending.get(next_k)
+                if slot is None or slot[1] < len(self.groups):
+                    break
+                del self.pending[next_k]
+                telemetry, outputs = unpack_telemetry(self.fields, slot[0], self.output_names)
+                acc.update(next_k, telemetry)
+                t = step_time(next_k, dt)
+                if bag is not None:
+                    bag.sample(next_k, t, outputs, telemetry)
+                    if next_k < steps:
+                        times, w_nodes = sent.pop(next_k)
+                        bag.disturbance(next_k, times, w_nodes)
+                else:
+                    sent.pop(next_k, None)
+                last["k"], last["telemetry"] = next_k, telemetry
+                ahead = next_k + window
+                if ahead < steps:
+                    sent[ahead] = self._send_w(ahead)
+                next_k += 1
+                advanced = True
+            now = time.monotonic()
+            if advanced:
+                last_progress = now
+                if now - last_emit >= PROGRESS_INTERVAL_S or next_k > steps:
+                    last_emit = now
+                    self.emit("progress", k=next_k - 1, steps=steps,
+                              wall=time.perf_counter() - wall0)
+                continue
+            if bag is not None:
+                bag.poll()  # a stall must not keep the open chunk unflushed
+            if self.divergences:
+                first = min(d[0] for d in self.divergences)
+                if next_k >= first:  # every sample before the divergence is in
+                    diverged_at = diverged_at or now
+                    if now - diverged_at >= DIVERGENCE_GRACE_S:
+                        step, agent, data = min(self.divergences, key=lambda d: (d[0], d[1]))
+                        raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
+                                         f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
+                                         kind="diverged", agent=agent, step=step)
+            if now - last_progress > self.progress_timeout:
+                behind = [g for h, g in enumerate(self.groups) if self.tel_expected[h] <= next_k]
+                missing = [i for g in behind for i in g]
+                why = "hung or lost"
+                for group in behind:
+                    if group[0] in self.stalled and self.stalled[group[0]][1]:
+                        k, inputs = self.stalled[group[0]]
+                        why = (f"agents {_ids(group)} wait at k={k} for "
+                               f"{', '.join(inputs[:3])}")
+                        break
+                raise RunFailure(f"no progress for {self.progress_timeout:g} s at step "
+                                 f"k={next_k}: no telemetry from agents {_ids(missing)} "
+                                 f"({why})", kind="timeout", agents=missing, step=next_k)
+
+
+def parse_groups(text: str, n_agents: int) -> list:
+    """The agents of each agent process: "1,2,3;4,5" -> [[1, 2, 3], [4, 5]]; "" -> one each.
+
+    The groups must partition 1..N: they name the batched w and telemetry topics."""
+    if not text.strip():
+        return [[i] for i in range(1, n_agents + 1)]
+    try:
+        groups = [sorted(int(i) for i in part.split(",")) for part in text.split(";")]
+    except ValueError:
+        raise ParameterError(f"supervisor: groups: expected ids like 1,2;3,4, found {text!r}") \
+            from None
+    flat = sorted(i for g in groups for i in g)
+    if flat != list(range(1, n_agents + 1)):
+        raise ParameterError(f"supervisor: groups: expected a partition of 1..{n_agents}, found "
+                             f"{text!r}")
+    return groups
+
+
+def _ids(ids) -> str:
+    ids = list(ids)
+    shown = ", ".join(str(i) for i in ids[:10])
+    return shown + (f" (+{len(ids) - 10} more)" if len(ids) > 10 else "")
+
+
+def _jsonable(value):
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def main(args=None) -> int:
+    """Console script ``supervisor_node``."""
+    argv = list(sys.argv if args is None else args)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    node = None
+
+    def interrupt(signum, frame):
+        if node is None:
+            raise KeyboardInterrupt
+        node.interrupted = True
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        node = SupervisorNode()
+        return node.run()
+    except InputError as exc:
+        print(f"supervisor_node: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    finally:
+        if node is not None:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,318 @@
+"""The distributed ROS 2 runtime (``deltasync launch``) against the reference engine.
+
+A launch must log, bit for bit, what ``run_lockstep`` computes in-process: zeta_i, ||zeta_i||,
+rho_i (and alpha_i, ||C zeta~_i||, x_hat_i), y_i and the injected w_i at every step, and the
+same summary. The per-step values are read back from the run's bag. Faults (a lost agent, a
+gap, a duplicate, a hung agent, SIGINT) must end the run with the documented exit code, a
+message naming the agent and step, and a finalized bag.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import REPO
+
+from deltasync_ros.bag import read_bag
+from deltasync_ros.cli.common import load_and_design
+from deltasync_ros.engine.reference import run_lockstep
+
+TIMING_KEYS = {"wall_s", "steps_per_s"}
+
+TWO_ROOTS = """\
+name: edges_two_roots
+model:
+  A: [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]]
+  B: [[0], [1], [0], [1]]
+  C: [[1, 0, 0, 0], [0, 1, 0, 0]]
+  E: [[0], [1], [0], [1]]
+protocol:
+  kind: noncollaborative
+  d: 0.5
+  S: [[1, 0, 0, 0], [0, 1, 0, -1], [0, 0, 1, 0], [0, 1, 0, 0]]
+  T: [[1, 0], [0, 1]]
+  H1: [[-1], [0], [-1]]
+graph:                     # agents 1 and 2 are roots (no in-neighbours), weights != 1
+  kind: edges
+  n: 4
+  edges: [[1, 3, 0.5], [2, 3, 2.0], [3, 4, 1.5]]
+disturbance:
+  kind: sawtooth
+simulation:
+  t_final: 1.0
+  dt: 0.01
+  seed: 3
+"""
+
+
+class Recorder:
+    """A run_lockstep sink keeping every sample and every injected w (copies)."""
+
+    def __init__(self):
+        self.outputs, self.telemetry, self.w = [], [], []
+
+    def sample(self, k, t, outputs, telemetry):
+        self.outputs.append({name: np.array(v) for name, v in outputs.items()})
+        self.telemetry.append({name: np.array(v) for name, v in telemetry.items()})
+
+    def disturbance(self, k, times, w_nodes):
+        self.w.append(np.array(w_nodes))
+
+    def series(self, name: str) -> np.ndarray:
+        if name == "w":
+            w = np.stack(self.w)
+            return w.reshape(w.shape[0], w.shape[1], -1)
+        source = self.outputs if name in self.outputs[0] else self.telemetry
+        return np.stack([sample[name] for sample in source])
+
+
+def reference(path: str, t_final: float):
+    scenario, design = load_and_design(path, "test")
+    recorder = Recorder()
+    result = run_lockstep(scenario, design, t_final=t_final, sink=recorder)
+    assert result.failure is None
+    return result, recorder
+
+
+def assert_bag_matches(bag_path: str, recorder: Recorder, steps: int, *, upto: int | None = None):
+    """Every signal of the bag equals the reference, bit for bit, over samples 0..upto."""
+    bag = read_bag(bag_path)
+    assert bag.finished and not bag.problems, bag.problems
+    last = steps if upto is None else upto
+    assert bag.complete_step >= last
+    expected_signals = {"y", "zeta", "zeta_norm", "rho", "w"}
+    if "alpha" in recorder.telemetry[0]:
+        expected_signals |= {"xhat", "alpha", "czeta_tilde_norm"}
+    assert set(bag.signals) == expected_signals
+    for name, data in bag.signals.items():
+        want = recorder.series(name)
+        rows = min(last + 1, len(want)) if name != "w" else min(last, len(want))
+        got = data.values[:rows]
+        assert got.shape == want[:rows].shape, name
+        assert np.array_equal(got, want[:rows]), f"{name} differs from run_lockstep"
+    return bag
+
+
+def assert_summary_matches(summary: dict, expected: dict) -> None:
+    for key, value in expected.items():
+        if key not in TIMING_KEYS:
+            assert summary[key] == value, key
+
+
+# --- the wire format -----------------------------------------------------------------------
+def test_wire_encoding_is_rclpy_serialization():
+    """Our JointState bytes deserialize with rclpy, and we read rclpy's (padding aside)."""
+    from rclpy.serialization import deserialize_message, serialize_message
+    from sensor_msgs.msg import JointState
+
+    from deltasync_ros.ros.qos import JointStateWire, stamp_ns
+
+    rng = np.random.default_rng(0)
+    for _trial in range(300):
+        names = [f"n{j}" * int(rng.integers(1, 4)) for j in range(int(rng.integers(1, 9)))]
+        k = int(rng.integers(0, 10 ** int(rng.integers(1, 8))))
+        stamp = stamp_ns(k * 0.01)
+        values = rng.standard_normal(len(names)) * 10.0 ** rng.integers(-300, 300)
+        wire = JointStateWire(names)
+        data = wire.encode(k, stamp, values)
+        msg = deserialize_message(data, JointState)
+        assert msg.header.frame_id == f"k={k}" and list(msg.name) == names
+        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp, 10**9)
+        assert np.array_equal(np.array(msg.position), values)
+        assert np.array_equal(wire.take_step(data, k, stamp), values)
+        assert wire.take_step(data, k + 1, stamp) is None
+        frame, got_stamp, got = wire.decode(serialize_message(msg))
+        assert (frame, got_stamp) == (f"k={k}", stamp) and np.array_equal(got, values)
+        hello = deserialize_message(wire.hello(), JointState)
+        assert hello.header.frame_id == "hello" and list(hello.name) == names
+        assert wire.decode(wire.hello())[2] is None
+
+
+# --- equality with the reference engine ----------------------------------------------------
+@pytest.mark.parametrize("stem, t_final, options", [
+    # one agent per process: 5 agent processes and the supervisor
+    ("noncollab_vicsek_n5", 1.0, ["--agents-per-process", "1"]),
+    # the default layout (agents grouped one process per core)
+    ("collab_vicsek_n5", 1.0, []),
+    # grouped unevenly (7, 7, 7, 4), in-neighbours inside and across processes
+    ("noncollab_vicsek_n25", 0.5, ["--agents-per-process", "7"]),
+])
+def test_launch_equals_reference(ros_runner, paper, tmp_path, stem, t_final, options):
+    path = paper(stem)
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--t-final", t_final, "--json", "--out", bag_path,
+                               *options)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)  # --json: nothing but the JSON on stdout
+    expected, recorder = reference(path, t_final)
+    assert_summary_matches(summary, expected.summary)
+    assert summary["ros"]["status"] == "ok"
+    if options:
+        assert summary["ros"]["agents_per_process"] == int(options[1])
+    bag = assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    assert bag.status == "ok" and bag.metadata["engine"] == "ros2"
+    assert bag.stored["summary"]["rho_final"] == expected.summary["rho_final"]
+
+
+def test_two_roots_weighted_edges(ros_runner, tmp_path):
+    """A graph with two roots and weights != 1, grouped 3 + 1 (roots share a process)."""
+    path = tmp_path / "two_roots.yaml"
+    path.write_text(TWO_ROOTS)
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--json", "--out", bag_path, "--agents-per-process", "3")
+    assert result.returncode == 0, result.stderr
+    expected, recorder = reference(str(path), None)
+    assert_summary_matches(json.loads(result.stdout), expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+
+
+def test_concurrent_runs_are_isolated(ros_runner, paper, tmp_path):
+    """Two runs of the same scenario at once: separate domains, both exact."""
+    path = paper("noncollab_vicsek_n5")
+    procs = [ros_runner.start(*ros_runner.command("launch", path, "--t-final", "0.5", "--json",
+                                                   "--agents-per-process", "1", "--out",
+                                                   tmp_path / f"run{i}.mcap"))
+             for i in range(2)]
+    outputs = [proc.communicate(timeout=120) for proc in procs]
+    assert [proc.returncode for proc in procs] == [0, 0], [err for _out, err in outputs]
+    summaries = [json.loads(out) for out, _err in outputs]
+    assert summaries[0]["ros"]["domain_id"] != summaries[1]["ros"]["domain_id"]
+    assert summaries[0]["ros"]["run_id"] != summaries[1]["ros"]["run_id"]
+    expected, recorder = reference(path, 0.5)
+    for i, summary in enumerate(summaries):
+        assert_summary_matches(summary, expected.summary)
+        assert_bag_matches(tmp_path / f"run{i}.mcap", recorder, expected.summary["steps"])
+
+
+# --- faults --------------------------------------------------------------------------------
+@pytest.mark.parametrize("fault, message, transport", [
+    ("3:crash@30", "agent 3 lost at step k=30", "udp"),
+    # a killed process leaves its shared memory: the launcher removes it (fixture checks)
+    ("3:crash@30", "agent 3 lost at step k=30", "shm"),
+    ("1:drop@20", "gap on agent_1/y: expected step k=20, found k=21", "udp"),
+    ("1:duplicate@20", "duplicate or out-of-order sample on agent_1/y: expected step k=21, "
+                       "found k=20", "udp"),
+    ("2:hang@15", "no progress for 2 s at step k=15: no telemetry from agents 2", "udp"),
+])
+def test_fault_fails_the_run_and_finalizes_the_bag(ros_runner, paper, tmp_path, fault, message,
+                                                   transport):
+    path = paper("noncollab_vicsek_n5")
+    bag_path = tmp_path / "run.mcap"
+    timeout = "2" if "hang" in fault else "10"  # only the hung agent waits for it
+    result = ros_runner.launch(path, "--t-final", "1", "--out", bag_path,
+                               "--agents-per-process", "1", "--progress-timeout", timeout,
+                               "--inject-fault", fault, "--transport", transport)
+    assert result.returncode == 1, result.stderr
+    last_line = result.stderr.strip().splitlines()[-1]
+    assert last_line.startswith("deltasync launch: run failed: ")
+    assert message in last_line
+    bag = read_bag(bag_path)
+    assert bag.finished and bag.status == "failed" and message in bag.reason
+    step = int(fault.split("@")[1])
+    assert 0 <= bag.complete_step <= step
+    _expected, recorder = reference(path, 1.0)
+    assert_bag_matches(bag_path, recorder, 100, upto=bag.complete_step)
+
+
+def test_divergence_is_reported_like_the_reference(ros_runner, paper, tmp_path):
+    """dt = 0.2 makes agent 4 diverge at t = 30: same message, summary and log as simulate."""
+    text = open(paper("noncollab_vicsek_n5"), encoding="utf-8").read()
+    path = tmp_path / "diverging.yaml"
+    path.write_text(text.replace("dt: 0.01", "dt: 0.2").replace("t_final: 100.0",
+                                                                "t_final: 200.0"))
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--json", "--out", bag_path)
+    assert result.returncode == 1, result.stderr
+    scenario, design = load_and_design(str(path), "test")
+    recorder = Recorder()
+    expected = run_lockstep(scenario, design, sink=recorder)
+    assert expected.failure is not None
+    assert result.stderr.strip().splitlines()[-1] == \
+        f"deltasync launch: run failed: {expected.failure}"
+    assert_summary_matches(json.loads(result.stdout), expected.summary)
+    bag = assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    assert bag.status == "failed" and bag.reason == str(expected.failure)
+    assert bag.complete_step == expected.summary["steps"]
+
+
+def test_sigint_interrupts_and_finalizes_the_bag(ros_runner, paper, tmp_path):
+    bag_path = tmp_path / "run.mcap"
+    proc = ros_runner.start(*ros_runner.command("launch", paper("noncollab_vicsek_n5"),
+                                                "--t-final", "1000", "--out", bag_path))
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.5)
+        if bag_path.exists() and bag_path.stat().st_size > 100_000:  # running for a while
+            break
+    assert proc.poll() is None, proc.communicate()
+    proc.send_signal(signal.SIGINT)
+    _out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert err.strip().splitlines()[-1] == "deltasync launch: interrupted"
+    bag = read_bag(bag_path)
+    assert bag.finished and bag.status == "interrupted" and bag.complete_step > 0
+
+
+# --- bad input -------------------------------------------------------------------------------
+@pytest.mark.parametrize("args, message", [
+    (["/no/such/scenario.yaml"], "no such scenario file"),
+    (["{paper}", "--agents-per-process", "0"], "--agents-per-process"),
+    (["{paper}", "--t-final", "-1"], "--t-final"),
+    (["{paper}", "--out", "/no/such/folder/run.mcap"], "--out"),
+])
+def test_bad_input_exits_2(ros_runner, paper, args, message):
+    args = [a.format(paper=paper("noncollab_vicsek_n5")) for a in args]
+    result = ros_runner.launch(*args)
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert lines[-1].startswith("deltasync launch: error: ") and message in lines[-1]
+    assert result.stdout == ""
+
+
+@pytest.mark.parametrize("params, message", [
+    (["-p", "agent_id:=0"], "agent_id: expected an integer >= 1"),
+    (["-p", "agent_id:=2", "-p", "neighbours:=[1]", "-p", "weights:=[1.0,2.0]"],
+     "weights: expected one per neighbour"),
+    (["-p", "agent_id:=2", "-p", "neighbours:=[1]", "-p", "weights:=[-1.0]"],
+     "weights: expected finite a_ij > 0"),
+    (["-p", "agent_id:=9"], "agent id 9 out of range 1..5"),
+    (["-p", "agent_id:=2", "-p", "speed:=1"], "unknown parameter 'speed'"),
+])
+def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
+    from deltasync_ros.launcher import DomainLock
+
+    cmd = [sys.executable, "-m", "deltasync_ros.ros.agent_node", "--ros-args",
+           "-p", f"scenario:={paper('noncollab_vicsek_n5')}", *params]
+    domain = DomainLock()  # a domain of its own, as a launch would have
+    try:
+        env = dict(ros_runner.env, ROS_DOMAIN_ID=str(domain.domain_id),
+                   ROS_AUTOMATIC_DISCOVERY_RANGE="LOCALHOST", FASTDDS_BUILTIN_TRANSPORTS="UDPv4")
+        result = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60,
+                                cwd=REPO)
+    finally:
+        domain.release()
+    assert result.returncode == 2
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("agent_node: error: ") and message in lines[0]
+
+
+def test_launcher_plans_processes():
+    from deltasync_ros.errors import InputError
+    from deltasync_ros.launcher import grouping_threshold, plan_hosts
+
+    cores = grouping_threshold()
+    assert plan_hosts(5, 1) == [[1], [2], [3], [4], [5]]
+    assert plan_hosts(25, 7) == [list(range(1, 8)), list(range(8, 15)), list(range(15, 22)),
+                                 list(range(22, 26))]
+    assert len(plan_hosts(121)) <= cores < 100
+    assert sorted(i for group in plan_hosts(121) for i in group) == list(range(1, 122))
+    with pytest.raises(InputError, match="DDS participants"):
+        plan_hosts(121, 1)  # 122 participants: Fast DDS would fail
+    assert os.path.isdir(REPO)
