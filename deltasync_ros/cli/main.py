@@ -16,7 +16,7 @@ EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from deltasync_ros.cli import design, simulate
+    from deltasync_ros.cli import design, inspect, launch, simulate
 
     parser = argparse.ArgumentParser(
         prog="deltasync",
@@ -24,13 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"deltasync {__version__}")
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
-    for module in (design, simulate):
-        module.add_parser(verbs)
-    for name in ("launch", "inspect"):
-        try:
-            module = __import__(f"deltasync_ros.cli.{name}", fromlist=["add_parser"])
-        except ImportError:
-            continue
+    for module in (design, simulate, launch, inspect):  # launch imports rclpy only when run
         module.add_parser(verbs)
     return parser
 

@@ -316,3 +316,82 @@ def test_launcher_plans_processes():
     with pytest.raises(InputError, match="DDS participants"):
         plan_hosts(121, 1)  # 122 participants: Fast DDS would fail
     assert os.path.isdir(REPO)
+
+
+# --- issue 5: an independent reader on a bag from a real ROS run ---------------------------
+def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner, paper,
+                                                                       tmp_path):
+    """rosbags (no code shared with our writer) reads every message of a launch bag; the values
+    equal the reference engine bit for bit and rebuild what ``inspect --json`` reports."""
+    from pathlib import Path
+
+    from rosbags.highlevel import AnyReader
+
+    from deltasync_ros import topics as T
+    from deltasync_ros.metrics import SummaryAccumulator
+
+    path = paper("collab_vicsek_n5")
+    bag_path = tmp_path / "ros.mcap"
+    run = ros_runner.launch(path, "--t-final", "1.0", "--out", bag_path, "--json")
+    assert run.returncode == 0, run.stderr
+    inspected = subprocess.run(
+        [sys.executable, "-m", "deltasync_ros.cli.main", "inspect", str(bag_path), "--json"],
+        capture_output=True, text=True, cwd=REPO)
+    assert inspected.returncode == 0, inspected.stderr
+    summary = json.loads(inspected.stdout)
+    result, recorder = reference(path, 1.0)
+    got = {}
+    with AnyReader([Path(bag_path)]) as reader:
+        for connection, timestamp, raw in reader.messages():
+            msg = reader.deserialize(raw, connection.msgtype)
+            got.setdefault(connection.topic, []).append((timestamp, msg))
+    assert sum(len(v) for v in got.values()) == sum(summary["topics"].values())
+    n_agents, steps = 5, 100
+
+    def series(i, name, key):
+        return np.array([getattr(m, key) for _, m in got[T.recorded_topic(i, name)]])
+
+    acc = SummaryAccumulator(n_agents=n_agents, protocol="collaborative", steps=steps,
+                             dt=0.01, d=summary["d"], delta=summary["delta"])
+    zeta_norm = np.stack([series(i, "zeta_norm", "data") for i in range(1, 6)], axis=1)
+    czeta = np.stack([series(i, "czeta_tilde_norm", "data") for i in range(1, 6)], axis=1)
+    for k in range(steps + 1):
+        acc.update(k, {"zeta_norm": zeta_norm[k], "czeta_tilde_norm": czeta[k]})
+    rho = np.stack([series(i, "rho", "data") for i in range(1, 6)], axis=1)
+    alpha = np.stack([series(i, "alpha", "data") for i in range(1, 6)], axis=1)
+    rebuilt = acc.summary(rho_final=rho[-1], alpha_final=alpha[-1], t_final=1.0, wall_s=1.0)
+    for key in ("max_zeta_tail", "max_czeta_tilde_tail", "coherent_after", "rho_final",
+                "alpha_final", "steps", "coherent"):
+        assert rebuilt[key] == summary[key], key
+    assert np.array_equal(zeta_norm, recorder.series("zeta_norm"))
+    assert np.array_equal(rho, recorder.series("rho"))
+    assert np.array_equal(alpha, recorder.series("alpha"))
+    for i in range(1, 6):
+        assert np.array_equal(series(i, "zeta", "position"), recorder.series("zeta")[:, i - 1])
+        assert np.array_equal(series(i, "w", "position"), recorder.series("w")[:, i - 1])
+    assert result.summary["rho_final"] == summary["rho_final"]
+
+
+def test_simulate_and_launch_bags_have_identical_payloads(ros_runner, paper, tmp_path):
+    """One format: every recorded message (events aside) is the same bytes from both engines."""
+    from mcap.reader import make_reader
+
+    from deltasync_ros import topics as T
+
+    path = paper("noncollab_vicsek_n5")
+    ros_bag, sim_bag = tmp_path / "ros.mcap", tmp_path / "sim.mcap"
+    assert ros_runner.launch(path, "--t-final", "0.5", "--out", ros_bag).returncode == 0
+    sim = subprocess.run([sys.executable, "-m", "deltasync_ros.cli.main", "simulate", path,
+                          "--t-final", "0.5", "--out", str(sim_bag)], capture_output=True,
+                         text=True, cwd=REPO)
+    assert sim.returncode == 0, sim.stderr
+
+    def payloads(bag):
+        with open(bag, "rb") as handle:
+            return sorted((channel.topic, message.log_time, message.data)
+                          for _, channel, message in make_reader(handle).iter_messages()
+                          if channel.topic != T.EVENTS_TOPIC)
+
+    ros, simulated = payloads(ros_bag), payloads(sim_bag)
+    assert len(ros) == 5 * (5 * 51 - 1)  # y, zeta, zeta_norm, rho at 51 samples, w at 50 steps
+    assert ros == simulated
