@@ -509,6 +509,9 @@ class Launch:
                     self.progress(int(event["k"]), steps, float(event["wall"]))
                 elif kind == "result":
                     result = event
+                elif kind == "intrusion":  # a foreign writer's samples were dropped
+                    print(f"deltasync launch: warning: {event.get('message')}",
+                          file=sys.stderr, flush=True)
             now = time.monotonic()
             if now >= next_rss:
                 everyone = [supervisor] + hosts

@@ -68,7 +68,9 @@ from deltasync_ros.ros.qos import (
     Inbox,
     JointStateWire,
     WireError,
+    own_writer_gid,
     pack_telemetry,
+    publisher_gid,
     stamp_ns,
     telemetry_fields,
 )
@@ -213,13 +215,22 @@ def parse_fault(text: str, where: str = "fault"):
 class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
-    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello")
+    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "gid", "early",
+                 "intruders")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
         self.listeners, self.label, self.wire = list(listeners), label, wire
         self.expected = 0
         self.queue = deque()
         self.hello = False
+        # the legitimate writer's GID, from "start" (ANY_WRITER: not known, not filtered);
+        # None before the start: step samples wait in ``early`` until it is known
+        self.gid = None
+        self.early = []
+        self.intruders = {}  # foreign GID -> samples dropped
+
+
+ANY_WRITER = b""
 
 
 class AgentFault(Exception):
@@ -315,6 +326,15 @@ class AgentHost:
         lead = self.nodes[0]  # owns the per-process endpoints
         self.telemetry_pub = lead.create_publisher(
             JointState, topics.group_telemetry_topic(self.ids), EXCHANGE)
+        # our writers' GIDs, announced in "ready": the supervisor hands every reader the GID of
+        # its legitimate writer in "start", and samples of any other writer are dropped
+        self.writers = {}
+        for node, pubs in zip(self.nodes, self.out_pubs, strict=True):
+            for name, pub in pubs.items():
+                self.writers[topic_of[name](node.agent_id)] = own_writer_gid(node, pub)
+        self.writers[topics.group_telemetry_topic(self.ids)] = own_writer_gid(
+            lead, self.telemetry_pub)
+        self.writers = {label: gid for label, gid in self.writers.items() if gid is not None}
         self.status_pub = lead.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
         # one subscription per in-neighbour topic; slots[name][a][s] is the input of slot s
         self.inputs = {}
@@ -328,7 +348,8 @@ class AgentHost:
                         entry = _Input([], topic_of[name](j), self.wires[name])
                         sub = node.create_subscription(JointState, entry.label, unused,
                                                        EXCHANGE, raw=True)
-                        self.inbox.add(sub, self._sample_handler(entry), raw=True)
+                        self.inbox.add(sub, self._sample_handler(entry), raw=True,
+                                       with_info=True)
                         self.inputs[(name, j)] = entry
                     entry.listeners.append(node.agent_id)
                     row.append(entry)
@@ -336,7 +357,7 @@ class AgentHost:
         self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
         sub = lead.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
                                        raw=True)
-        self.inbox.add(sub, self._sample_handler(self.w_input), raw=True)
+        self.inbox.add(sub, self._sample_handler(self.w_input), raw=True, with_info=True)
         control = lead.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
         self.inbox.add(control, self._on_control, raw=False)
 
@@ -344,7 +365,17 @@ class AgentHost:
         dt = self.dt
         wire = entry.wire
 
-        def handle(buf):
+        def handle(buf, info):
+            gid = publisher_gid(info)
+            if entry.gid is None:  # before the start: only hellos count, step samples wait
+                if self._is_hello(entry, buf):
+                    entry.hello = True
+                else:
+                    entry.early.append((buf, gid))
+                return
+            if entry.gid and gid != entry.gid:
+                self._intrusion(entry, gid)
+                return
             k = entry.expected
             values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
             if values is None:  # a hello, or a fault: the slow path says which
@@ -356,6 +387,38 @@ class AgentHost:
             entry.queue.append(values)
 
         return handle
+
+    @staticmethod
+    def _is_hello(entry: _Input, buf) -> bool:
+        try:
+            return entry.wire.decode(buf)[2] is None
+        except (WireError, ValueError, struct.error):
+            return False
+
+    def _intrusion(self, entry: _Input, gid) -> None:
+        """A sample from a writer that is not this topic's legitimate one: dropped, logged."""
+        key = gid.hex() if gid else "unknown"
+        count = entry.intruders.get(key, 0) + 1
+        entry.intruders[key] = count
+        if count == 1:  # the first sample of each foreign writer (later ones are only counted)
+            me = entry.listeners[0]
+            print(f"agent_node: warning: agent {me}: dropped a sample on {entry.label} from a "
+                  f"foreign publisher (gid {key}, expected {entry.gid.hex()})",
+                  file=sys.stderr, flush=True)
+            self._status("intrusion", agents=[me], topic=entry.label, gid=key,
+                         expected=entry.gid.hex(), k=entry.expected)
+
+    def _set_writers(self, writers: dict) -> None:
+        """The legitimate writers' GIDs (from "start"); replay the samples that came early."""
+        for entry in list(self.inputs.values()) + [self.w_input]:
+            try:
+                entry.gid = bytes.fromhex(writers[entry.label])
+            except (KeyError, TypeError, ValueError):
+                entry.gid = ANY_WRITER
+            handler = self._sample_handler(entry)
+            early, entry.early = entry.early, []
+            for buf, gid in early:
+                handler(buf, {"publisher_gid": None if gid is None else {"data": gid}})
 
     def _check_sample(self, entry: _Input, buf):
         """The values of a sample that is not the expected one byte for byte, None for a hello;
@@ -397,6 +460,8 @@ class AgentHost:
             if int(data.get("steps", self.steps)) != self.steps:
                 raise AgentFault(self.ids[0], "config", f"agents {self._id_text()}: the "
                                  f"supervisor runs {data['steps']} steps, these {self.steps}")
+            if not self.started:
+                self._set_writers(data.get("writers") or {})
             self.started = True
         elif kind == "stop":
             self.stopped = data
@@ -439,7 +504,7 @@ class AgentHost:
             if not ready:
                 missing = self._missing()
                 if not missing:
-                    self._status("ready")
+                    self._status("ready", writers=self.writers)
                     ready = True
                 elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
                     self._status("waiting", missing=missing)

@@ -236,8 +236,14 @@ class Inbox:
         self._entries = []  # (subscription handle, msg type, raw, handler)
         self._wait_set = None
 
-    def add(self, subscription, handler, raw: bool) -> None:
-        """Route samples of ``subscription`` (created with any callback; never spun) to handler."""
+    def add(self, subscription, handler, raw: bool, with_info: bool = False) -> None:
+        """Route samples of ``subscription`` (created with any callback; never spun) to handler;
+        with_info: handler(sample, message_info) (the info carries the publisher_gid)."""
+        if not with_info:
+            plain = handler
+
+            def handler(sample, _info):
+                plain(sample)
         self._entries.append((subscription.handle, subscription.msg_type, raw, handler))
         self._wait_set = None
 
@@ -262,10 +268,27 @@ class Inbox:
                 taken = handle.take_message(msg_type, raw)
                 if taken is None:
                     break
-                handler(taken[0])
+                handler(taken[0], taken[1])
                 delivered += 1
         return delivered
 
     def drain(self) -> int:
         """Deliver what is ready now, without waiting."""
         return self.poll(0.0)
+
+
+def publisher_gid(info) -> bytes | None:
+    """The writer's GID (bytes) from a take's message info, None when the RMW gives none."""
+    gid = info.get("publisher_gid") if info else None
+    return None if gid is None else bytes(gid["data"])
+
+
+def own_writer_gid(node, publisher) -> str | None:
+    """Hex GID of ``publisher`` (created by ``node``), from the graph: the one writer on its topic
+    with this node's name and namespace. None when it is not exactly one (not filtered then).
+
+    Called right after the publisher is created, when the local graph knows it already."""
+    found = [info for info in node.get_publishers_info_by_topic(publisher.topic_name)
+             if info.node_name == node.get_name()
+             and info.node_namespace == node.get_namespace()]
+    return bytes(found[0].endpoint_gid).hex() if len(found) == 1 else None

@@ -51,6 +51,8 @@ from deltasync_ros.ros.qos import (
     Inbox,
     JointStateWire,
     WireError,
+    own_writer_gid,
+    publisher_gid,
     stamp_ns,
     telemetry_fields,
     unpack_telemetry,
@@ -145,10 +147,20 @@ class SupervisorNode(Node):
         self.control_pub = self.create_publisher(String, topics.CONTROL_TOPIC, LATCHED)
         self.tel_expected = [0] * len(self.groups)
         self.tel_hello = [False] * len(self.groups)
+        # legitimate writers' GIDs (hex) by topic: ours, and the agents' from their "ready";
+        # sent in "start" (readers drop samples of any other writer: intrusions)
+        self.writers = {}
+        for group, pub in zip(self.groups, self.w_pubs, strict=True):
+            gid = own_writer_gid(self, pub)
+            if gid is not None:
+                self.writers[topics.group_disturbance_topic(group)] = gid
+        self.tel_gids = [None] * len(self.groups)  # bytes once started (b"": not filtered)
+        self.intrusions = []  # the intrusion reports (dicts), in arrival order
+        self.bag = None
         for h, group in enumerate(self.groups):
             sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
                                            unused, EXCHANGE, raw=True)
-            self.inbox.add(sub, self._telemetry_handler(h), raw=True)
+            self.inbox.add(sub, self._telemetry_handler(h), raw=True, with_info=True)
         status = self.create_subscription(String, topics.STATUS_TOPIC, unused, LATCHED_READER)
         self.inbox.add(status, self._on_status, raw=False)
         self.ready = [False] * self.N
@@ -165,7 +177,21 @@ class SupervisorNode(Node):
         wire, dt, index = self.telemetry_wires[h], self.dt, self.group_index[h]
         shape = (len(group), self.width)
 
-        def handle(buf):
+        def handle(buf, info):
+            expected_gid = self.tel_gids[h]
+            if expected_gid is None:  # before the start: only hellos are legitimate
+                try:
+                    hello = wire.decode(buf)[2] is None
+                except (WireError, ValueError, struct.error):
+                    hello = False
+                if hello:
+                    self.tel_hello[h] = True
+                else:
+                    self._intrusion(label, publisher_gid(info), None, group[0])
+                return
+            if expected_gid and publisher_gid(info) != expected_gid:
+                self._intrusion(label, publisher_gid(info), expected_gid, group[0])
+                return
             k = self.tel_expected[h]
             values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
             if values is None:
@@ -212,6 +238,34 @@ class SupervisorNode(Node):
                              f"expected {stamp_ns(step_time(k, self.dt))} ns", agent=agent)
         return values
 
+    def _intrusion(self, topic: str, gid, expected, agent: int) -> None:
+        seen = {(r["topic"], r["gid"]) for r in self.intrusions}
+        key = gid.hex() if gid else "unknown"
+        if (topic, key) not in seen:
+            self._record_intrusion({"agents": [agent], "topic": topic, "gid": key,
+                                    "expected": expected.hex() if expected else None,
+                                    "k": self.tel_expected[self.groups.index(
+                                        next(g for g in self.groups if agent in g))],
+                                    "reader": "supervisor"})
+
+    def _record_intrusion(self, report: dict) -> None:
+        """A foreign writer's sample was dropped (by an agent or by us): bag event, launcher."""
+        report = {key: report.get(key) for key in ("agents", "topic", "gid", "expected", "k",
+                                                   "reader")}
+        self.intrusions.append(report)
+        reader = report.get("reader") or f"agent {report['agents'][0]}"
+        message = (f"intrusion: {reader} dropped samples on {report['topic']} from a foreign "
+                   f"publisher (gid {report['gid']})")
+        print(f"supervisor_node: warning: {message}", file=sys.stderr, flush=True)
+        k = report.get("k")
+        if self.bag is not None:
+            try:
+                self.bag.event(step_time(int(k or 0), self.dt), "intrusion", reason=message,
+                               **_jsonable(report))
+            except Exception:
+                pass
+        self.emit("intrusion", message=message, **_jsonable(report))
+
     def _on_status(self, msg) -> None:
         try:
             data = json.loads(msg.data)
@@ -224,6 +278,11 @@ class SupervisorNode(Node):
         if kind == "ready":
             for i in agents:
                 self.ready[i - 1] = True
+            writers = data.get("writers")
+            if isinstance(writers, dict):
+                self.writers.update({str(t): str(g) for t, g in writers.items()})
+        elif kind == "intrusion":
+            self._record_intrusion({**data, "agents": agents})
         elif kind == "waiting":
             self.waiting[agents[0]] = list(data.get("missing", []))
             if "k" in data:
@@ -348,8 +407,12 @@ class SupervisorNode(Node):
                                         extra_metadata={"run_id": self.run_id})
             if self.watch_stdin:
                 threading.Thread(target=self._stdin_reader, daemon=True).start()
+            self.bag = bag
             startup = self.handshake()
-            self._control("start", steps=self.steps)
+            for h, group in enumerate(self.groups):
+                gid = self.writers.get(topics.group_telemetry_topic(group))
+                self.tel_gids[h] = bytes.fromhex(gid) if gid else b""
+            self._control("start", steps=self.steps, writers=self.writers)
             wall0[0] = time.perf_counter()
             self.emit("started", handshake_s=startup, steps=self.steps)
             self._lockstep(bag, acc, last, wall0[0])
@@ -367,6 +430,7 @@ class SupervisorNode(Node):
         except Exception as exc:  # a bug: still finalize the bag, say what happened
             status, reason, code = "failed", f"supervisor: {type(exc).__name__}: {exc}", 1
         result = summary()
+        self.bag = None
         try:
             if bag is not None:
                 bag.close(result, status=status, reason=reason)
