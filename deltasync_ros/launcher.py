@@ -559,6 +559,10 @@ class Launch:
                   "processes": len(hosts) + 1, "agents_per_process": per_process,
                   "startup_s": startup, "peak_rss_bytes": peak}
         if result is None:
+            # the supervisor died without its result: no "stop" will reach the agents, so
+            # interrupt them now rather than after the grace period
+            for child in hosts:
+                self._send(child, signal.SIGTERM)
             code = supervisor.popen.returncode
             tail = _tail(supervisor.log, 1)
             reason = f"the supervisor {_describe_exit(code)}"
