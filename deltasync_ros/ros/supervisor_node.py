@@ -187,10 +187,10 @@ class SupervisorNode(Node):
                 if hello:
                     self.tel_hello[h] = True
                 else:
-                    self._intrusion(label, publisher_gid(info), None, group[0])
+                    self._intrusion(h, publisher_gid(info), None)
                 return
             if expected_gid and publisher_gid(info) != expected_gid:
-                self._intrusion(label, publisher_gid(info), expected_gid, group[0])
+                self._intrusion(h, publisher_gid(info), expected_gid)
                 return
             k = self.tel_expected[h]
             values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
@@ -238,15 +238,15 @@ class SupervisorNode(Node):
                              f"expected {stamp_ns(step_time(k, self.dt))} ns", agent=agent)
         return values
 
-    def _intrusion(self, topic: str, gid, expected, agent: int) -> None:
-        seen = {(r["topic"], r["gid"]) for r in self.intrusions}
+    def _intrusion(self, h: int, gid, expected) -> None:
+        """A telemetry sample of group h from a foreign writer (or a step sample before the
+        start, when only hellos are legitimate): dropped; the first of each writer is logged."""
+        topic = topics.group_telemetry_topic(self.groups[h])
         key = gid.hex() if gid else "unknown"
-        if (topic, key) not in seen:
-            self._record_intrusion({"agents": [agent], "topic": topic, "gid": key,
+        if (topic, key) not in {(r["topic"], r["gid"]) for r in self.intrusions}:
+            self._record_intrusion({"agents": [self.groups[h][0]], "topic": topic, "gid": key,
                                     "expected": expected.hex() if expected else None,
-                                    "k": self.tel_expected[self.groups.index(
-                                        next(g for g in self.groups if agent in g))],
-                                    "reader": "supervisor"})
+                                    "k": self.tel_expected[h], "reader": "supervisor"})
 
     def _record_intrusion(self, report: dict) -> None:
         """A foreign writer's sample was dropped (by an agent or by us): bag event, launcher."""

@@ -90,9 +90,10 @@ def _launch(ros_runner, paper, bag_path, *args):
 # --- 1. a foreign publisher ------------------------------------------------------------------
 def test_foreign_publisher_is_dropped_and_logged(ros_runner, paper, tmp_path):
     """A test-only rclpy node in the run's domain and namespace publishes on agent_1/y (step
-    samples with wrong values, every step number, and hellos): nothing of it enters any agent's
-    computation (the bag equals the reference bit for bit), and the intrusion is logged (bag
-    event naming the topic and the foreign GID, warning on the launcher's stderr)."""
+    samples with wrong values, every step number, and hellos), and on agent_2/telemetry (read
+    by the supervisor): nothing of it enters any agent's computation or the log (the bag equals
+    the reference bit for bit), and the intrusion is logged (bag events naming the topic and the
+    foreign GID, a warning on the launcher's stderr)."""
     import rclpy
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
@@ -113,25 +114,29 @@ def test_foreign_publisher_is_dropped_and_logged(ros_runner, paper, tmp_path):
         node = rclpy.create_node("intruder", context=context, enable_rosout=False,
                                  start_parameter_services=False)
         proc = _launch(ros_runner, paper, bag_path, "--t-final", "3", "--domain-id", domain_id)
-        topic = None
+        found = {}
         deadline = time.monotonic() + 60
-        while topic is None and time.monotonic() < deadline:
+        while len(found) < 2 and time.monotonic() < deadline:
             for name, _types in node.get_topic_names_and_types():
-                if name.startswith("/deltasync/run_") and name.endswith("/agent_1/y"):
-                    topic = name
+                for suffix in ("/agent_1/y", "/agent_2/telemetry"):  # an agent's, ours
+                    if name.startswith("/deltasync/run_") and name.endswith(suffix):
+                        found[suffix] = name
             time.sleep(0.05)
-        assert topic is not None, "the run's agent_1/y never appeared in the graph"
+        assert len(found) == 2, f"the run's topics never appeared in the graph: {found}"
         qos = QoSProfile(reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_ALL,
                          durability=DurabilityPolicy.VOLATILE, depth=0)
-        pub = node.create_publisher(JointState, topic, qos)
+        pub = node.create_publisher(JointState, found["/agent_1/y"], qos)
+        tel_pub = node.create_publisher(JointState, found["/agent_2/telemetry"], qos)
         wire = JointStateWire(["y1", "y2"])
         sent = 0
         t_first = time.monotonic()
         while proc.poll() is None and time.monotonic() - t_first < 90:
             k = sent % 300
-            pub.publish(wire.encode(k, stamp_ns(k * 0.01), np.array([1e6, -1e6])))
+            data = wire.encode(k, stamp_ns(k * 0.01), np.array([1e6, -1e6]))
+            pub.publish(data)
             if sent % 10 == 0:
                 pub.publish(wire.hello())
+                tel_pub.publish(data)
             sent += 1
             time.sleep(0.002)
         out, err = proc.communicate(timeout=60)
@@ -149,10 +154,13 @@ def test_foreign_publisher_is_dropped_and_logged(ros_runner, paper, tmp_path):
     assert bag.status == "ok"
     intrusions = [e for e in bag.events if e.get("kind") == "intrusion"]
     assert intrusions, f"no intrusion event in the bag (sent {sent} foreign samples)"
-    assert {e["topic"] for e in intrusions} == {"agent_1/y"}
+    assert {e["topic"] for e in intrusions} == {"agent_1/y", "agent_2/telemetry"}
+    assert any(e["reader"] == "supervisor" for e in intrusions)
     assert all(e["gid"] != e["expected"] for e in intrusions)
     warnings = [line for line in err.splitlines() if "warning: intrusion" in line]
-    assert warnings and "agent_1/y" in warnings[0] and "foreign publisher" in warnings[0]
+    assert all("foreign publisher" in line for line in warnings)
+    for topic in ("agent_1/y", "agent_2/telemetry"):
+        assert any(f"on {topic} " in line for line in warnings), warnings
     print(f"\nforeign publisher: {sent} samples sent, {len(intrusions)} intrusion events, "
           f"readers {sorted({e['agents'][0] for e in intrusions})}")
 
