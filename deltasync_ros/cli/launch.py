@@ -43,7 +43,7 @@ def add_parser(verbs) -> None:
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep the processes' logs (their folder is printed on stderr)")
     parser.add_argument("--inject-fault", action="append", default=[], metavar="I:KIND@K",
-                        help=argparse.SUPPRESS)  # testing: crash|hang|drop|duplicate
+                        help=argparse.SUPPRESS)  # testing: crash|hang|drop|duplicate|nostart
     parser.set_defaults(run=run)
 
 

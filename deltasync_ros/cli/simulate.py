@@ -27,26 +27,33 @@ def add_parser(verbs) -> None:
     parser.set_defaults(run=run)
 
 
+def _fmt(value, spec: str = ".6g") -> str:
+    return "n/a" if value is None else format(value, spec)
+
+
+def _span(values) -> str:
+    known = [v for v in values or [] if v is not None]
+    return f"[{min(known):.6g}, {max(known):.6g}]" if known else "n/a (no step completed)"
+
+
 def human_summary(summary: dict, name: str) -> str:
-    """The run summary as a few lines of text."""
-    rho = summary["rho_final"]
+    """The run summary as a few lines of text (robust to runs that stopped early)."""
     lines = [
         f"scenario {name}: {summary['protocol']}, N = {summary['N']}, "
         f"{summary['steps']} steps of {summary['dt']:g} s (t_final = {summary['t_final']:g} s)",
         f"  d = {summary['d']:.6g}, delta = {summary['delta']:.6g}",
-        f"  max ||zeta_i|| over the last 20 %: {summary['max_zeta_tail']:.6g}",
+        f"  max ||zeta_i|| over the last 20 %: {_fmt(summary['max_zeta_tail'])}",
     ]
-    if summary.get("max_czeta_tilde_tail") is not None:
+    if summary["protocol"] == "collaborative":
         czeta = summary["max_czeta_tilde_tail"]
-        lines.append(f"  max ||C zeta~_i|| over the last 20 %: {czeta:.6g}")
+        lines.append(f"  max ||C zeta~_i|| over the last 20 %: {_fmt(czeta)}")
     after = summary["coherent_after"]
     lines.append(f"  coherent after: {'never' if after is None else f'{after:.4g} s'}")
     verdict = "REACHED" if summary["coherent"] else "NOT reached"
     lines.append(f"  verdict: delta-level coherence {verdict}")
-    lines.append(f"  rho_final in [{min(rho):.6g}, {max(rho):.6g}]")
+    lines.append(f"  rho_final in {_span(summary['rho_final'])}")
     if summary.get("alpha_final") is not None:
-        alpha = summary["alpha_final"]
-        lines.append(f"  alpha_final in [{min(alpha):.6g}, {max(alpha):.6g}]")
+        lines.append(f"  alpha_final in {_span(summary['alpha_final'])}")
     rate = summary.get("steps_per_s")
     lines.append(f"  wall {summary['wall_s']:.3f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))
     return "\n".join(lines)

@@ -75,7 +75,7 @@ from deltasync_ros.ros.qos import (
     telemetry_fields,
 )
 
-FAULT_KINDS = ("crash", "hang", "drop", "duplicate")
+FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart")
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
 
@@ -687,6 +687,12 @@ def main(args=None) -> int:
         ids = [None] if options.agents is None else _parse_agents(options.agents)
         for agent_id in ids:
             nodes.append(AgentNode(agent_id, context=context))
+        unstartable = [n.agent_id for n in nodes if n.config.fault and
+                       n.config.fault[0] == "nostart"]
+        if unstartable:  # testing only: a process that dies before it is ready
+            print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
+                  file=sys.stderr)
+            return 1
         host = AgentHost(nodes, context)
         return host.run()
     except InputError as exc:

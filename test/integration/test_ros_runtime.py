@@ -395,3 +395,31 @@ def test_simulate_and_launch_bags_have_identical_payloads(ros_runner, paper, tmp
     ros, simulated = payloads(ros_bag), payloads(sim_bag)
     assert len(ros) == 5 * (5 * 51 - 1)  # y, zeta, zeta_norm, rho at 51 samples, w at 50 steps
     assert ros == simulated
+
+
+# --- start-up failures: one line, non-zero exit, nothing left behind ------------------------
+def test_an_agent_process_that_cannot_start(ros_runner, paper):
+    result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--t-final", "0.5",
+                               "--agents-per-process", "1", "--inject-fault", "3:nostart@0",
+                               "--json")
+    assert result.returncode == 1
+    last = result.stderr.strip().splitlines()[-1]
+    assert "run failed: agent 3 lost at step k=0" in last and "cannot start" in last
+    summary = json.loads(result.stdout)
+    assert summary["steps"] == 0 and summary["coherent"] is False
+    assert summary["coherent_after"] is None and summary["max_zeta_tail"] is None
+
+
+def test_a_domain_that_cannot_be_opened(ros_runner, paper):
+    from deltasync_ros.launcher import DomainLock
+
+    held = DomainLock()  # another run holds this domain
+    try:
+        for domain in (str(held.domain_id), "300"):
+            result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--t-final", "0.5",
+                                       "--domain-id", domain)
+            assert result.returncode == 2
+            assert result.stdout == "" and len(result.stderr.strip().splitlines()) == 1
+            assert "--domain-id" in result.stderr
+    finally:
+        held.release()

@@ -102,3 +102,15 @@ def test_lockstep_converges_at_first_order_to_the_continuous_solution():
     order = math.log2(errors[0] / errors[1])
     assert 0.8 < order < 1.3, errors
     assert errors[1] < 5e-3
+
+
+def test_a_run_without_a_tail_claims_nothing():
+    """A run that stopped before the last 20 % (or before step 0) has no verdict."""
+    acc = SummaryAccumulator(n_agents=2, protocol="collaborative", steps=10, dt=1.0, d=0.1,
+                             delta=1.0)
+    s = acc.summary(rho_final=[None, None], alpha_final=None, t_final=10.0, wall_s=0.1)
+    assert s["coherent_after"] is None and s["max_zeta_tail"] is None and not s["coherent"]
+    _feed(acc, [0.1, 0.1, 0.1], czeta=[0.1, 0.1, 0.1])  # stopped at t = 2 of 10
+    s = acc.summary(rho_final=[0, 0], alpha_final=[1, 1], t_final=10.0, wall_s=0.1)
+    assert s["coherent_after"] == 0.0 and s["max_zeta_tail"] is None
+    assert s["max_czeta_tilde_tail"] is None and not s["coherent"]
