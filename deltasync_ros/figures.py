@@ -82,6 +82,9 @@ def plot_run(path: str, arrays: dict, summary: dict, *, title: str, groups=None)
     os.close(handle)
     try:
         fig.savefig(tmp, dpi=110)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's file is private; a figure is not
         os.replace(tmp, path)
     finally:
         plt.close(fig)
