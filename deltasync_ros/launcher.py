@@ -142,6 +142,21 @@ def shm_snapshot() -> set:
         return set()
 
 
+def _mapped_shm(pid) -> set:
+    """Names of the /dev/shm files that process ``pid`` maps (empty if it is gone)."""
+    prefix = SHM_DIR + "/"
+    names = set()
+    try:
+        with open(f"/proc/{pid}/maps", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                at = line.find(prefix)
+                if at >= 0:
+                    names.add(line[at + len(prefix):].split()[0])
+    except OSError:
+        pass
+    return names
+
+
 def _shm_in_use() -> set:
     """Names of /dev/shm files some live process maps or holds open."""
     used = set()
@@ -149,14 +164,7 @@ def _shm_in_use() -> set:
     for pid in os.listdir("/proc"):
         if not pid.isdigit():
             continue
-        try:
-            with open(f"/proc/{pid}/maps", encoding="utf-8", errors="replace") as handle:
-                for line in handle:
-                    at = line.find(prefix)
-                    if at >= 0:
-                        used.add(line[at + len(prefix):].split()[0])
-        except OSError:
-            pass
+        used |= _mapped_shm(pid)
         try:
             for fd in os.listdir(f"/proc/{pid}/fd"):
                 try:
@@ -185,18 +193,10 @@ def _shm_base(name: str) -> str:
 
 
 def shm_mapped_by(pids) -> set:
-    """The Fast DDS files of /dev/shm that these processes map or hold open now."""
+    """The Fast DDS files of /dev/shm that these processes map now."""
     used = set()
-    prefix = SHM_DIR + "/"
     for pid in pids:
-        try:
-            with open(f"/proc/{pid}/maps", encoding="utf-8", errors="replace") as handle:
-                for line in handle:
-                    at = line.find(prefix)
-                    if at >= 0:
-                        used.add(line[at + len(prefix):].split()[0])
-        except OSError:
-            continue
+        used |= _mapped_shm(pid)
     return {name for name in used if _is_fastdds(name)}
 
 
