@@ -63,7 +63,7 @@ def _gains_line(label: str, values) -> str:
 
 def _topic_lines(bag) -> list:
     """Topics grouped by signal: /agent_<i>/<signal> for i = 1..N, with their counts."""
-    from deltasync_ros import topics as T
+    from deltasync_ros.wire import topics as T
 
     lines = []
     n_agents = bag.n_agents

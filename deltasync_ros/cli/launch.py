@@ -68,7 +68,7 @@ def run(args) -> int:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
     scenario, _design = load_and_design(args.scenario, "launch")
-    from deltasync_ros.launcher import Launch
+    from deltasync_ros.ros.launcher import Launch
 
     launch = Launch(scenario, t_final=args.t_final, out=args.out,
                     agents_per_process=args.agents_per_process, domain_id=args.domain_id,

@@ -67,13 +67,13 @@ def run(args) -> int:
     scenario, design = load_and_design(args.scenario, "simulate")
     progress = TerminalProgress(scenario.simulation.dt)
     if args.engine == "continuous":
-        from deltasync_ros.engine.continuous import run_continuous
+        from deltasync_ros.run.continuous import run_continuous
 
         if args.out:
             raise InputError("--out: bags are written by the lockstep engine only")
         result = run_continuous(scenario, design, t_final=args.t_final, progress=progress)
     else:
-        from deltasync_ros.engine.reference import run_lockstep
+        from deltasync_ros.run.lockstep import run_lockstep
 
         sink = None
         if args.out:

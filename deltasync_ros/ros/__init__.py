@@ -4,8 +4,8 @@
   lock-step loop of the agents one process hosts); console script ``agent_node``.
 - ``supervisor_node``: the clock, disturbance injection, bag and verdict of a run; console
   script ``supervisor_node``.
-- ``qos``: the rclpy QoS profiles of ``deltasync_ros.topics``, the serialized JointState wire
+- ``qos``: the rclpy QoS profiles of ``deltasync_ros.wire.topics``, the serialized JointState wire
   format of the hot topics and the wait-set loop the nodes use instead of an executor.
 
-``deltasync_ros.launcher`` spawns and watches these processes (``deltasync launch``).
+``deltasync_ros.ros.launcher`` spawns and watches these processes (``deltasync launch``).
 """

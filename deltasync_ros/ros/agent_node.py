@@ -7,7 +7,7 @@ host several agents in one rclpy context (one DDS participant): an ``AgentHost``
 ``AgentNode`` s together and calls the kernel once per step for all of them; the kernel is
 batch-exact, so every agent gets the bits it would get alone (k = 1).
 
-Topics (relative to the run namespace, names from ``deltasync_ros.topics``): each agent
+Topics (relative to the run namespace, names from ``deltasync_ros.wire.topics``): each agent
 publishes ``agent_<i>/y`` (and ``agent_<i>/xhat``) and subscribes to its in-neighbours' ones;
 the process subscribes to its w and publishes its telemetry on ``agent_<i>/w`` and
 ``agent_<i>/telemetry`` when it hosts one agent, on ``group_<ids>/w`` and
@@ -58,7 +58,6 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from deltasync_ros import topics
 from deltasync_ros.errors import InputError
 from deltasync_ros.kernel import in_degree, make_kernel, step_time, weighted_sum
 from deltasync_ros.ros.qos import (
@@ -74,6 +73,7 @@ from deltasync_ros.ros.qos import (
     stamp_ns,
     telemetry_fields,
 )
+from deltasync_ros.wire import topics
 
 FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart")
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130

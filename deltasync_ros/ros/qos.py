@@ -1,6 +1,6 @@
 """QoS profiles, wire encoding and wait loop of the runtime topics (the ROS side of topics.py).
 
-The QoS profiles are built from the pure-data descriptions in ``deltasync_ros.topics``. The hot
+The QoS profiles are built from the pure-data descriptions in ``wire.topics``. The hot
 topics (y, x_hat, w, telemetry) are sensor_msgs/JointState sent and taken as serialized CDR:
 ``JointStateWire`` builds the exact bytes rclpy's ``serialize_message`` would (padding zeroed)
 from a per-topic template, and reads them back with numpy, which halves the per-message cost of
@@ -16,7 +16,7 @@ import struct
 import numpy as np
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-from deltasync_ros import topics
+from deltasync_ros.wire import topics
 
 HELLO_FRAME_ID = topics.HELLO_FRAME_ID
 

@@ -33,8 +33,6 @@ from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from deltasync_ros import topics
-from deltasync_ros.engine.reference import DIVERGENCE_HINT
 from deltasync_ros.errors import InputError
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.metrics import SummaryAccumulator
@@ -57,6 +55,8 @@ from deltasync_ros.ros.qos import (
     telemetry_fields,
     unpack_telemetry,
 )
+from deltasync_ros.run.lockstep import DIVERGENCE_HINT
+from deltasync_ros.wire import topics
 
 EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same step

@@ -79,7 +79,7 @@ class Runner:
 
 
 def _fastdds_files() -> set:
-    from deltasync_ros.launcher import shm_snapshot
+    from deltasync_ros.ros.launcher import shm_snapshot
 
     return shm_snapshot()
 
@@ -87,7 +87,7 @@ def _fastdds_files() -> set:
 @pytest.fixture
 def ros_runner():
     """A Runner; afterwards: no process of this test alive, no stale /dev/shm/fastdds_* file."""
-    from deltasync_ros.launcher import stale_shm
+    from deltasync_ros.ros.launcher import stale_shm
 
     before = _fastdds_files()
     runner = Runner(uuid.uuid4().hex)

@@ -22,7 +22,7 @@ from conftest import REPO
 
 from deltasync_ros.bag import read_bag
 from deltasync_ros.cli.common import load_and_design
-from deltasync_ros.engine.reference import run_lockstep
+from deltasync_ros.run.lockstep import run_lockstep
 
 TIMING_KEYS = {"wall_s", "steps_per_s"}
 
@@ -286,7 +286,7 @@ def test_bad_input_exits_2(ros_runner, paper, args, message):
     (["-p", "agent_id:=2", "-p", "speed:=1"], "unknown parameter 'speed'"),
 ])
 def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
-    from deltasync_ros.launcher import DomainLock
+    from deltasync_ros.ros.launcher import DomainLock
 
     cmd = [sys.executable, "-m", "deltasync_ros.ros.agent_node", "--ros-args",
            "-p", f"scenario:={paper('noncollab_vicsek_n5')}", *params]
@@ -305,7 +305,7 @@ def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
 
 def test_launcher_plans_processes():
     from deltasync_ros.errors import InputError
-    from deltasync_ros.launcher import grouping_threshold, plan_hosts
+    from deltasync_ros.ros.launcher import grouping_threshold, plan_hosts
 
     cores = grouping_threshold()
     assert plan_hosts(5, 1) == [[1], [2], [3], [4], [5]]
@@ -327,8 +327,8 @@ def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner
 
     from rosbags.highlevel import AnyReader
 
-    from deltasync_ros import topics as T
     from deltasync_ros.metrics import SummaryAccumulator
+    from deltasync_ros.wire import topics as T
 
     path = paper("collab_vicsek_n5")
     bag_path = tmp_path / "ros.mcap"
@@ -376,7 +376,7 @@ def test_simulate_and_launch_bags_have_identical_payloads(ros_runner, paper, tmp
     """One format: every recorded message (events aside) is the same bytes from both engines."""
     from mcap.reader import make_reader
 
-    from deltasync_ros import topics as T
+    from deltasync_ros.wire import topics as T
 
     path = paper("noncollab_vicsek_n5")
     ros_bag, sim_bag = tmp_path / "ros.mcap", tmp_path / "sim.mcap"
@@ -411,7 +411,7 @@ def test_an_agent_process_that_cannot_start(ros_runner, paper):
 
 
 def test_a_domain_that_cannot_be_opened(ros_runner, paper):
-    from deltasync_ros.launcher import DomainLock
+    from deltasync_ros.ros.launcher import DomainLock
 
     held = DomainLock()  # another run holds this domain
     try:

@@ -16,8 +16,8 @@ import pytest
 import yaml
 
 from deltasync_ros import bag as B
-from deltasync_ros import topics as T
 from deltasync_ros.errors import InputError
+from deltasync_ros.wire import topics as T
 
 ROOT = Path(__file__).resolve().parents[2]
 PAPER = ROOT / "config" / "paper"
@@ -66,7 +66,7 @@ def _load(path):
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     """Both paper N = 5 scenarios run for 2 s into bags, with the engine's own arrays."""
-    from deltasync_ros.engine.reference import run_lockstep
+    from deltasync_ros.run.lockstep import run_lockstep
 
     folder = tmp_path_factory.mktemp("bags")
     out = {}
@@ -549,7 +549,7 @@ def test_holes_duplicates_and_idempotent_close(tmp_path):
 
 
 def test_close_with_and_events(tmp_path):
-    from deltasync_ros.engine.reference import RunResult
+    from deltasync_ros.run.lockstep import RunResult
 
     writer = _tiny_writer(tmp_path / "int.mcap")
     with pytest.raises(KeyboardInterrupt):
@@ -573,7 +573,7 @@ def test_close_with_and_events(tmp_path):
 
 def test_failed_run_bag_exits_one(tmp_path):
     from deltasync_ros.cli.main import main
-    from deltasync_ros.engine.reference import run_lockstep
+    from deltasync_ros.run.lockstep import run_lockstep
     from deltasync_ros.scenario import loads_scenario
 
     text = SCENARIOS["noncollaborative"].read_text().replace(

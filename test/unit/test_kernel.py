@@ -4,8 +4,6 @@ import numpy as np
 import pytest
 
 from deltasync_ros.cli.common import load_and_design
-from deltasync_ros.engine.reference import run_lockstep
-from deltasync_ros.engine.wiring import Wiring
 from deltasync_ros.kernel import (
     AgentState,
     in_degree,
@@ -13,6 +11,8 @@ from deltasync_ros.kernel import (
     step_times,
     weighted_sum,
 )
+from deltasync_ros.run.lockstep import run_lockstep
+from deltasync_ros.run.wiring import Wiring
 
 NONCOLLAB = "config/paper/noncollab_vicsek_n25.yaml"
 COLLAB = "config/paper/collab_vicsek_n25.yaml"

@@ -98,7 +98,7 @@ def test_foreign_publisher_is_dropped_and_logged(ros_runner, paper, tmp_path):
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import JointState
 
-    from deltasync_ros.launcher import DomainLock
+    from deltasync_ros.ros.launcher import DomainLock
     from deltasync_ros.ros.qos import JointStateWire, stamp_ns
 
     domain = DomainLock()  # a free domain, handed to the launch
@@ -287,7 +287,7 @@ def test_two_ros_runs_log_identical_values(ros_runner, paper, tmp_path):
     bytes in both bags."""
     from mcap.reader import make_reader
 
-    from deltasync_ros import topics as T
+    from deltasync_ros.wire import topics as T
 
     bags = [tmp_path / f"run{i}.mcap" for i in range(2)]
     for bag_path in bags:

@@ -13,10 +13,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deltasync_ros.engine.wiring import Wiring
 from deltasync_ros.errors import DivergenceError
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.metrics import SummaryAccumulator
+from deltasync_ros.run.wiring import Wiring
 
 DIVERGENCE_HINT = "try a smaller simulation.dt or more simulation.substeps"
 

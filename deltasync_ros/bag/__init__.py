@@ -25,7 +25,7 @@ File layout (MCAP, https://mcap.dev/spec, profile ``ros2``)
   and the run summary JSON), then the summary section (schemas, channels, statistics, chunk,
   attachment and metadata indexes, summary offsets) and the footer.
 
-Topics (names from ``deltasync_ros.topics``; agent i = 1..N; all stamped t_k)
+Topics (names from ``deltasync_ros.wire.topics``; agent i = 1..N; all stamped t_k)
 ------------------------------------------------------------------------------
 =============================  ==========================  ================================
 topic                          type                        content at t_k
@@ -135,8 +135,8 @@ from io import BytesIO
 import numpy as np
 
 from deltasync_ros import __version__
-from deltasync_ros import topics as T
 from deltasync_ros.errors import InputError
+from deltasync_ros.wire import topics as T
 
 # --- constants ---------------------------------------------------------------------------------
 FORMAT = "deltasync-bag/1"

@@ -12,9 +12,9 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from deltasync_ros.engine.reference import RunResult, RunSetup, Trajectory
 from deltasync_ros.errors import DivergenceError
 from deltasync_ros.kernel import AgentState, step_time
+from deltasync_ros.run.lockstep import RunResult, RunSetup, Trajectory
 
 RTOL, ATOL = 1e-10, 1e-12
 

@@ -51,8 +51,8 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from deltasync_ros import topics
 from deltasync_ros.errors import InputError
+from deltasync_ros.wire import topics
 
 MAX_AGENT_PROCESSES = 32
 TRANSPORTS = ("udp", "shm")

@@ -1,0 +1,1 @@
+"""rclpy-free wire data: topic names and layouts, QoS descriptions."""
