@@ -1,9 +1,15 @@
-"""Exception types shared by the core and the command line.
+"""Exception types and exit codes shared by the core, the nodes and the command line.
 
-Every user-facing error is one line: what is wrong, where (key path or matrix name), and
-what was expected. The CLI maps ``InputError`` subclasses to exit code 2 and
-``RunFailed`` subclasses to exit code 1.
+Every user-facing error is one line: what is wrong, where (key path or matrix name), and what
+was expected, e.g. ``model.B: expected shape (4, any), found (3, 1)``. ``InputError`` exits 2,
+``RunFailed`` exits 1.
 """
+
+# The exit codes of every process (deltasync, agent_node, supervisor_node): a contract.
+EXIT_OK = 0  # success
+EXIT_FAILED = 1  # the run failed (a valid bag of what happened is left)
+EXIT_INPUT = 2  # bad input: usage, a scenario, a violated assumption
+EXIT_INTERRUPTED = 130  # SIGINT / SIGTERM
 
 
 class InputError(ValueError):

@@ -6,10 +6,9 @@ its own column of panels, as the paper shows one sub-figure per bi-component.
 
 from __future__ import annotations
 
-import os
-import tempfile
-
 import numpy as np
+
+from deltasync_ros.files import atomic_path
 
 
 def plot_run(path: str, arrays: dict, summary: dict, *, title: str, groups=None) -> None:
@@ -77,19 +76,11 @@ def plot_run(path: str, arrays: dict, summary: dict, *, title: str, groups=None)
         fontsize=10,
     )
     fig.tight_layout()
-    folder = os.path.dirname(os.path.abspath(path))
-    handle, tmp = tempfile.mkstemp(suffix=".png", dir=folder)
-    os.close(handle)
     try:
-        fig.savefig(tmp, dpi=110)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp's file is private; a figure is not
-        os.replace(tmp, path)
+        with atomic_path(path, ".png") as tmp:
+            fig.savefig(tmp, dpi=110)
     finally:
         plt.close(fig)
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 def panel_groups(graph) -> list | None:

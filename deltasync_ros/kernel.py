@@ -58,6 +58,19 @@ def weighted_sum(weights: np.ndarray, samples: np.ndarray, mask: np.ndarray | No
     return acc
 
 
+def neighbour_slots(rows) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Padded neighbour slots of agents' own adjacency rows, each [(j, a_ij), ...] in id order:
+    (index of 0-based j, weights, mask), each (agents, max(1, longest row))."""
+    slots = max([len(row) for row in rows] + [1])
+    index = np.zeros((len(rows), slots), dtype=np.int64)
+    weights = np.zeros((len(rows), slots))
+    mask = np.zeros((len(rows), slots), dtype=bool)
+    for i, row in enumerate(rows):
+        for s, (j, a) in enumerate(row):
+            index[i, s], weights[i, s], mask[i, s] = j - 1, a, True
+    return index, weights, mask
+
+
 def in_degree(weights: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
     """d_i = sum_j a_ij, accumulated in slot order (shape (k,))."""
     return weighted_sum(weights, np.ones(weights.shape + (1,)), mask)[:, 0]

@@ -1,6 +1,6 @@
 """Run summaries: coherence levels, the delta verdict and the final adaptive gains.
 
-The summary keys are the contract of ARCHITECTURE.md section 4. ``SummaryAccumulator`` is fed
+The summary keys are a contract (listed in the README). ``SummaryAccumulator`` is fed
 one sample time at a time, so that long or large runs need O(N) memory for their verdict.
 """
 
@@ -65,7 +65,7 @@ class SummaryAccumulator:
         self.last_k = k
 
     def summary(self, *, rho_final, alpha_final, t_final: float, wall_s: float) -> dict:
-        """The run summary (ARCHITECTURE.md section 4 keys, plus ``coherent`` and ``samples``)."""
+        """The run summary (the README's keys, plus ``coherent`` and ``samples``)."""
         if self.samples == 0:
             coherent_after = None  # nothing was observed: no claim either way
         elif self.last_violation is None:

@@ -1,4 +1,4 @@
-"""Scenario files: the YAML schema of ARCHITECTURE.md section 3, validated as a whole.
+"""Scenario files: the YAML schema (documented in the README), validated as a whole.
 
 ``load_scenario`` reads a file, checks every key of every section (even those that only later
 stages consume) and returns frozen dataclasses. Every problem is one ``ScenarioError`` line
@@ -45,6 +45,11 @@ SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound"
 SIMULATION_DEFAULTS = MappingProxyType(
     {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8}
 )
+
+
+def horizon_steps(t_final: float, dt: float) -> int:
+    """Steps of a horizon, the one rule every engine and node counts by: max(1, round(t / dt))."""
+    return max(1, int(round(t_final / dt)))
 
 
 def _describe(value: Any) -> str:
@@ -184,8 +189,8 @@ class SimulationSpec:
 
     @property
     def steps(self) -> int:
-        """Number of communication steps, round(t_final / dt)."""
-        return int(round(self.t_final / self.dt))
+        """Number of communication steps of the scenario's own horizon (``horizon_steps``)."""
+        return horizon_steps(self.t_final, self.dt)
 
 
 @dataclass(frozen=True)

@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
-import math
 import os
 import sys
 
 from deltasync_ros.errors import InputError
+from deltasync_ros.files import dumps_json
 
 
 def warn(verb: str, message: str) -> None:
@@ -46,19 +45,9 @@ def load_and_design(path: str, verb: str):
     return scenario, design
 
 
-def _clean(value):
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, dict):
-        return {k: _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    return value
-
-
 def dump_json(obj) -> str:
-    """Strict JSON (no NaN/Infinity) of a summary or design object."""
-    return json.dumps(_clean(obj), indent=2, allow_nan=False)
+    """Strict JSON (no NaN/Infinity) of a summary or design object, indented."""
+    return dumps_json(obj, indent=2)
 
 
 def check_output_path(path: str | None, option: str, suffixes: tuple[str, ...]) -> None:

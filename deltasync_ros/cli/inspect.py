@@ -11,12 +11,12 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 
 import numpy as np
 
 from deltasync_ros.cli.common import check_output_path, dump_json, warn
 from deltasync_ros.errors import InputError, RunFailed
+from deltasync_ros.files import atomic_path
 
 COMPACT_N = 8  # list every agent's final gains up to this N
 
@@ -136,26 +136,13 @@ def write_csv(folder: str, bag) -> list:
         flat = values.reshape(steps * n_agents, -1)
         table = np.column_stack([t, agent, flat])
         path = os.path.join(folder, f"{name}.csv")
-        handle, tmp = tempfile.mkstemp(suffix=".csv", dir=folder)
-        try:
-            with os.fdopen(handle, "w", encoding="utf-8") as out:
-                out.write(",".join(["t", "agent", *columns]) + "\n")
-                # t = k dt to 12 digits (0.07, not 0.070000000000000007); values exact
-                fmt = ["%.12g", "%d"] + ["%.17g"] * flat.shape[1]
-                np.savetxt(out, table, fmt=fmt, delimiter=",")
-            os.chmod(tmp, 0o666 & ~_umask())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8") as out:
+            out.write(",".join(["t", "agent", *columns]) + "\n")
+            # t = k dt to 12 digits (0.07, not 0.070000000000000007); values exact
+            fmt = ["%.12g", "%d"] + ["%.17g"] * flat.shape[1]
+            np.savetxt(out, table, fmt=fmt, delimiter=",")
         written.append(path)
     return written
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _groups(bag):

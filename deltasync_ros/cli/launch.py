@@ -53,7 +53,7 @@ def _faults(specs) -> dict:
         agent, sep, what = spec.partition(":")
         if not sep or not agent.isdigit():
             raise InputError(f"--inject-fault: expected AGENT:KIND@STEP, found {spec!r}")
-        from deltasync_ros.ros.agent_node import parse_fault
+        from deltasync_ros.ros.faults import parse_fault
 
         parse_fault(what, "--inject-fault")
         faults[int(agent)] = what

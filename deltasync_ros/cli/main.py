@@ -1,6 +1,6 @@
 """Entry point of the ``deltasync`` console script: argument parsing and exit codes.
 
-Exit codes (ARCHITECTURE.md section 4): 0 success, 1 the run failed, 2 bad input (usage, a
+Exit codes (``errors.EXIT_*``): 0 success, 1 the run failed, 2 bad input (usage, a
 scenario, a violated assumption), 130 interrupted. Errors are one line on stderr.
 """
 
@@ -10,9 +10,14 @@ import argparse
 import sys
 
 from deltasync_ros import __version__
-from deltasync_ros.errors import InputError, RunFailed
-
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
+from deltasync_ros.errors import (
+    EXIT_FAILED,
+    EXIT_INPUT,
+    EXIT_INTERRUPTED,
+    EXIT_OK,
+    InputError,
+    RunFailed,
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

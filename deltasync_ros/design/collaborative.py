@@ -60,7 +60,7 @@ class CollaborativeDesign:
         return PAlphaSolver(self.model.A, self.model.B, self.model.C, self.epsilon)
 
     def to_json(self) -> dict:
-        """The ``design --json`` object (ARCHITECTURE.md section 4)."""
+        """The ``design --json`` object (a contract: its keys are listed in the README)."""
         solver = self.p_alpha_solver()
         sample = {}
         for alpha in (self.alpha0 if self.alpha0 > 0 else 1.0, 10.0):

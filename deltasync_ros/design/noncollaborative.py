@@ -69,7 +69,7 @@ class NoncollaborativeDesign:
         return self.C1.shape[0]
 
     def to_json(self) -> dict:
-        """The ``design --json`` object (ARCHITECTURE.md section 4)."""
+        """The ``design --json`` object (a contract: its keys are listed in the README)."""
         out = {
             "protocol": self.kind,
             "assumptions": dict(self.assumptions),

@@ -51,67 +51,31 @@ from dataclasses import dataclass
 import numpy as np
 import rclpy
 import rclpy.executors
-from rcl_interfaces.msg import ParameterDescriptor, ParameterType
+from rcl_interfaces.msg import ParameterType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from deltasync_ros.errors import InputError
-from deltasync_ros.kernel import in_degree, make_kernel, step_time, weighted_sum
-from deltasync_ros.ros.qos import (
-    EXCHANGE,
-    LATCHED,
-    LATCHED_READER,
-    Inbox,
-    JointStateWire,
-    WireError,
-    own_writer_gid,
-    pack_telemetry,
-    publisher_gid,
-    stamp_ns,
-    telemetry_fields,
+from deltasync_ros.errors import EXIT_FAILED, EXIT_OK
+from deltasync_ros.kernel import (
+    in_degree,
+    make_kernel,
+    neighbour_slots,
+    step_time,
+    weighted_sum,
 )
+from deltasync_ros.ros.checks import SampleError, check_step_sample
+from deltasync_ros.ros.faults import copies_to_publish, parse_fault
+from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
+from deltasync_ros.ros.params import ParameterError, check_overrides, declare, node_options
+from deltasync_ros.ros.process import node_main
+from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
+from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
+from deltasync_ros.wire.cdr import JointStateWire, WireError, stamp_ns
+from deltasync_ros.wire.telemetry import pack_telemetry, telemetry_fields
 
-FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart")
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
-
-
-class ParameterError(InputError):
-    """A node parameter that is missing, of the wrong type or out of range."""
-
-
-def node_options() -> dict:
-    """Node options of the runtime nodes: no parameter, logger or type services, no rosout.
-
-    Each service is two more DDS endpoints per node to discover; with a hundred nodes that is
-    most of the discovery traffic, and nothing here needs them.
-    """
-    return {"start_parameter_services": False, "enable_rosout": False,
-            "parameter_overrides": [Parameter("start_type_description_service", value=False)]}
-
-
-def check_overrides(node: Node, declared) -> None:
-    """Refuse parameters given to the node that it does not declare (typos)."""
-    allowed = set(declared) | {"use_sim_time", "start_type_description_service"}
-    unknown = sorted(set(node._parameter_overrides) - allowed)
-    if unknown:
-        raise ParameterError(f"{node.get_name()}: unknown parameter {unknown[0]!r}; expected one "
-                             f"of {', '.join(sorted(declared))}")
-
-
-def _declare(node: Node, name: str, kind: int, default=None):
-    """Declare a typed parameter; arrays default to empty (ROS cannot type an empty [])."""
-    descriptor = ParameterDescriptor(type=kind)
-    if default is None:
-        descriptor.dynamic_typing = True
-        node.declare_parameter(name, None, descriptor)
-    else:
-        node.declare_parameter(name, default, descriptor)
-    return node.get_parameter(name).value
 
 
 @dataclass(frozen=True)
@@ -147,14 +111,14 @@ class AgentNode(Node):
     def _read_parameters(self, expected_id) -> AgentConfig:
         name = self.get_name()
         try:
-            agent_id = _declare(self, "agent_id", ParameterType.PARAMETER_INTEGER, 0)
-            neighbours = _declare(self, "neighbours", ParameterType.PARAMETER_INTEGER_ARRAY)
-            weights = _declare(self, "weights", ParameterType.PARAMETER_DOUBLE_ARRAY)
-            scenario = _declare(self, "scenario", ParameterType.PARAMETER_STRING, "")
-            steps = _declare(self, "steps", ParameterType.PARAMETER_INTEGER, 0)
-            hello = _declare(self, "hello_period", ParameterType.PARAMETER_DOUBLE, 0.2)
-            idle = _declare(self, "idle_timeout", ParameterType.PARAMETER_DOUBLE, 60.0)
-            fault = _declare(self, "fault", ParameterType.PARAMETER_STRING, "")
+            agent_id = declare(self, "agent_id", ParameterType.PARAMETER_INTEGER, 0)
+            neighbours = declare(self, "neighbours", ParameterType.PARAMETER_INTEGER_ARRAY)
+            weights = declare(self, "weights", ParameterType.PARAMETER_DOUBLE_ARRAY)
+            scenario = declare(self, "scenario", ParameterType.PARAMETER_STRING, "")
+            steps = declare(self, "steps", ParameterType.PARAMETER_INTEGER, 0)
+            hello = declare(self, "hello_period", ParameterType.PARAMETER_DOUBLE, 0.2)
+            idle = declare(self, "idle_timeout", ParameterType.PARAMETER_DOUBLE, 60.0)
+            fault = declare(self, "fault", ParameterType.PARAMETER_STRING, "")
         except Exception as exc:  # rclpy's type errors: keep them one line
             raise ParameterError(f"{name}: {exc}") from None
         check_overrides(self, AGENT_PARAMETERS)
@@ -201,17 +165,6 @@ class AgentNode(Node):
                                  f"{n_agents} of the scenario")
 
 
-def parse_fault(text: str, where: str = "fault"):
-    """'' -> None; 'KIND@STEP' -> (kind, step)."""
-    if not text:
-        return None
-    kind, _, step = text.partition("@")
-    if kind not in FAULT_KINDS or not step.isdigit():
-        raise ParameterError(f"{where}: fault: expected KIND@STEP with KIND in "
-                             f"{', '.join(FAULT_KINDS)}, found {text!r}")
-    return kind, int(step)
-
-
 class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
@@ -248,7 +201,7 @@ class _Stopped(Exception):
 class AgentHost:
     """Drives the agents of one process: handshake, then the lock-step loop.
 
-    At step k (ARCHITECTURE.md section 5): publish y_i(t_k) (and x_hat_i); once every
+    At step k (docs/architecture.md): publish y_i(t_k) (and x_hat_i); once every
     in-neighbour's step-k sample is in, form the sums with ``weighted_sum`` over each agent's own
     row (neighbours in id order) and publish the telemetry of t_k; once w_i of step k is in,
     ``kernel.step`` to t_k+1. The hosted agents advance together (one kernel call per step).
@@ -280,19 +233,15 @@ class AgentHost:
             node.check_against(scenario.n_agents)
         sim = scenario.simulation
         self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
-        self.steps = first.steps or max(1, int(round(sim.t_final / sim.dt)))
+        self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
         self.hello_period = min(n.config.hello_period for n in nodes)
         self.idle_timeout = max(n.config.idle_timeout for n in nodes)
         self.kernel = make_kernel(design, rho0=scenario.protocol.rho0)
         # only the hosted agents' rows of x(0) are used
         self.state = self.kernel.initial_state(scenario.initial_states()[np.array(self.ids) - 1])
-        slots = max([len(n.config.neighbours) for n in nodes] + [1])
         count = len(nodes)
-        self.weights = np.zeros((count, slots))
-        self.mask = np.zeros((count, slots), dtype=bool)
-        for a, node in enumerate(nodes):
-            for s, weight in enumerate(node.config.weights):
-                self.weights[a, s], self.mask[a, s] = weight, True
+        _, self.weights, self.mask = neighbour_slots(
+            [list(zip(n.config.neighbours, n.config.weights, strict=True)) for n in nodes])
         self.degree = in_degree(self.weights, self.mask)
         self.fields = telemetry_fields(self.kernel)
         self.wires = {name: JointStateWire(topics.component_labels(name, self.kernel.dims[name]))
@@ -425,26 +374,12 @@ class AgentHost:
         raises AgentFault for a gap, duplicate, wrong stamp or wrong layout."""
         me = entry.listeners[0]  # the (first hosted) agent that reads this topic
         try:
-            frame, stamp, values = entry.wire.decode(buf)
-        except (WireError, ValueError, struct.error) as exc:
-            raise AgentFault(me, "bad_sample", f"agent {me}: bad sample on {entry.label}: "
-                             f"{exc}") from None
+            values = check_step_sample(entry.wire, buf, entry.label, entry.expected, self.dt,
+                                       f"agent {me}")
+        except SampleError as exc:
+            raise AgentFault(me, exc.kind, str(exc), **exc.fields) from None
         if values is None:
             entry.hello = True
-            return None
-        k = topics.parse_step_frame_id(frame)
-        if k is None:
-            raise AgentFault(me, "bad_sample", f"agent {me}: sample on {entry.label} with "
-                             f"frame_id {frame!r}, expected 'k=<step>'")
-        if k != entry.expected:
-            what = "gap" if k > entry.expected else "duplicate or out-of-order sample"
-            raise AgentFault(me, "sequence", f"agent {me}: {what} on {entry.label}: expected "
-                             f"step k={entry.expected}, found k={k}", step=entry.expected,
-                             found=k)
-        expected = stamp_ns(step_time(k, self.dt))
-        if stamp != expected:
-            raise AgentFault(me, "bad_sample", f"agent {me}: sample k={k} on {entry.label} "
-                             f"stamped {stamp} ns, expected t_k = {expected} ns")
         return values
 
     def _on_control(self, msg) -> None:
@@ -517,23 +452,11 @@ class AgentHost:
     def _publish_outputs(self, k: int, outputs: dict) -> None:
         stamp = stamp_ns(step_time(k, self.dt))
         for a, pubs in enumerate(self.out_pubs):
-            repeat = 1
-            fault = self.faults.get(self.ids[a])
-            if fault is not None and fault[1] == k:
-                repeat = self._apply_fault(fault[0])
+            repeat = copies_to_publish(self.faults.get(self.ids[a]), k)
             for name, pub in pubs.items():
                 data = self.wires[name].encode(k, stamp, outputs[name][a])
                 for _ in range(repeat):
                     pub.publish(data)
-
-    def _apply_fault(self, kind: str) -> int:
-        """Testing aid: how many copies of the sample to publish (or never return)."""
-        if kind == "crash":
-            os._exit(3)
-        if kind == "hang":
-            while True:  # alive and silent: the supervisor's progress timeout catches it
-                time.sleep(1.0)
-        return {"drop": 0, "duplicate": 2}[kind]
 
     def _inputs_ready(self) -> bool:
         for entry in self.inputs.values():
@@ -663,52 +586,28 @@ def _parse_agents(text: str) -> list:
     return ids
 
 
+def _build(argv, nodes):
+    faulthandler.register(signal.SIGUSR1)  # a stack dump of a hung agent, into its log
+    parser = argparse.ArgumentParser(prog="agent_node", description=__doc__.splitlines()[0])
+    parser.add_argument("--agents", default=None,
+                        help="comma-separated ids of the agents this process hosts")
+    options = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
+    ids = [None] if options.agents is None else _parse_agents(options.agents)
+    context = rclpy.get_default_context()
+    for agent_id in ids:
+        nodes.append(AgentNode(agent_id, context=context))
+    unstartable = [n.agent_id for n in nodes if n.config.fault and
+                   n.config.fault[0] == "nostart"]
+    if unstartable:  # testing only: a process that dies before it is ready
+        print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
+              file=sys.stderr)
+        return EXIT_FAILED
+    return AgentHost(nodes, context)
+
+
 def main(args=None) -> int:
     """Console script ``agent_node``: host one agent (parameters) or several (--agents)."""
-    argv = list(sys.argv if args is None else args)
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    host = None
-    nodes = []
-    context = rclpy.get_default_context()
-
-    def interrupt(signum, frame):
-        if host is None:
-            raise KeyboardInterrupt
-        host.interrupted = True
-
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    faulthandler.register(signal.SIGUSR1)  # a stack dump of a hung agent, into its log
-    try:
-        parser = argparse.ArgumentParser(prog="agent_node", description=__doc__.splitlines()[0])
-        parser.add_argument("--agents", default=None,
-                            help="comma-separated ids of the agents this process hosts")
-        options = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
-        ids = [None] if options.agents is None else _parse_agents(options.agents)
-        for agent_id in ids:
-            nodes.append(AgentNode(agent_id, context=context))
-        unstartable = [n.agent_id for n in nodes if n.config.fault and
-                       n.config.fault[0] == "nostart"]
-        if unstartable:  # testing only: a process that dies before it is ready
-            print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
-                  file=sys.stderr)
-            return 1
-        host = AgentHost(nodes, context)
-        return host.run()
-    except InputError as exc:
-        print(f"agent_node: error: {exc}", file=sys.stderr)
-        return EXIT_INPUT
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
-    except rclpy.executors.ExternalShutdownException:
-        return EXIT_OK
-    finally:
-        for node in nodes:
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
+    return node_main("agent_node", args, _build)
 
 
 if __name__ == "__main__":

@@ -51,12 +51,13 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import EXIT_FAILED, EXIT_INTERRUPTED, InputError
+from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 
 MAX_AGENT_PROCESSES = 32
 TRANSPORTS = ("udp", "shm")
-MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host (ROS2_ON_PIP.md)
+MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host
 DOMAIN_RANGE = range(1, 102)  # 0 is everyone's default; > 101 collides with ephemeral ports
 DOMAIN_LOCK_DIR = "/tmp/deltasync-domains"
 SHUTDOWN_GRACE_S = 3.0
@@ -64,7 +65,6 @@ KILL_GRACE_S = 2.0
 POLL_S = 0.05
 RSS_INTERVAL_S = 0.25
 SHM_SAMPLE_S = 2.0
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
 def grouping_threshold() -> int:
@@ -351,7 +351,7 @@ class Launch:
         self.scenario = scenario
         sim = scenario.simulation
         horizon = sim.t_final if t_final is None else float(t_final)
-        self.steps = max(1, int(round(horizon / sim.dt)))
+        self.steps = horizon_steps(horizon, sim.dt)
         self.out = None if out is None else os.path.abspath(out)
         self.hosts = plan_hosts(scenario.n_agents, agents_per_process)
         self.discovery, self.window = discovery, int(window)

@@ -18,47 +18,33 @@ import json
 import math
 import os
 import queue
-import signal
 import struct
 import sys
 import threading
 import time
 
 import numpy as np
-import rclpy
 from rcl_interfaces.msg import ParameterType
 from rclpy.duration import Duration
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 from std_msgs.msg import String
 
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, InputError
+from deltasync_ros.files import clean_json
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.metrics import SummaryAccumulator
-from deltasync_ros.ros.agent_node import (
-    ParameterError,
-    _declare,
-    check_overrides,
-    node_options,
-)
-from deltasync_ros.ros.qos import (
-    EXCHANGE,
-    LATCHED,
-    LATCHED_READER,
-    Inbox,
-    JointStateWire,
-    WireError,
-    own_writer_gid,
-    publisher_gid,
-    stamp_ns,
-    telemetry_fields,
-    unpack_telemetry,
-)
+from deltasync_ros.ros.checks import SampleError, check_step_sample
+from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
+from deltasync_ros.ros.params import ParameterError, check_overrides, declare, node_options
+from deltasync_ros.ros.process import node_main
+from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
 from deltasync_ros.run.lockstep import DIVERGENCE_HINT
+from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
+from deltasync_ros.wire.cdr import JointStateWire, WireError, stamp_ns
+from deltasync_ros.wire.telemetry import telemetry_fields, unpack_telemetry
 
-EXIT_OK, EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same step
 PROGRESS_INTERVAL_S = 0.2
 SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
@@ -88,7 +74,7 @@ class SupervisorNode(Node):
         sim = self.scenario.simulation
         self.N = self.scenario.n_agents
         self.dt, self.substeps = sim.dt, sim.substeps
-        self.steps = self.steps or max(1, int(round(sim.t_final / sim.dt)))
+        self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
         self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
         self.fields = telemetry_fields(self.kernel)
@@ -110,17 +96,17 @@ class SupervisorNode(Node):
         S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
                       ParameterType.PARAMETER_DOUBLE, ParameterType.PARAMETER_BOOL)
         try:
-            self.scenario_path = _declare(self, "scenario", S, "")
-            self.steps = _declare(self, "steps", I, 0)
-            self.groups_text = _declare(self, "groups", S, "")
-            self.window = _declare(self, "window", I, 8)
-            self.progress_timeout = _declare(self, "progress_timeout", D, 10.0)
-            self.startup_timeout = _declare(self, "startup_timeout", D, 60.0)
-            self.hello_period = _declare(self, "hello_period", D, 0.2)
-            self.out = _declare(self, "out", S, "")
-            self.run_id = _declare(self, "run_id", S, "")
-            self.report = _declare(self, "report", B, False)
-            self.watch_stdin = _declare(self, "watch_stdin", B, False)
+            self.scenario_path = declare(self, "scenario", S, "")
+            self.steps = declare(self, "steps", I, 0)
+            self.groups_text = declare(self, "groups", S, "")
+            self.window = declare(self, "window", I, 8)
+            self.progress_timeout = declare(self, "progress_timeout", D, 10.0)
+            self.startup_timeout = declare(self, "startup_timeout", D, 60.0)
+            self.hello_period = declare(self, "hello_period", D, 0.2)
+            self.out = declare(self, "out", S, "")
+            self.run_id = declare(self, "run_id", S, "")
+            self.report = declare(self, "report", B, False)
+            self.watch_stdin = declare(self, "watch_stdin", B, False)
         except Exception as exc:
             raise ParameterError(f"supervisor: {exc}") from None
         check_overrides(self, SUPERVISOR_PARAMETERS)
@@ -216,26 +202,13 @@ class SupervisorNode(Node):
         hello); raises RunFailure for a gap, duplicate, wrong stamp or wrong layout."""
         agent = self.groups[h][0]
         try:
-            frame, stamp, values = self.telemetry_wires[h].decode(buf)
-        except (WireError, ValueError, struct.error) as exc:
-            raise RunFailure(f"agent {agent}: bad sample on {label}: {exc}", agent=agent) \
-                from None
+            values = check_step_sample(self.telemetry_wires[h], buf, label, self.tel_expected[h],
+                                       self.dt, f"agent {agent}")
+        except SampleError as exc:
+            kind = "sequence" if exc.kind == "sequence" else "fault"
+            raise RunFailure(str(exc), kind=kind, agent=agent, **exc.fields) from None
         if values is None:
             self.tel_hello[h] = True
-            return None
-        k = topics.parse_step_frame_id(frame)
-        expected = self.tel_expected[h]
-        if k is None:
-            raise RunFailure(f"agent {agent}: sample on {label} with frame_id {frame!r}, "
-                             f"expected 'k=<step>'", agent=agent)
-        if k != expected:
-            what = "gap" if k > expected else "duplicate or out-of-order sample"
-            raise RunFailure(f"agent {agent}: {what} on {label}: expected step k={expected}, "
-                             f"found k={k}", kind="sequence", agent=agent, step=expected,
-                             found=k)
-        if stamp != stamp_ns(step_time(k, self.dt)):
-            raise RunFailure(f"agent {agent}: sample k={k} on {label} stamped {stamp} ns, "
-                             f"expected {stamp_ns(step_time(k, self.dt))} ns", agent=agent)
         return values
 
     def _intrusion(self, h: int, gid, expected) -> None:
@@ -261,10 +234,10 @@ class SupervisorNode(Node):
         if self.bag is not None:
             try:
                 self.bag.event(step_time(int(k or 0), self.dt), "intrusion", reason=message,
-                               **_jsonable(report))
+                               **clean_json(report))
             except Exception:
                 pass
-        self.emit("intrusion", message=message, **_jsonable(report))
+        self.emit("intrusion", message=message, **clean_json(report))
 
     def _on_status(self, msg) -> None:
         try:
@@ -397,11 +370,8 @@ class SupervisorNode(Node):
 
         try:
             if self.out:
-                try:
-                    from deltasync_ros.bag import BagWriter
-                except ImportError:
-                    raise RunFailure("--out: the bag writer (deltasync_ros.bag) is not available",
-                                     kind="input") from None
+                from deltasync_ros.bag import BagWriter
+
                 bag = BagWriter.for_run(self.out, self.scenario, self.design, engine="ros2",
                                         t_final=self.steps * self.dt,
                                         extra_metadata={"run_id": self.run_id})
@@ -422,7 +392,7 @@ class SupervisorNode(Node):
                 code = EXIT_INPUT
             if bag is not None:
                 bag.event(max(last["k"], 0) * self.dt, failure.kind, reason=reason,
-                          **_jsonable(failure.fields))
+                          **clean_json(failure.fields))
         except KeyboardInterrupt:
             status, reason, code = "interrupted", "interrupted (SIGINT/SIGTERM)", EXIT_INTERRUPTED
         except InputError as exc:  # e.g. a bag that cannot hold this many agents
@@ -436,9 +406,9 @@ class SupervisorNode(Node):
                 bag.close(result, status=status, reason=reason)
         finally:
             self.emit("result", status=status, reason=reason, exit=code,
-                      summary=_jsonable(result))
+                      summary=clean_json(result))
             if not self.report:
-                print(json.dumps({"status": status, "reason": reason, **_jsonable(result)}))
+                print(json.dumps({"status": status, "reason": reason, **clean_json(result)}))
             try:  # agents exit on stop; make sure it left before this node goes
                 self._control("stop", status=status)
                 self.control_pub.wait_for_all_acked(Duration(seconds=1.0))
@@ -538,46 +508,14 @@ def _ids(ids) -> str:
     return shown + (f" (+{len(ids) - 10} more)" if len(ids) > 10 else "")
 
 
-def _jsonable(value):
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, np.generic):
-        value = value.item()
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
+def _build(_argv, nodes):
+    nodes.append(SupervisorNode())
+    return nodes[0]
 
 
 def main(args=None) -> int:
     """Console script ``supervisor_node``."""
-    argv = list(sys.argv if args is None else args)
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    node = None
-
-    def interrupt(signum, frame):
-        if node is None:
-            raise KeyboardInterrupt
-        node.interrupted = True
-
-    signal.signal(signal.SIGINT, interrupt)
-    signal.signal(signal.SIGTERM, interrupt)
-    try:
-        node = SupervisorNode()
-        return node.run()
-    except InputError as exc:
-        print(f"supervisor_node: error: {exc}", file=sys.stderr)
-        return EXIT_INPUT
-    except KeyboardInterrupt:
-        return EXIT_INTERRUPTED
-    finally:
-        if node is not None:
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown()
+    return node_main("supervisor_node", args, _build)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """The reference engine in lock-step mode: all N kernels in one process, stepped together.
 
-It follows the exchange rule of the ROS runtime exactly (ARCHITECTURE.md section 5): at each
+It follows the exchange rule of the ROS runtime exactly (docs/architecture.md): at each
 t_k every agent "publishes" y_i (and x_hat_i), every agent forms its neighbour sums from its
 own adjacency row, the disturbance samples of step k are drawn, and ``kernel.step`` advances all
 agents at once. Because the kernel is batch-exact, this equals the distributed run bit for bit.
@@ -17,6 +17,7 @@ from deltasync_ros.errors import DivergenceError
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.metrics import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
+from deltasync_ros.scenario import horizon_steps
 
 DIVERGENCE_HINT = "try a smaller simulation.dt or more simulation.substeps"
 
@@ -93,7 +94,7 @@ class RunSetup:
         """The run of ``scenario``; t_final (or simulation.t_final) rounded to whole steps."""
         sim = scenario.simulation
         horizon = sim.t_final if t_final is None else float(t_final)
-        steps = max(1, int(round(horizon / sim.dt)))
+        steps = horizon_steps(horizon, sim.dt)
         kernel = make_kernel(design, rho0=scenario.protocol.rho0)
         accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
                                          steps=steps, dt=sim.dt, d=design.d, delta=design.delta)

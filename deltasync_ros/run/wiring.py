@@ -12,7 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from deltasync_ros.graphs import in_neighbours
-from deltasync_ros.kernel import in_degree, weighted_sum
+from deltasync_ros.kernel import in_degree, neighbour_slots, weighted_sum
 
 
 @dataclass(frozen=True, eq=False)
@@ -29,13 +29,7 @@ class Wiring:
     def from_graph(cls, graph) -> Wiring:
         n_agents = graph.number_of_nodes()
         rows = tuple(tuple(in_neighbours(graph, i)) for i in range(1, n_agents + 1))
-        slots = max([len(r) for r in rows] + [1])
-        index = np.zeros((n_agents, slots), dtype=np.int64)
-        weights = np.zeros((n_agents, slots))
-        mask = np.zeros((n_agents, slots), dtype=bool)
-        for i, row in enumerate(rows):
-            for s, (j, a) in enumerate(row):
-                index[i, s], weights[i, s], mask[i, s] = j - 1, a, True
+        index, weights, mask = neighbour_slots(rows)
         return cls(index, weights, mask, in_degree(weights, mask), rows)
 
     def sums(self, values: dict) -> dict:

@@ -1,7 +1,7 @@
-"""Topic names, message layouts and QoS of the project: the one source of truth for both.
+"""Topic names and message layouts of the project (pure data): the one source of truth.
 
-Pure data (no rclpy): ``deltasync_ros.ros`` turns the QoS descriptions into rclpy profiles and
-``deltasync_ros.bag`` writes the recorded topics. Agents are numbered 1..N everywhere.
+The runtime nodes and the bag both take their names and JointState labels from here; the table
+of every topic is docs/wire-format.md. Agents are numbered 1..N everywhere.
 
 Runtime topics live under the run namespace ``/deltasync/<run_id>``; recorded topics are the
 same relative names under ``/``, so that a bag reads like the run it came from.
@@ -14,29 +14,6 @@ import re
 NAMESPACE_ROOT = "/deltasync"
 RUN_ID_PATTERN = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")
 
-# Reliable, keep-all, volatile: lock-step exchange must lose nothing, and every sample carries
-# its step index, so a late joiner never needs history (discovery is handshaked before step 0).
-QOS_EXCHANGE = {
-    "reliability": "reliable",
-    "history": "keep_all",
-    "durability": "volatile",
-    "depth": 0,
-}
-# The start handshake and the run plan are latched: a node that comes up late still gets them.
-QOS_LATCHED = {
-    "reliability": "reliable",
-    "history": "keep_last",
-    "durability": "transient_local",
-    "depth": 1,
-}
-# Readers of the latched topics keep all: history depth counts per instance, across writers, so a
-# depth-1 reader of the N agents' status writers would keep only the newest sample of a burst.
-QOS_LATCHED_READER = {
-    "reliability": "reliable",
-    "history": "keep_all",
-    "durability": "transient_local",
-    "depth": 0,
-}
 
 
 def run_namespace(run_id: str) -> str:

@@ -115,9 +115,3 @@ def ros_runner():
             pass
     assert not alive, f"processes left running: {alive}"
     assert not stale, f"/dev/shm files left behind: {stale}"
-
-
-@pytest.fixture
-def paper():
-    """Path of a paper scenario by stem."""
-    return lambda stem: os.path.join(PAPER, f"{stem}.yaml")

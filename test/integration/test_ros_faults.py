@@ -99,7 +99,7 @@ def test_foreign_publisher_is_dropped_and_logged(ros_runner, paper, tmp_path):
     from sensor_msgs.msg import JointState
 
     from deltasync_ros.ros.launcher import DomainLock
-    from deltasync_ros.ros.qos import JointStateWire, stamp_ns
+    from deltasync_ros.wire.cdr import JointStateWire, stamp_ns
 
     domain = DomainLock()  # a free domain, handed to the launch
     domain_id = domain.domain_id

@@ -10,7 +10,6 @@ message naming the agent and step, and a finalized bag.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -112,7 +111,7 @@ def test_wire_encoding_is_rclpy_serialization():
     from rclpy.serialization import deserialize_message, serialize_message
     from sensor_msgs.msg import JointState
 
-    from deltasync_ros.ros.qos import JointStateWire, stamp_ns
+    from deltasync_ros.wire.cdr import JointStateWire, stamp_ns
 
     rng = np.random.default_rng(0)
     for _trial in range(300):
@@ -303,22 +302,7 @@ def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
     assert len(lines) == 1 and lines[0].startswith("agent_node: error: ") and message in lines[0]
 
 
-def test_launcher_plans_processes():
-    from deltasync_ros.errors import InputError
-    from deltasync_ros.ros.launcher import grouping_threshold, plan_hosts
-
-    cores = grouping_threshold()
-    assert plan_hosts(5, 1) == [[1], [2], [3], [4], [5]]
-    assert plan_hosts(25, 7) == [list(range(1, 8)), list(range(8, 15)), list(range(15, 22)),
-                                 list(range(22, 26))]
-    assert len(plan_hosts(121)) <= cores < 100
-    assert sorted(i for group in plan_hosts(121) for i in group) == list(range(1, 122))
-    with pytest.raises(InputError, match="DDS participants"):
-        plan_hosts(121, 1)  # 122 participants: Fast DDS would fail
-    assert os.path.isdir(REPO)
-
-
-# --- issue 5: an independent reader on a bag from a real ROS run ---------------------------
+# --- an independent reader on a bag from a real ROS run ----------------------------------
 def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner, paper,
                                                                        tmp_path):
     """rosbags (no code shared with our writer) reads every message of a launch bag; the values

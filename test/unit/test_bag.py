@@ -17,6 +17,8 @@ import yaml
 
 from deltasync_ros import bag as B
 from deltasync_ros.errors import InputError
+from deltasync_ros.wire import cdr
+from deltasync_ros.wire import messages as M
 from deltasync_ros.wire import topics as T
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -25,15 +27,6 @@ SCENARIOS = {"noncollaborative": PAPER / "noncollab_vicsek_n5.yaml",
              "collaborative": PAPER / "collab_vicsek_n5.yaml"}
 SHARE = Path(sys.prefix) / "share"
 T_FINAL = 2.0
-
-
-def _bits(a) -> np.ndarray:
-    return np.ascontiguousarray(np.asarray(a, dtype=np.float64)).view(np.uint64)
-
-
-def bit_equal(a, b) -> bool:
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    return a.shape == b.shape and np.array_equal(_bits(a), _bits(b))
 
 
 class Tee:
@@ -93,13 +86,13 @@ def cli(*args, timeout=60):
 # (1) ROS 2 profile compliance, field by field --------------------------------------------------
 def test_embedded_msg_texts_and_hashes_equal_the_installed_ones():
     checked = 0
-    for type_name, text in B.MSG_TEXTS.items():
+    for type_name, text in M.MSG_TEXTS.items():
         pkg, _, name = type_name.split("/")
         path = SHARE / pkg / "msg" / f"{name}.msg"
         if path.exists():
             assert path.read_text(encoding="utf-8") == text, type_name
             checked += 1
-    for type_name, digest in B.TYPE_HASHES.items():
+    for type_name, digest in M.TYPE_HASHES.items():
         pkg, _, name = type_name.split("/")
         path = SHARE / pkg / "msg" / f"{name}.json"
         if path.exists():
@@ -112,12 +105,12 @@ def test_embedded_msg_texts_and_hashes_equal_the_installed_ones():
 
 def test_message_definitions_follow_rosbag2():
     sep = "\n" + "=" * 80 + "\n"
-    texts = B.MSG_TEXTS
-    assert B.message_definition(B.JOINT_STATE) == (
-        texts[B.JOINT_STATE] + sep + "MSG: std_msgs/Header\n" + texts["std_msgs/msg/Header"]
+    texts = M.MSG_TEXTS
+    assert M.message_definition(M.JOINT_STATE) == (
+        texts[M.JOINT_STATE] + sep + "MSG: std_msgs/Header\n" + texts["std_msgs/msg/Header"]
         + sep + "MSG: builtin_interfaces/Time\n" + texts["builtin_interfaces/msg/Time"])
-    assert B.message_definition(B.FLOAT64) == texts[B.FLOAT64]
-    assert B.message_definition(B.STRING) == texts[B.STRING]
+    assert M.message_definition(M.FLOAT64) == texts[M.FLOAT64]
+    assert M.message_definition(M.STRING) == texts[M.STRING]
 
 
 def test_profile_compliance(runs):
@@ -134,13 +127,13 @@ def test_profile_compliance(runs):
             assert header.library.startswith("deltasync_ros/")
             summary = reader.get_summary()
             names = {s.name: s for s in summary.schemas.values()}
-            assert set(names) == {B.JOINT_STATE, B.FLOAT64, B.STRING}
+            assert set(names) == {M.JOINT_STATE, M.FLOAT64, M.STRING}
             for name, schema in names.items():
                 assert schema.encoding == "ros2msg"
-                assert schema.data.decode() == B.message_definition(name)
-            assert "MSG: std_msgs/Header\n" in names[B.JOINT_STATE].data.decode()
+                assert schema.data.decode() == M.message_definition(name)
+            assert "MSG: std_msgs/Header\n" in names[M.JOINT_STATE].data.decode()
             assert "\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\n" in \
-                names[B.JOINT_STATE].data.decode()
+                names[M.JOINT_STATE].data.decode()
             topics = {c.topic: c for c in summary.channels.values()}
             expected = {T.EVENTS_TOPIC}
             signals = B.BagLayout(5, kind, 1, 1, 1, 3, dt).signals
@@ -161,10 +154,10 @@ def test_profile_compliance(runs):
                 assert qos[0]["durability"] == "volatile"
                 assert qos[0]["deadline"] == {"sec": 9223372036, "nsec": 854775807}
                 assert parse_qos(channel.metadata["offered_qos_profiles"])
-                assert channel.metadata["topic_type_hash"] == B.TYPE_HASHES[schema]
+                assert channel.metadata["topic_type_hash"] == M.TYPE_HASHES[schema]
                 if topic != T.EVENTS_TOPIC:
                     signal_name = topic.rsplit("/", 1)[1]
-                    want = B.FLOAT64 if signal_name in T.RECORDED_SCALARS else B.JOINT_STATE
+                    want = M.FLOAT64 if signal_name in T.RECORDED_SCALARS else M.JOINT_STATE
                     assert schema == want
             counts = {}
             for schema, channel, message, decoded in reader.iter_decoded_messages(
@@ -177,7 +170,7 @@ def test_profile_compliance(runs):
                     continue
                 k = message.sequence
                 assert message.log_time == round((k * dt) * 1e9)
-                if schema.name == B.JOINT_STATE:
+                if schema.name == M.JOINT_STATE:
                     stamp = decoded.header.stamp
                     assert stamp.sec * 10**9 + stamp.nanosec == message.log_time
                     assert decoded.header.frame_id == ""
@@ -241,7 +234,7 @@ def _joint_state_padding(frame_id: str, names, n_position: int) -> set:
     return pad
 
 
-def test_cdr_equals_rclpy_serialization():
+def test_cdr_equals_rclpy_serialization(bit_equal):
     serialization = pytest.importorskip("rclpy.serialization")
     from sensor_msgs.msg import JointState
     from std_msgs.msg import Float64, String
@@ -252,7 +245,7 @@ def test_cdr_equals_rclpy_serialization():
              (7, [f"w{c}@{j}" for j in range(3) for c in (1, 2)])]
     for stamp_ns, names in cases:
         values = rng.standard_normal(len(names))
-        ours = B.encode_joint_state(stamp_ns, names, values)
+        ours = cdr.encode_joint_state(stamp_ns, names, values)
         msg = JointState()
         msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(stamp_ns, 10**9)
         msg.name = names
@@ -270,21 +263,21 @@ def test_cdr_equals_rclpy_serialization():
         back = serialization.deserialize_message(ours, JointState)
         assert back.name == names and bit_equal(back.position, values)
         assert (back.header.stamp.sec, back.header.stamp.nanosec) == divmod(stamp_ns, 10**9)
-        decoded = B.decode_joint_state(ours)
+        decoded = cdr.decode_joint_state(ours)
         assert decoded["stamp_ns"] == stamp_ns and bit_equal(decoded["position"], values)
     for value in (0.0, -0.0, 1.5, -2.25e-300, float("inf"), 1 / 3):
-        ours = B.encode_float64(value)
+        ours = cdr.encode_float64(value)
         assert ours == serialization.serialize_message(Float64(data=value))
-        assert bit_equal(B.decode_float64(ours), value)
+        assert bit_equal(cdr.decode_float64(ours), value)
     for text in ("", "ab", '{"t": 0.5, "kind": "fault", "agent": 3, "delta": "δ"}'):
-        ours = B.encode_string(text)
+        ours = cdr.encode_string(text)
         assert ours == serialization.serialize_message(String(data=text))
         assert serialization.deserialize_message(ours, String).data == text
-        assert B.decode_string(ours) == text
+        assert cdr.decode_string(ours) == text
 
 
 # (3) the independent rosbags reader, bit for bit -------------------------------------------------
-def test_rosbags_reads_every_message_bit_for_bit(runs):
+def test_rosbags_reads_every_message_bit_for_bit(runs, bit_equal):
     from rosbags.highlevel import AnyReader
 
     for kind, run in runs.items():
@@ -327,7 +320,7 @@ def test_rosbags_reads_every_message_bit_for_bit(runs):
         assert events[-1]["status"] == "ok"
 
 
-def test_own_reader_matches_the_engine(runs):
+def test_own_reader_matches_the_engine(runs, bit_equal):
     for kind, run in runs.items():
         bag = B.read_bag(run["path"])
         arrays = run["result"].trajectory.arrays()
@@ -351,7 +344,7 @@ def test_own_reader_matches_the_engine(runs):
 
 
 # (4) salvage of cut files ------------------------------------------------------------------------
-def test_salvage_at_many_cuts(runs, tmp_path):
+def test_salvage_at_many_cuts(runs, tmp_path, bit_equal):
     path = runs["collaborative"]["path"]
     full = B.read_bag(path)
     data = path.read_bytes()
@@ -446,9 +439,9 @@ def test_bad_input_exit_two(tmp_path):
     with open(foreign, "wb") as handle:
         writer = Writer(handle)
         writer.start(profile="ros2", library="someone-else")
-        sid = writer.register_schema(B.FLOAT64, "ros2msg", B.MSG_TEXTS[B.FLOAT64].encode())
+        sid = writer.register_schema(M.FLOAT64, "ros2msg", M.MSG_TEXTS[M.FLOAT64].encode())
         cid = writer.register_channel("/x", "cdr", sid, {"offered_qos_profiles": ""})
-        writer.add_message(cid, 0, B.encode_float64(1.0), 0)
+        writer.add_message(cid, 0, cdr.encode_float64(1.0), 0)
         writer.finish()
     for path, words in ((text, "not an MCAP file"), (foreign, "not a deltasync bag"),
                         (tmp_path / "missing.mcap", "no such file")):
@@ -477,7 +470,7 @@ def test_bad_output_paths_exit_two_before_writing(runs, tmp_path):
 
 
 # (7) --csv and --plot ---------------------------------------------------------------------------
-def test_csv_and_plot(runs, tmp_path):
+def test_csv_and_plot(runs, tmp_path, bit_equal):
     run = runs["collaborative"]
     folder, figure = tmp_path / "csv", tmp_path / "fig.png"
     out = cli("inspect", run["path"], "--csv", folder, "--plot", figure)
@@ -616,7 +609,7 @@ def test_chunks_bound_the_loss_to_half_a_second(tmp_path):
     assert len(sample_spans) >= 6
 
 
-def test_top_level_and_foreign_messages_are_tolerated(tmp_path):
+def test_top_level_and_foreign_messages_are_tolerated(tmp_path, bit_equal):
     """An unchunked MCAP with our metadata and topics (another writer) reads the same."""
     from mcap.writer import Writer
 
@@ -627,19 +620,19 @@ def test_top_level_and_foreign_messages_are_tolerated(tmp_path):
         writer.add_metadata("deltasync", {"N": "1", "protocol": "noncollaborative",
                                           "dt": "0.5", "steps": "1", "t_final": "0.5",
                                           "d": "1", "delta": "1"})
-        js = writer.register_schema(B.JOINT_STATE, "ros2msg", b"")
-        f64 = writer.register_schema(B.FLOAT64, "ros2msg", b"")
+        js = writer.register_schema(M.JOINT_STATE, "ros2msg", b"")
+        f64 = writer.register_schema(M.FLOAT64, "ros2msg", b"")
         chans = {s: writer.register_channel(T.recorded_topic(1, s), "cdr",
                                             f64 if s in T.RECORDED_SCALARS else js)
                  for s in ("y", "zeta", "w", "zeta_norm", "rho")}
         for k in (0, 1):
             ns = int(round(k * 0.5 * 1e9))
             for s in ("y", "zeta"):
-                writer.add_message(chans[s], ns, B.encode_joint_state(ns, ["a"], [k + 0.5]), ns)
+                writer.add_message(chans[s], ns, cdr.encode_joint_state(ns, ["a"], [k + 0.5]), ns)
             for s in ("zeta_norm", "rho"):
-                writer.add_message(chans[s], ns, B.encode_float64(k + 0.25), ns)
+                writer.add_message(chans[s], ns, cdr.encode_float64(k + 0.25), ns)
             if k == 0:
-                writer.add_message(chans["w"], ns, B.encode_joint_state(ns, ["w1@0"], [3.0]),
+                writer.add_message(chans["w"], ns, cdr.encode_joint_state(ns, ["w1@0"], [3.0]),
                                    ns)
         writer.finish()
     bag = B.read_bag(path)

@@ -22,23 +22,6 @@ NONCOLLAB_KEYS = {
     "delta",
 }
 COLLAB_KEYS = {"protocol", "assumptions", "Q", "eta", "epsilon", "d", "delta"}
-SUMMARY_KEYS = {
-    "N",
-    "protocol",
-    "t_final",
-    "dt",
-    "steps",
-    "d",
-    "delta",
-    "max_zeta_tail",
-    "coherent_after",
-    "max_czeta_tilde_tail",
-    "rho_final",
-    "alpha_final",
-    "wall_s",
-    "steps_per_s",
-}
-
 
 def deltasync(*args):
     return subprocess.run(
@@ -104,7 +87,7 @@ def test_violated_assumption_exits_2_naming_it(tmp_path):
     )
 
 
-def test_simulate_json_summary_and_plot(tmp_path):
+def test_simulate_json_summary_and_plot(tmp_path, summary_keys):
     fig = tmp_path / "run.png"
     proc = deltasync(
         "simulate",
@@ -117,7 +100,7 @@ def test_simulate_json_summary_and_plot(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
-    assert SUMMARY_KEYS <= set(summary)
+    assert summary_keys <= set(summary)
     assert summary["steps"] == 500 and summary["N"] == 5 and summary["alpha_final"] is None
     assert len(summary["rho_final"]) == 5
     assert fig.stat().st_size > 10_000 and fig.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -4,7 +4,6 @@ import numpy as np
 import pytest
 from systems import assumption2_system, assumption2_violation
 
-from deltasync_ros.design import synthesize
 from deltasync_ros.design.collaborative import (
     ETA_MARGIN,
     are0_residual,
@@ -15,7 +14,6 @@ from deltasync_ros.design.collaborative import (
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import invariant_zeros, is_minimum_phase
-from deltasync_ros.scenario import load_scenario
 
 PAPER = "config/paper/collab_vicsek_n5.yaml"
 Q_PRINTED = np.array(
@@ -25,9 +23,8 @@ QCT_PRINTED = np.array([[0.4203], [0.1689], [0.1879]])  # (protocol-example2)
 
 
 @pytest.fixture(scope="module")
-def paper():
-    scenario = load_scenario(PAPER)
-    return scenario, synthesize(scenario.model, scenario.protocol)
+def paper(load_paper):
+    return load_paper("collab_vicsek_n5")
 
 
 def test_published_Q_does_not_solve_are0_for_eta_1(paper):

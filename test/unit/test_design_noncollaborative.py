@@ -4,12 +4,10 @@ import numpy as np
 import pytest
 from systems import assumption1_system, assumption1_violation
 
-from deltasync_ros.design import synthesize
 from deltasync_ros.design.common import DELTA_SAFETY, is_hurwitz
 from deltasync_ros.design.noncollaborative import synthesize_noncollaborative
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import AgentModel
-from deltasync_ros.scenario import load_scenario
 
 PAPER = "config/paper/noncollab_vicsek_n5.yaml"
 
@@ -36,9 +34,8 @@ A12_PRINTED = [[1], [2], [1]]
 
 
 @pytest.fixture(scope="module")
-def paper_design():
-    scenario = load_scenario(PAPER)
-    return synthesize(scenario.model, scenario.protocol)
+def paper_design(load_paper):
+    return load_paper("noncollab_vicsek_n5")[1]
 
 
 def test_paper_example_matrices_to_printed_digits(paper_design):
@@ -150,7 +147,7 @@ def test_left_invertibility_is_implied_by_relative_degree_one():
         assert info.value.assumption.startswith("Assumption 1.3")
 
 
-def test_the_issue_example_message():
+def test_non_minimum_phase_model_is_refused_naming_the_zero():
     # (s - 0.5) / ((s + 1)(s + 2)) with relative degree one in the y2 = x2 structure
     A = np.array([[0.5, 1.0], [1.0, -1.0]])
     B = np.array([[0.0], [1.0]])

@@ -12,31 +12,14 @@ from deltasync_ros.metrics import SummaryAccumulator, tail_start_index
 from deltasync_ros.run.continuous import run_continuous
 from deltasync_ros.run.lockstep import run_lockstep
 
-SUMMARY_KEYS = {
-    "N",
-    "protocol",
-    "t_final",
-    "dt",
-    "steps",
-    "d",
-    "delta",
-    "max_zeta_tail",
-    "coherent_after",
-    "max_czeta_tilde_tail",
-    "rho_final",
-    "alpha_final",
-    "wall_s",
-    "steps_per_s",
-}
-
 
 @pytest.mark.parametrize("path", sorted(glob.glob("config/paper/*.yaml")))
-def test_every_paper_scenario_runs_a_short_horizon(path):
+def test_every_paper_scenario_runs_a_short_horizon(path, summary_keys):
     scenario, design = load_and_design(path, "test")
     result = run_lockstep(scenario, design, t_final=0.5, keep_trajectory=False)
     summary = result.summary
     assert result.failure is None
-    assert SUMMARY_KEYS <= set(summary)
+    assert summary_keys <= set(summary)
     assert summary["N"] == scenario.n_agents and summary["steps"] == 50
     assert len(summary["rho_final"]) == scenario.n_agents
     assert all(r >= 0 for r in summary["rho_final"])

@@ -1,0 +1,635 @@
+"""Reading a bag back: a linear scan that salvages a cut file up to its last complete step.
+
+Chunks are decoded with numpy (one signal's N records at a time); ``Bag.problems`` lists what
+makes a recording inconsistent (holes, duplicates, stamps that are no sample time).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+from dataclasses import dataclass, field
+from io import BytesIO
+
+import numpy as np
+
+from deltasync_ros.bag import records as R
+from deltasync_ros.bag.layout import (
+    COLLABORATIVE_ONLY,
+    METADATA_NAME,
+    SAMPLE_SCALARS,
+    SAMPLE_VECTORS,
+    SCENARIO_ATTACHMENT,
+    STEP_VECTORS,
+    SUMMARY_METADATA_NAME,
+    BagLayout,
+)
+from deltasync_ros.errors import InputError
+from deltasync_ros.wire import topics as T
+from deltasync_ros.wire.cdr import (
+    decode_float64,
+    decode_joint_state,
+    decode_joint_state_at,
+    decode_string,
+)
+from deltasync_ros.wire.messages import FLOAT64, JOINT_STATE
+
+_EVENTS_MARK = 1000  # chan_signal of the events channel (signals are 0..7)
+
+
+@dataclass
+class SignalData:
+    """One recorded signal for all agents, indexed by step: values[k, i-1] (NaN where missing)."""
+
+    name: str
+    msg_type: str
+    labels: list | None
+    t: np.ndarray  # (S,) = k dt
+    values: np.ndarray  # (S, N, c) for JointState, (S, N) for Float64
+    counts: np.ndarray  # (S, N) messages per step and agent
+
+    def topic(self, agent: int) -> str:
+        return T.recorded_topic(agent, self.name)
+
+    def series(self, agent: int) -> tuple[np.ndarray, np.ndarray]:
+        """(t, values) of one agent (1..N) over the steps where it has a message."""
+        present = self.counts[:, agent - 1] > 0
+        return self.t[present], self.values[present, agent - 1]
+
+
+@dataclass
+class Bag:
+    """Everything read back from a bag (see ``read_bag``)."""
+
+    path: str
+    metadata: dict  # the "deltasync" record (strings)
+    attachments: dict  # name -> bytes
+    signals: dict  # name -> SignalData
+    events: list  # dicts from /deltasync/events, in file order
+    topics: dict  # topic -> recovered message count
+    finished: bool  # the MCAP footer was reached
+    cut_reason: str | None  # why the scan stopped early, if it did
+    complete_step: int  # last k with every agent's every signal present (-1: none)
+    problems: list  # inconsistencies (holes, duplicates, unattributable stamps)
+    stored: dict | None = None  # the "deltasync.summary" record, parsed
+    topic_types: dict = field(default_factory=dict)
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.metadata["N"])
+
+    @property
+    def protocol(self) -> str:
+        return self.metadata["protocol"]
+
+    @property
+    def dt(self) -> float:
+        return float(self.metadata["dt"])
+
+    @property
+    def planned_steps(self) -> int:
+        return int(self.metadata["steps"])
+
+    @property
+    def status(self) -> str:
+        """"ok", "failed", "interrupted" (as closed), or "cut" (never closed)."""
+        return self.stored["status"] if self.stored is not None else "cut"
+
+    @property
+    def reason(self) -> str | None:
+        return (self.stored or {}).get("reason") or None
+
+    @property
+    def complete_t(self) -> float:
+        return max(self.complete_step, 0) * self.dt
+
+    @property
+    def consistent(self) -> bool:
+        return not self.problems and self.complete_step >= 0
+
+    @property
+    def scenario_text(self) -> str:
+        return self.attachments.get(SCENARIO_ATTACHMENT, b"").decode("utf-8")
+
+    def arrays(self) -> dict:
+        """Plot arrays over the complete prefix: t (K+1,), zeta_norm/rho/alpha/... (K+1, N)."""
+        K = self.complete_step
+        out = {"t": np.arange(K + 1) * self.dt}
+        for name in ("zeta_norm", "rho", "alpha", "czeta_tilde_norm"):
+            data = self.signals.get(name)
+            out[name] = None if data is None else data.values[: K + 1]
+        for name in ("zeta", "y", "xhat"):
+            data = self.signals.get(name)
+            out[name] = None if data is None else data.values[: K + 1]
+        return out
+
+
+def _not_ours(path: str, why: str) -> InputError:
+    return InputError(f"{path}: not a deltasync bag ({why})")
+
+
+def _stream_reader_class():
+    from mcap.stream_reader import StreamReader
+
+    if not hasattr(StreamReader, "_read_record"):  # pragma: no cover - other mcap versions
+        return StreamReader
+
+    class _SalvageReader(StreamReader):
+        """StreamReader that skips (unparsed) the index records a salvage scan does not use."""
+
+        SKIP = (R.MESSAGE_INDEX, R.CHUNK_INDEX, R.ATTACHMENT_INDEX, R.METADATA_INDEX,
+                R.SUMMARY_OFFSET)
+
+        def _read_record(self, opcode, length):
+            if opcode in self.SKIP:
+                self._stream.read(length)
+                return None
+            return super()._read_record(opcode, length)
+
+    return _SalvageReader
+
+
+def _gather(a: np.ndarray, at: np.ndarray, size: int, dtype: str) -> np.ndarray:
+    return a[at[:, None] + np.arange(size)].view(dtype).ravel()
+
+
+def _walk(buf: bytes, hint: dict | None = None) -> tuple[list, list]:
+    """The records of a chunk: runs (start, count, size) of equally long message records (one
+    signal for all agents), found with numpy, and the other records as (opcode, content).
+
+    ``hint`` maps a record size to the length of its last run (the next probe). Raises
+    ValueError when the records do not tile the buffer.
+    """
+    a = np.frombuffer(buf, np.uint8)
+    size = len(buf)
+    hint = {} if hint is None else hint
+    runs, others = [], []
+    pos = 0
+    while pos < size:
+        if pos + 9 > size:
+            raise ValueError("truncated record header in chunk")
+        op = buf[pos]
+        (length,) = struct.unpack_from("<Q", buf, pos + 1)
+        stride = 9 + length
+        if pos + stride > size:
+            raise ValueError("record runs past the end of its chunk")
+        if op != R.MESSAGE:
+            others.append((op, buf[pos + 9 : pos + stride]))
+            pos += stride
+            continue
+        count, probe = 1, hint.get(stride, 16)
+        while True:
+            nxt = pos + count * stride
+            avail = (size - nxt) // stride
+            if avail <= 0:
+                break
+            m = min(probe, avail)
+            at = nxt + stride * np.arange(m)
+            ok = (a[at] == R.MESSAGE) & (_gather(a, at + 1, 8, "<u8") == length)
+            if ok.all():
+                count += m
+                probe *= 4
+            else:
+                count += int(np.argmin(ok))
+                break
+        hint[stride] = count
+        runs.append((pos, count, stride))
+        pos += count * stride
+    return runs, others
+
+
+class _Collector:
+    """Per-signal pieces (k, agent, values) gathered while scanning; assembled at the end."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.channels = {}  # id -> (topic, schema id)
+        self.schemas = {}  # id -> name
+        self.topic_map = {}  # topic -> (signal, agent index) for our topics
+        self.chan_signal = np.full(65536, -1, np.int64)
+        self.chan_agent = np.full(65536, -1, np.int64)
+        self.signal_names = []
+        self.pieces = {}  # signal -> list of (k, agent, values, bad)
+        self.labels = {}
+        self.events = []
+        self.counts = {}  # channel id -> messages
+        self.problems = []
+        self.dt = None
+        self.n_agents = 0
+        self.expected_labels = {}
+
+    def set_layout(self, metadata: dict) -> None:
+        try:
+            n_agents = int(metadata["N"])
+            protocol = metadata["protocol"]
+            self.dt = float(metadata["dt"])
+        except (KeyError, ValueError):
+            return  # read_bag refuses such metadata
+        signals = [s for s in SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
+                   if protocol == "collaborative" or s not in COLLABORATIVE_ONLY]
+        self.signal_names = signals
+        self.n_agents = n_agents
+        self.expected_labels = {}
+        try:
+            layout = BagLayout(n_agents, protocol, int(metadata["p"]), int(metadata["n"]),
+                               int(metadata["q"]), int(metadata["nodes_per_step"]), self.dt)
+            self.expected_labels = {s: layout.labels(s) for s in signals}
+        except (KeyError, ValueError):
+            pass
+        for si, name in enumerate(signals):
+            for agent in range(1, n_agents + 1):
+                self.topic_map[T.recorded_topic(agent, name)] = (si, agent - 1)
+            self.pieces[name] = []
+        for cid, (topic, _) in self.channels.items():
+            self._map(cid, topic)
+
+    def _map(self, cid: int, topic: str) -> None:
+        if topic in self.topic_map:
+            si, agent = self.topic_map[topic]
+            self.chan_signal[cid], self.chan_agent[cid] = si, agent
+        elif topic == T.EVENTS_TOPIC:
+            self.chan_signal[cid] = _EVENTS_MARK
+
+    def add_channel(self, cid: int, topic: str, schema_id: int) -> None:
+        if cid in self.channels:
+            return
+        self.channels[cid] = (topic, schema_id)
+        if self.signal_names:
+            self._map(cid, topic)
+
+    def problem(self, text: str) -> None:
+        if len(self.problems) < 50:
+            self.problems.append(text)
+
+    def steps_of(self, ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ns = np.asarray(ns, np.int64)
+        k = np.rint(ns / (self.dt * 1e9)).astype(np.int64)
+        exact = np.rint((k * self.dt) * 1e9).astype(np.int64) == ns
+        return k, exact
+
+    def add_messages(self, buf: bytes, runs: list, events_only: bool = False) -> None:
+        """Decode the message runs of one chunk (see ``_walk``)."""
+        by_size = {}
+        for start, count, size in runs:
+            by_size.setdefault(size, []).append(
+                np.frombuffer(buf, np.uint8, count * size, start).reshape(count, size))
+        for views in by_size.values():
+            rows = views[0] if len(views) == 1 else np.concatenate(views)
+            chans = rows[:, 9:11].copy().view("<u2").ravel().astype(np.int64)
+            log = rows[:, 15:23].copy().view("<u8").ravel().astype(np.int64)
+            for cid, count in zip(*np.unique(chans, return_counts=True), strict=True):
+                self.counts[int(cid)] = self.counts.get(int(cid), 0) + int(count)
+            sig = self.chan_signal[chans]
+            kinds = np.unique(sig)
+            for si in kinds:
+                if si < 0 or (events_only and si != _EVENTS_MARK):
+                    continue
+                if len(kinds) == 1:
+                    sub, sub_log, sub_chans = rows, log, chans
+                else:
+                    sel = np.flatnonzero(sig == si)
+                    sub, sub_log, sub_chans = rows[sel], log[sel], chans[sel]
+                if si == _EVENTS_MARK:
+                    for row, ns in zip(sub, sub_log, strict=True):
+                        self._event(row[R.MESSAGE_HEAD_SIZE:].tobytes(), int(ns))
+                else:
+                    self._decode_rows(self.signal_names[si], sub, sub_log,
+                                      self.chan_agent[sub_chans])
+
+    def _event(self, payload: bytes, log_ns: int) -> None:
+        try:
+            event = json.loads(decode_string(payload))
+            if not isinstance(event, dict):
+                raise ValueError("not a JSON object")
+        except (ValueError, UnicodeDecodeError, struct.error) as exc:
+            self.problem(f"{T.EVENTS_TOPIC}: undecodable event at {log_ns} ns ({exc})")
+            return
+        self.events.append(event)
+
+    def _decode_rows(self, name, rows, log, agents) -> None:
+        """Messages of one signal with equally long records: rows (m, record size) of bytes.
+
+        The first message is decoded in full; every row whose bytes outside the record header,
+        the stamp and the values equal the first one's shares its layout and is decoded with
+        numpy; the others are decoded one by one.
+        """
+        scalar = name in SAMPLE_SCALARS
+        stride = rows.shape[1]
+        first = rows[0, R.MESSAGE_HEAD_SIZE:].tobytes()
+        try:
+            if scalar:
+                decode_float64(first)
+                values_at, width = 4, 1
+            else:
+                msg, values_at = decode_joint_state_at(first)
+                width = len(msg["position"])
+                self.labels.setdefault(name, msg["name"])
+        except (ValueError, UnicodeDecodeError, struct.error):
+            return self._decode_slow(name, rows, log, agents)
+        start = R.MESSAGE_HEAD_SIZE + values_at
+        stop = start + 8 * width
+        head = R.MESSAGE_HEAD_SIZE + (4 if scalar else 12)
+        same = np.ones(len(rows), bool)
+        for lo, hi in ((0, 9), (R.MESSAGE_HEAD_SIZE, R.MESSAGE_HEAD_SIZE + 4), (head, start),
+                       (stop, stride)):
+            if hi > lo:
+                same &= (rows[:, lo:hi] == rows[0, lo:hi]).all(axis=1)
+        if not same.all():
+            odd = np.flatnonzero(~same)
+            self._decode_slow(name, rows[odd], log[odd], agents[odd])
+            keep = np.flatnonzero(same)
+            rows, log, agents = rows[keep], log[keep], agents[keep]
+        values = rows[:, start:stop].copy().view("<f8")
+        bad = np.zeros(len(rows), bool)
+        if not scalar:
+            at = R.MESSAGE_HEAD_SIZE
+            sec = rows[:, at + 4 : at + 8].copy().view("<i4").ravel()
+            nsec = rows[:, at + 8 : at + 12].copy().view("<u4").ravel()
+            bad = sec.astype(np.int64) * 1_000_000_000 + nsec.astype(np.int64) != log
+        self._add(name, log, agents, values.ravel() if scalar else values, bad, width)
+
+    def _decode_slow(self, name, rows, log, agents) -> None:
+        values, keep, bad = [], [], []
+        for j, row in enumerate(rows):
+            payload = row[R.MESSAGE_HEAD_SIZE:].tobytes()
+            try:
+                if name in SAMPLE_SCALARS:
+                    values.append(decode_float64(payload))
+                    bad.append(False)
+                else:
+                    msg = decode_joint_state(payload)
+                    values.append(msg["position"])
+                    bad.append(msg["stamp_ns"] != log[j])
+                    self.labels.setdefault(name, msg["name"])
+                keep.append(j)
+            except (ValueError, UnicodeDecodeError, struct.error) as exc:
+                self.problem(f"{name}: undecodable message at {int(log[j])} ns ({exc})")
+        if not keep:
+            return
+        keep = np.array(keep)
+        if name in SAMPLE_SCALARS:
+            self._add(name, log[keep], agents[keep], np.array(values), np.array(bad), 1)
+            return
+        widths = {len(v) for v in values}
+        if len(widths) != 1:
+            self.problem(f"{name}: messages with {sorted(widths)} components")
+            return
+        self._add(name, log[keep], agents[keep], np.array(values), np.array(bad), widths.pop())
+
+    def _add(self, name, log, agents, values, bad, width) -> None:
+        k, exact = self.steps_of(log)
+        unattributable = ~exact | bad
+        if unattributable.any():
+            first = int(np.flatnonzero(unattributable)[0])
+            self.problem(f"{T.recorded_topic(int(agents[first]) + 1, name)}: "
+                         f"{int(unattributable.sum())} message(s) whose stamp is not a sample "
+                         f"time k dt (first at {int(log[first])} ns)")
+            ok = ~unattributable
+            k, agents, values = k[ok], agents[ok], values[ok]
+        self.pieces[name].append((k, agents, values, width))
+
+    def assemble(self) -> tuple[dict, int]:
+        signals = {}
+        n_agents, dt = self.n_agents, self.dt
+        prefix = {}
+        for name in self.signal_names:
+            pieces = self.pieces[name]
+            scalar = name in SAMPLE_SCALARS
+            widths = {w for *_, w in pieces}
+            if len(widths) > 1:
+                self.problem(f"{name}: messages with {sorted(widths)} components")
+            if name not in self.labels and self.expected_labels.get(name):
+                self.labels[name] = self.expected_labels[name]
+            width = max(widths) if widths else (1 if scalar else len(self.labels.get(name, [])))
+            if pieces:
+                k = np.concatenate([p[0] for p in pieces])
+                agents = np.concatenate([p[1] for p in pieces])
+                values = [p[2] for p in pieces if (scalar or p[3] == width)]
+                if not scalar:
+                    keep = np.concatenate([np.full(len(p[0]), p[3] == width) for p in pieces])
+                    k, agents = k[keep], agents[keep]
+                values = np.concatenate(values) if values else np.empty((0,) if scalar else
+                                                                        (0, width))
+            else:
+                k = agents = np.empty(0, np.int64)
+                values = np.empty((0,) if scalar else (0, width))
+            negative = k < 0
+            if negative.any():
+                self.problem(f"{name}: {int(negative.sum())} message(s) stamped before t = 0")
+                k, agents, values = k[~negative], agents[~negative], values[~negative]
+            steps = int(k.max()) + 1 if len(k) else 0
+            counts = np.zeros((steps, n_agents), np.int64)
+            np.add.at(counts, (k, agents), 1)
+            shape = (steps, n_agents) if scalar else (steps, n_agents, width)
+            full = np.full(shape, np.nan)
+            full[k, agents] = values
+            if (counts > 1).any():
+                kk, aa = np.argwhere(counts > 1)[0]
+                self.problem(f"{T.recorded_topic(int(aa) + 1, name)}: duplicated samples "
+                             f"({int((counts > 1).sum())}, first at step {int(kk)})")
+            if len(k) > 1:
+                order = np.lexsort((np.arange(len(k)), agents))
+                back = (np.diff(k[order]) < 0) & (np.diff(agents[order]) == 0)
+                if back.any():
+                    j = order[int(np.flatnonzero(back)[0]) + 1]
+                    self.problem(f"{T.recorded_topic(int(agents[j]) + 1, name)}: out-of-order "
+                                 f"sample (step {int(k[j])} after a later one)")
+            present = counts > 0
+            holes = present[1:] & ~present[:-1]
+            if holes.any():
+                kk, aa = np.argwhere(holes)[0]
+                self.problem(f"{T.recorded_topic(int(aa) + 1, name)}: step {int(kk)} is missing "
+                             f"but later steps are present")
+            complete = present.all(axis=1) if steps else np.zeros(0, bool)
+            prefix[name] = int(np.argmin(complete)) if not complete.all() else steps
+            signals[name] = SignalData(
+                name=name, msg_type=FLOAT64 if scalar else JOINT_STATE,
+                labels=self.labels.get(name), t=np.arange(steps) * dt, values=full, counts=counts)
+        samples = [prefix[s] for s in self.signal_names if s not in STEP_VECTORS]
+        complete_step = min(min(samples) - 1, prefix.get("w", 0)) if samples else -1
+        return signals, complete_step
+
+
+def _parse_metadata(collector: _Collector, name: str, data: dict, out: dict) -> None:
+    if name == METADATA_NAME and METADATA_NAME not in out:
+        out[METADATA_NAME] = dict(data)
+        collector.set_layout(data)
+    elif name == SUMMARY_METADATA_NAME:
+        out[SUMMARY_METADATA_NAME] = dict(data)
+
+
+def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False) -> Bag:
+    """Read a bag linearly (salvaging a cut file).
+
+    Parameters
+    ----------
+    path : path-like
+    decode : bool
+        Decode the signals (False: metadata, attachments, events and message counts only).
+    stop_after_attachments : bool
+        Stop at the first chunk (metadata and attachments are written before any chunk).
+
+    Raises
+    ------
+    InputError
+        Not a file, not MCAP, or MCAP but not a deltasync bag (one line).
+    """
+    from mcap.records import (
+        Attachment,
+        Channel,
+        Chunk,
+        DataEnd,
+        Footer,
+        Header,
+        Message,
+        Metadata,
+        Schema,
+    )
+    from mcap.stream_reader import get_chunk_data_stream
+
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        raise InputError(f"{path}: no such file")
+    if not os.path.isfile(path):
+        raise InputError(f"{path}: not a file")
+    try:
+        with open(path, "rb") as handle:
+            magic = handle.read(8)
+    except OSError as exc:
+        raise InputError(f"{path}: cannot read ({exc.strerror})") from None
+    if magic != R.MAGIC:
+        raise InputError(f"{path}: not an MCAP file"
+                         + (" (empty)" if not magic else " (no MCAP magic)"))
+    collector = _Collector(path)
+    records_meta, attachments = {}, {}
+    finished, cut_reason, header = False, None, None
+    pending = []  # top-level messages: (cid, log_ns, payload)
+    hint = {}
+    handle = open(path, "rb")
+    try:
+        reader = _stream_reader_class()(handle, emit_chunks=True, record_size_limit=None)
+        try:
+            for record in reader.records:
+                if isinstance(record, Header):
+                    header = record
+                elif isinstance(record, Schema):
+                    collector.schemas.setdefault(record.id, record.name)
+                elif isinstance(record, Channel):
+                    collector.add_channel(record.id, record.topic, record.schema_id)
+                elif isinstance(record, Metadata):
+                    _parse_metadata(collector, record.name, record.metadata, records_meta)
+                elif isinstance(record, Attachment):
+                    attachments.setdefault(record.name, record.data)
+                elif isinstance(record, Chunk):
+                    if METADATA_NAME not in records_meta:
+                        raise _not_ours(path, "no 'deltasync' metadata record before the data")
+                    if stop_after_attachments:
+                        break
+                    stream, size = get_chunk_data_stream(record, validate_crc=True)
+                    buf = stream.read(size) if size else b""
+                    if len(buf) != record.uncompressed_size:
+                        raise ValueError("chunk size mismatch")
+                    runs, others = _walk(buf, hint)
+                    for op, content in others:
+                        _inner_record(collector, op, content, records_meta, pending)
+                    collector.add_messages(buf, runs, events_only=not decode)
+                elif isinstance(record, Message):
+                    pending.append((record.channel_id, record.log_time, record.data))
+                elif isinstance(record, (DataEnd, Footer)):
+                    finished = finished or isinstance(record, Footer)
+        except InputError:
+            raise
+        except Exception as exc:  # a cut or damaged file: keep what was read so far
+            if not finished:
+                cut_reason = _cut_reason(exc)
+    finally:
+        handle.close()
+    if METADATA_NAME not in records_meta:
+        if header is not None and header.profile != R.PROFILE:
+            raise _not_ours(path, f"MCAP profile {header.profile!r}, not 'ros2'")
+        if cut_reason is not None:
+            raise _not_ours(path, "the file ends before any 'deltasync' metadata record")
+        raise _not_ours(path, "no 'deltasync' metadata record")
+    metadata = records_meta[METADATA_NAME]
+    for key, kind in (("N", int), ("protocol", str), ("dt", float), ("steps", int),
+                      ("t_final", float), ("d", float), ("delta", float)):
+        try:
+            kind(metadata[key])
+        except (KeyError, ValueError):
+            raise _not_ours(path, f"the 'deltasync' metadata has no valid {key!r}") from None
+    for cid, log_ns, payload in pending:
+        _top_level_message(collector, cid, log_ns, payload)
+    if decode and not stop_after_attachments:
+        signals, complete_step = collector.assemble()
+    else:
+        signals, complete_step = {}, -1
+    stored = None
+    if SUMMARY_METADATA_NAME in records_meta:
+        raw = records_meta[SUMMARY_METADATA_NAME]
+        try:
+            summary = json.loads(raw.get("summary", "null"))
+        except ValueError:
+            summary = None
+            collector.problem("the stored run summary is not valid JSON")
+        stored = {"status": raw.get("status", "unknown"), "reason": raw.get("reason") or None,
+                  "summary": summary, "last_step": int(raw.get("last_step", "-1"))}
+    topics = {}
+    topic_types = {}
+    for cid, (topic, sid) in sorted(collector.channels.items()):
+        topics[topic] = topics.get(topic, 0) + collector.counts.get(cid, 0)
+        topic_types[topic] = collector.schemas.get(sid, "")
+    bag = Bag(path=path, metadata=metadata, attachments=attachments, signals=signals,
+              events=collector.events, topics=topics, finished=finished, cut_reason=cut_reason,
+              complete_step=complete_step, problems=collector.problems, stored=stored,
+              topic_types=topic_types)
+    if decode and not stop_after_attachments:
+        _check_against_summary(bag)
+    return bag
+
+
+def _cut_reason(exc: Exception) -> str:
+    from mcap.exceptions import EndOfFile
+
+    if isinstance(exc, EndOfFile):
+        return "the file ends inside a record or without an MCAP footer"
+    return f"the file is damaged after the last good record ({type(exc).__name__}: {exc})"
+
+
+def _inner_record(collector, op, content, records_meta, pending) -> None:
+    """Schema, channel or metadata records found inside a chunk (not written by us)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Channel, Metadata, Schema
+
+    stream = ReadDataStream(BytesIO(content))
+    if op == R.SCHEMA:
+        rec = Schema.read(stream)
+        collector.schemas.setdefault(rec.id, rec.name)
+    elif op == R.CHANNEL:
+        rec = Channel.read(stream)
+        collector.add_channel(rec.id, rec.topic, rec.schema_id)
+    elif op == R.METADATA:
+        rec = Metadata.read(stream)
+        _parse_metadata(collector, rec.name, rec.metadata, records_meta)
+
+
+def _top_level_message(collector, cid, log_ns, payload) -> None:
+    """A message record outside any chunk (not written by us, but valid MCAP)."""
+    record = struct.pack("<BQHIQQ", R.MESSAGE, 22 + len(payload), cid, 0, log_ns, log_ns) + payload
+    collector.add_messages(record, [(0, 1, len(record))])
+
+
+def _check_against_summary(bag: Bag) -> None:
+    """A closed bag must hold every step its stored summary says the run completed."""
+    if bag.stored is None:
+        return
+    last = bag.stored.get("last_step", -1)
+    if last >= 0 and bag.complete_step < last:
+        bag.problems.append(f"the bag was closed after step {last} but its data is complete only "
+                            f"up to step {bag.complete_step}")
+    summary = bag.stored.get("summary")
+    if bag.stored["status"] == "ok" and summary is not None:
+        if bag.complete_step != summary.get("steps"):
+            bag.problems.append(f"the run summary reports {summary.get('steps')} steps but the "
+                                f"data is complete up to step {bag.complete_step}")
+

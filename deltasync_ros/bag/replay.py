@@ -1,0 +1,106 @@
+"""What a bag gives back beyond its signals: the run summary recomputed, the stored scenario
+and its graph (``deltasync inspect`` and re-running a bag's scenario use these).
+"""
+
+from __future__ import annotations
+
+import os
+
+from deltasync_ros.bag.reader import Bag, read_bag
+from deltasync_ros.errors import InputError, RunFailed
+
+
+def rebuild_summary(bag: Bag) -> dict:
+    """The run summary (the README's summary keys) recomputed from the recorded signals.
+
+    Over the complete prefix 0..K. A closed bag uses the planned horizon for the tail (as the
+    engine did); a cut one the recovered horizon K dt. ``wall_s``/``steps_per_s`` come from the
+    stored summary (null when there is none); ``topics`` maps topic -> recovered messages; and
+    ``bag`` says status, reason, engine, complete_step/complete_t and whether it was cut.
+    Like ``simulate --json`` it also has ``engine`` and ``graph`` (from the stored scenario).
+    """
+    from deltasync_ros.metrics import SummaryAccumulator
+
+    K = bag.complete_step
+    meta = bag.metadata
+    if K < 0:
+        raise RunFailed(f"{bag.path}: no complete sample in the bag (nothing to summarize)")
+    dt = bag.dt
+    closed = bag.stored is not None
+    steps = bag.planned_steps if (closed or K >= bag.planned_steps) else K
+    t_final = float(meta["t_final"]) if steps == bag.planned_steps else K * dt
+    acc = SummaryAccumulator(n_agents=bag.n_agents, protocol=bag.protocol, steps=steps, dt=dt,
+                             d=float(meta["d"]), delta=float(meta["delta"]))
+    zeta_norm = bag.signals["zeta_norm"].values
+    czeta = bag.signals.get("czeta_tilde_norm")
+    for k in range(K + 1):
+        tel = {"zeta_norm": zeta_norm[k]}
+        if czeta is not None:
+            tel["czeta_tilde_norm"] = czeta.values[k]
+        acc.update(k, tel)
+    alpha = bag.signals.get("alpha")
+    summary = acc.summary(rho_final=bag.signals["rho"].values[K],
+                          alpha_final=None if alpha is None else alpha.values[K],
+                          t_final=t_final, wall_s=0.0)
+    stored = (bag.stored or {}).get("summary") or {}
+    summary["wall_s"] = stored.get("wall_s")
+    summary["steps_per_s"] = stored.get("steps_per_s")
+    summary["engine"] = meta.get("engine")
+    summary["graph"] = _stored_graph_summary(bag)
+    summary["topics"] = dict(bag.topics)
+    summary["bag"] = {
+        "status": bag.status, "reason": bag.reason, "engine": meta.get("engine"),
+        "scenario": meta.get("scenario"), "complete_step": K, "complete_t": K * dt,
+        "planned_steps": bag.planned_steps, "cut": not bag.finished,
+        "consistent": bag.consistent,
+    }
+    return summary
+
+
+def _stored_graph_summary(bag: Bag) -> dict | None:
+    """graph_summary of the stored scenario's graph (None when it cannot be rebuilt)."""
+    import yaml
+
+    from deltasync_ros.graphs import build_graph, graph_summary
+
+    try:
+        data = yaml.safe_load(bag.scenario_text)
+        return graph_summary(build_graph(dict(data["graph"])))
+    except Exception:
+        return None
+
+
+def stored_graph(bag: Bag):
+    """The networkx graph of the stored scenario, or None."""
+    import yaml
+
+    from deltasync_ros.graphs import build_graph
+
+    try:
+        return build_graph(dict(yaml.safe_load(bag.scenario_text)["graph"]))
+    except Exception:
+        return None
+
+
+def scenario_text(path) -> str:
+    """The scenario YAML stored in a bag (InputError when it is not a deltasync bag)."""
+    bag = read_bag(path, decode=False, stop_after_attachments=True)
+    text = bag.scenario_text
+    if not text.strip():
+        raise InputError(f"{bag.path}: the bag stores no scenario text")
+    return text
+
+
+def load_stored_scenario(path):
+    """The Scenario stored in a bag, validated again (name from the bag's metadata)."""
+    from deltasync_ros.scenario import loads_scenario
+
+    bag = read_bag(path, decode=False, stop_after_attachments=True)
+    text = bag.scenario_text
+    if not text.strip():
+        raise InputError(f"{bag.path}: the bag stores no scenario text")
+    source = bag.metadata.get("scenario_source") or ""
+    base_dir = os.path.dirname(source) if source and os.path.isdir(os.path.dirname(source)) \
+        else os.path.dirname(os.path.abspath(bag.path))
+    return loads_scenario(text, name=bag.metadata.get("scenario") or "scenario",
+                          source=os.path.abspath(bag.path), base_dir=base_dir)

@@ -1,0 +1,39 @@
+"""Test-only fault injection of the agent nodes (parameter ``fault``: KIND@STEP).
+
+Kept out of the production loop: the host asks ``copies_to_publish`` how many copies of its
+step-k sample to send, and that is the only place a fault acts.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+from deltasync_ros.ros.params import ParameterError
+
+FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart")
+
+
+def parse_fault(text: str, where: str = "fault"):
+    """'' -> None; 'KIND@STEP' -> (kind, step)."""
+    if not text:
+        return None
+    kind, _, step = text.partition("@")
+    if kind not in FAULT_KINDS or not step.isdigit():
+        raise ParameterError(f"{where}: fault: expected KIND@STEP with KIND in "
+                             f"{', '.join(FAULT_KINDS)}, found {text!r}")
+    return kind, int(step)
+
+
+def copies_to_publish(fault, k: int) -> int:
+    """How many copies of this agent's step-k sample to publish (1 without a fault at step k);
+    "crash" exits the process (code 3), "hang" never returns (alive and silent)."""
+    if fault is None or fault[1] != k:
+        return 1
+    kind = fault[0]
+    if kind == "crash":
+        os._exit(3)
+    if kind == "hang":
+        while True:  # the supervisor's progress timeout catches it
+            time.sleep(1.0)
+    return {"drop": 0, "duplicate": 2}[kind]

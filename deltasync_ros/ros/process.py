@@ -1,0 +1,53 @@
+"""Start-up and shutdown of a runtime node process, shared by agent_node and supervisor_node.
+
+rclpy without its signal handlers: SIGINT/SIGTERM set ``interrupted`` on the running object, so
+its loop ends cleanly; bad input is one line and exit 2; the nodes are destroyed on the way out.
+"""
+
+from __future__ import annotations
+
+import signal
+import sys
+
+import rclpy
+import rclpy.executors
+from rclpy.signals import SignalHandlerOptions
+
+from deltasync_ros.errors import EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, InputError
+
+
+def node_main(prog: str, args, build) -> int:
+    """Run one node process: ``build(argv, nodes)`` creates the nodes (appending them to
+    ``nodes``) and returns the object whose ``run()`` gives the exit code, or an exit code."""
+    argv = list(sys.argv if args is None else args)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
+    running = None
+    nodes = []
+
+    def interrupt(signum, frame):
+        if running is None:
+            raise KeyboardInterrupt
+        running.interrupted = True
+
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
+    try:
+        built = build(argv, nodes)
+        if isinstance(built, int):
+            return built
+        running = built
+        return running.run()
+    except InputError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        return EXIT_INTERRUPTED
+    except rclpy.executors.ExternalShutdownException:
+        return EXIT_OK
+    finally:
+        for node in nodes:
+            try:
+                node.destroy_node()
+            except Exception:
+                pass
+        rclpy.try_shutdown()
