@@ -740,28 +740,26 @@ def _as_matrix(name: str, value) -> np.ndarray:
         raw = np.asarray(value)
     except ValueError as exc:
         raise ModelError(
-            f"Invalid {name} matrix; expected a 2-D array of real numbers but found ragged rows"
+            f"{name}: expected a 2-D array of real numbers, found ragged rows"
         ) from exc
     if np.iscomplexobj(raw):
-        raise ModelError(f"Invalid {name} matrix; expected real entries but found complex ones")
+        raise ModelError(f"{name}: expected real entries, found complex ones")
     try:
         array = np.array(raw, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise ModelError(
-            f"Invalid {name} matrix; expected a 2-D array of real numbers but found "
-            f"entries of type {raw.dtype}"
+            f"{name}: expected a 2-D array of real numbers, found entries of type {raw.dtype}"
         ) from exc
     if array.ndim != 2:
         raise ModelError(
-            f"Incompatible dimensions of {name} matrix; expected a 2-D array but found "
-            f"{array.ndim}-D shape {_shape_text(array.shape)}"
+            f"{name}: expected a 2-D array, found {array.ndim}-D shape "
+            f"{_shape_text(array.shape)}"
         )
     bad = np.argwhere(~np.isfinite(array))
     if bad.size:
         index = tuple(int(k) for k in bad[0])
         raise ModelError(
-            f"Non-finite entry in {name} matrix; expected finite values but found "
-            f"{array[index]} at {_shape_text(index)}"
+            f"{name}: expected finite entries, found {array[index]} at {_shape_text(index)}"
         )
     return array
 
@@ -770,8 +768,7 @@ def _validate_state_matrix(A) -> np.ndarray:
     A = _as_matrix("A", A)
     if A.shape[0] != A.shape[1] or A.shape[0] < 1:
         raise ModelError(
-            "Incompatible dimensions of A matrix; expected (n, n) square with n >= 1 but found "
-            f"{_shape_text(A.shape)}"
+            f"A: expected shape (n, n) with n >= 1, found {_shape_text(A.shape)}"
         )
     return A
 
@@ -781,13 +778,12 @@ def _validate_columns_matrix(name: str, value, n: int, width: str) -> np.ndarray
     M = _as_matrix(name, value)
     if M.shape[0] != n:
         raise ModelError(
-            f"Incompatible dimensions of {name} matrix; expected ({n}, {width}) with {n} rows "
-            f"but found {_shape_text(M.shape)}"
+            f"{name}: expected shape ({n}, any), found {_shape_text(M.shape)}"
         )
     if M.shape[1] < 1:
         raise ModelError(
-            f"Incompatible dimensions of {name} matrix; expected ({n}, {width}) with "
-            f"{width} >= 1 but found {_shape_text(M.shape)}"
+            f"{name}: expected shape ({n}, {width}) with {width} >= 1, found "
+            f"{_shape_text(M.shape)}"
         )
     return M
 
@@ -797,13 +793,12 @@ def _validate_rows_matrix(name: str, value, n: int, height: str) -> np.ndarray:
     M = _as_matrix(name, value)
     if M.shape[1] != n:
         raise ModelError(
-            f"Incompatible dimensions of {name} matrix; expected ({height}, {n}) with {n} "
-            f"columns but found {_shape_text(M.shape)}"
+            f"{name}: expected shape (any, {n}), found {_shape_text(M.shape)}"
         )
     if M.shape[0] < 1:
         raise ModelError(
-            f"Incompatible dimensions of {name} matrix; expected ({height}, {n}) with "
-            f"{height} >= 1 but found {_shape_text(M.shape)}"
+            f"{name}: expected shape ({height}, {n}) with {height} >= 1, found "
+            f"{_shape_text(M.shape)}"
         )
     return M
 
@@ -826,7 +821,6 @@ def _validate_system_with_feedthrough(A, B, C, D):
     D = _as_matrix("D", D)
     if D.shape != shape:
         raise ModelError(
-            f"Incompatible dimensions of D matrix; expected {_shape_text(shape)} but found "
-            f"{_shape_text(D.shape)}"
+            f"D: expected shape {_shape_text(shape)}, found {_shape_text(D.shape)}"
         )
     return A, B, C, D

@@ -141,16 +141,14 @@ def test_agent_model_is_frozen_and_validates_direct_construction():
     model = AgentModel.from_matrices(**EXAMPLE_2)
     with pytest.raises(dataclasses.FrozenInstanceError):
         model.A = np.eye(3)
-    with pytest.raises(ModelError, match="C matrix"):
+    with pytest.raises(ModelError, match="^C: "):
         AgentModel(EXAMPLE_2["A"], EXAMPLE_2["B"], [[1, 0]], EXAMPLE_2["E"])
 
 
-def test_model_error_message_matches_python_control_style():
+def test_model_error_message_matches_the_scenario_loader_style():
     with pytest.raises(ModelError) as info:
         AgentModel.from_matrices(EXAMPLE_1["A"], [[0], [1], [0]], EXAMPLE_1["C"])
-    assert str(info.value) == (
-        "Incompatible dimensions of B matrix; expected (4, m) with 4 rows but found (3, 1)"
-    )
+    assert str(info.value) == "B: expected shape (4, any), found (3, 1)"
     assert isinstance(info.value, ValueError)
 
 
@@ -162,19 +160,19 @@ C2 = [[1.0, 0.0]]
 @pytest.mark.parametrize(
     "matrices, fragments",
     [
-        ((A2, B2, C2, [[1.0]]), ["E matrix", "expected (2, q) with 2 rows", "found (1, 1)"]),
-        (([[0.0, 1.0, 2.0], [0.0, 0.0, 1.0]], B2, C2, None), ["A matrix", "found (2, 3)"]),
-        (([[]], [[]], [[]], None), ["A matrix", "n >= 1", "found (1, 0)"]),
-        ((A2, np.zeros((2, 0)), C2, None), ["B matrix", "m >= 1", "found (2, 0)"]),
-        ((A2, B2, [[1.0, 0.0, 0.0]], None), ["C matrix", "(p, 2) with 2 columns", "(1, 3)"]),
-        ((A2, B2, np.zeros((0, 2)), None), ["C matrix", "p >= 1", "found (0, 2)"]),
-        ((A2, [0.0, 1.0], C2, None), ["B matrix", "2-D", "1-D"]),
-        ((A2, B2, [[np.nan, 0.0]], None), ["Non-finite entry in C matrix", "nan", "(0, 0)"]),
-        (([[0.0, np.inf], [0.0, 0.0]], B2, C2, None), ["Non-finite entry in A matrix", "inf"]),
-        ((A2, B2, C2, [[1.0], [-np.inf]]), ["Non-finite entry in E matrix", "(1, 0)"]),
-        ((A2, [[0.0], [1.0, 2.0]], C2, None), ["B matrix", "ragged"]),
-        ((A2, [["a"], ["b"]], C2, None), ["B matrix", "real numbers"]),
-        ((A2, [[1j], [0]], C2, None), ["B matrix", "complex"]),
+        ((A2, B2, C2, [[1.0]]), ["E: ", "expected shape (2, any)", "found (1, 1)"]),
+        (([[0.0, 1.0, 2.0], [0.0, 0.0, 1.0]], B2, C2, None), ["A: ", "found (2, 3)"]),
+        (([[]], [[]], [[]], None), ["A: ", "n >= 1", "found (1, 0)"]),
+        ((A2, np.zeros((2, 0)), C2, None), ["B: ", "m >= 1", "found (2, 0)"]),
+        ((A2, B2, [[1.0, 0.0, 0.0]], None), ["C: ", "expected shape (any, 2)", "(1, 3)"]),
+        ((A2, B2, np.zeros((0, 2)), None), ["C: ", "p >= 1", "found (0, 2)"]),
+        ((A2, [0.0, 1.0], C2, None), ["B: ", "2-D", "1-D"]),
+        ((A2, B2, [[np.nan, 0.0]], None), ["C: expected finite entries", "nan", "(0, 0)"]),
+        (([[0.0, np.inf], [0.0, 0.0]], B2, C2, None), ["A: expected finite entries", "inf"]),
+        ((A2, B2, C2, [[1.0], [-np.inf]]), ["E: expected finite entries", "(1, 0)"]),
+        ((A2, [[0.0], [1.0, 2.0]], C2, None), ["B: ", "ragged"]),
+        ((A2, [["a"], ["b"]], C2, None), ["B: ", "real numbers"]),
+        ((A2, [[1j], [0]], C2, None), ["B: ", "complex"]),
     ],
 )
 def test_model_errors_name_the_matrix_in_one_line(matrices, fragments):
@@ -189,14 +187,14 @@ def test_model_errors_name_the_matrix_in_one_line(matrices, fragments):
 @pytest.mark.parametrize(
     "call, fragment",
     [
-        (lambda: is_stabilizable(A2, [[1.0]]), "B matrix"),
-        (lambda: is_detectable(A2, [[1.0]]), "C matrix"),
-        (lambda: is_observable([[1.0, 2.0]], C2), "A matrix"),
-        (lambda: invariant_zeros(A2, B2, C2, [[0.0, 0.0]]), "D matrix; expected (1, 1)"),
-        (lambda: normal_rank_transfer(A2, B2, [[np.nan, 1.0]]), "C matrix"),
-        (lambda: has_relative_degree_one(B2, [[1.0]]), "C matrix"),
-        (lambda: image_contained([[1.0]], B2), "E matrix"),
-        (lambda: uniform_rank_order(A2, B2, [[1.0, 2.0, 3.0]]), "C matrix"),
+        (lambda: is_stabilizable(A2, [[1.0]]), "^B: "),
+        (lambda: is_detectable(A2, [[1.0]]), "^C: "),
+        (lambda: is_observable([[1.0, 2.0]], C2), "^A: "),
+        (lambda: invariant_zeros(A2, B2, C2, [[0.0, 0.0]]), "^D: expected shape (1, 1)"),
+        (lambda: normal_rank_transfer(A2, B2, [[np.nan, 1.0]]), "^C: "),
+        (lambda: has_relative_degree_one(B2, [[1.0]]), "^C: "),
+        (lambda: image_contained([[1.0]], B2), "^E: "),
+        (lambda: uniform_rank_order(A2, B2, [[1.0, 2.0, 3.0]]), "^C: "),
     ],
 )
 def test_structural_functions_validate_their_arguments(call, fragment):
