@@ -1,17 +1,8 @@
 """Per-agent kernel: one agent's plant and protocol state, and the lock-step step t_k -> t_k+1.
 
-This is the single step function of the project: the ROS agent node calls it for the agent(s)
-it hosts, and the reference engine calls it for all N agents at once. It is batch-exact (every
-operation is elementwise, see ``deltasync_ros.linalg``), so both give the same bits.
-
-Within a step the neighbours' samples are held at their t_k values, as is the collaborative
-feedback gain alpha_i B^T P_alpha_i, while the agent's own plant and protocol evolve under
-classical RK4 with ``substeps`` sub-steps. RK4 because the held-sample scheme is first-order in
-dt anyway: RK4's O(h^4) leaves the hold as the only discretization effect, at four right-hand
-side evaluations a sub-step. The disturbance is sampled at the RK4 nodes t_k + j h/2.
-
-Internally the state of k agents is one component-major array ``Z`` of shape (dim, k); the
-public methods take and return agent-major arrays (k, ...).
+The single step function of the project, called by the agent nodes and by the reference engine;
+batch-exact (``linalg``), so both give the same bits. Neighbour samples are held at t_k within a
+step, RK4 with ``substeps`` sub-steps for the rest (docs/architecture.md, the lock-step contract).
 """
 
 from __future__ import annotations

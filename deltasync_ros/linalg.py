@@ -1,11 +1,8 @@
 """Batch-exact small linear algebra for the per-agent step.
 
-The ROS agent node steps one agent (or the few it hosts); the reference engine steps all N at
-once. Their results must agree to the last bit, so every product here is a fixed-order sum of
-elementwise float64 operations: numpy's elementwise ufuncs round each element exactly as IEEE
-754 prescribes whatever the batch size, whereas BLAS kernels (``@``) may reorder or fuse sums
-differently for a 1-row and a 121-row operand. Hot-path arrays are component-major: shape
-(dim, k) for k agents, so that one row is one component of every agent.
+Every product is a fixed-order sum of elementwise float64 operations, which round alike for 1
+and 121 agents (BLAS ``@`` may reorder sums by operand size). Hot-path arrays are component-major,
+(dim, k) for k agents.
 """
 
 from __future__ import annotations

@@ -6,8 +6,8 @@ and the topic table are docs/wire-format.md; the CDR codec is ``wire.cdr``.
 """
 
 from deltasync_ros.bag.chunks import ChunkPolicy
-from deltasync_ros.bag.layout import BagLayout
-from deltasync_ros.bag.reader import Bag, SignalData, read_bag
+from deltasync_ros.bag.layout import Bag, BagLayout, SignalData
+from deltasync_ros.bag.reader import read_bag
 from deltasync_ros.bag.replay import (
     load_stored_scenario,
     rebuild_summary,

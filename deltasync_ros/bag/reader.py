@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import os
 import struct
-from dataclasses import dataclass, field
 from io import BytesIO
 
 import numpy as np
@@ -20,10 +19,11 @@ from deltasync_ros.bag.layout import (
     METADATA_NAME,
     SAMPLE_SCALARS,
     SAMPLE_VECTORS,
-    SCENARIO_ATTACHMENT,
     STEP_VECTORS,
     SUMMARY_METADATA_NAME,
+    Bag,
     BagLayout,
+    SignalData,
 )
 from deltasync_ros.errors import InputError
 from deltasync_ros.wire import topics as T
@@ -36,93 +36,6 @@ from deltasync_ros.wire.cdr import (
 from deltasync_ros.wire.messages import FLOAT64, JOINT_STATE
 
 _EVENTS_MARK = 1000  # chan_signal of the events channel (signals are 0..7)
-
-
-@dataclass
-class SignalData:
-    """One recorded signal for all agents, indexed by step: values[k, i-1] (NaN where missing)."""
-
-    name: str
-    msg_type: str
-    labels: list | None
-    t: np.ndarray  # (S,) = k dt
-    values: np.ndarray  # (S, N, c) for JointState, (S, N) for Float64
-    counts: np.ndarray  # (S, N) messages per step and agent
-
-    def topic(self, agent: int) -> str:
-        return T.recorded_topic(agent, self.name)
-
-    def series(self, agent: int) -> tuple[np.ndarray, np.ndarray]:
-        """(t, values) of one agent (1..N) over the steps where it has a message."""
-        present = self.counts[:, agent - 1] > 0
-        return self.t[present], self.values[present, agent - 1]
-
-
-@dataclass
-class Bag:
-    """Everything read back from a bag (see ``read_bag``)."""
-
-    path: str
-    metadata: dict  # the "deltasync" record (strings)
-    attachments: dict  # name -> bytes
-    signals: dict  # name -> SignalData
-    events: list  # dicts from /deltasync/events, in file order
-    topics: dict  # topic -> recovered message count
-    finished: bool  # the MCAP footer was reached
-    cut_reason: str | None  # why the scan stopped early, if it did
-    complete_step: int  # last k with every agent's every signal present (-1: none)
-    problems: list  # inconsistencies (holes, duplicates, unattributable stamps)
-    stored: dict | None = None  # the "deltasync.summary" record, parsed
-    topic_types: dict = field(default_factory=dict)
-
-    @property
-    def n_agents(self) -> int:
-        return int(self.metadata["N"])
-
-    @property
-    def protocol(self) -> str:
-        return self.metadata["protocol"]
-
-    @property
-    def dt(self) -> float:
-        return float(self.metadata["dt"])
-
-    @property
-    def planned_steps(self) -> int:
-        return int(self.metadata["steps"])
-
-    @property
-    def status(self) -> str:
-        """"ok", "failed", "interrupted" (as closed), or "cut" (never closed)."""
-        return self.stored["status"] if self.stored is not None else "cut"
-
-    @property
-    def reason(self) -> str | None:
-        return (self.stored or {}).get("reason") or None
-
-    @property
-    def complete_t(self) -> float:
-        return max(self.complete_step, 0) * self.dt
-
-    @property
-    def consistent(self) -> bool:
-        return not self.problems and self.complete_step >= 0
-
-    @property
-    def scenario_text(self) -> str:
-        return self.attachments.get(SCENARIO_ATTACHMENT, b"").decode("utf-8")
-
-    def arrays(self) -> dict:
-        """Plot arrays over the complete prefix: t (K+1,), zeta_norm/rho/alpha/... (K+1, N)."""
-        K = self.complete_step
-        out = {"t": np.arange(K + 1) * self.dt}
-        for name in ("zeta_norm", "rho", "alpha", "czeta_tilde_norm"):
-            data = self.signals.get(name)
-            out[name] = None if data is None else data.values[: K + 1]
-        for name in ("zeta", "y", "xhat"):
-            data = self.signals.get(name)
-            out[name] = None if data is None else data.values[: K + 1]
-        return out
 
 
 def _not_ours(path: str, why: str) -> InputError:

@@ -6,7 +6,8 @@ from __future__ import annotations
 
 import os
 
-from deltasync_ros.bag.reader import Bag, read_bag
+from deltasync_ros.bag.layout import Bag
+from deltasync_ros.bag.reader import read_bag
 from deltasync_ros.errors import InputError, RunFailed
 
 

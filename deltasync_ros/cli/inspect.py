@@ -1,10 +1,8 @@
 """``deltasync inspect RUN.mcap``: the run summary, topics, CSV and figures, from the bag alone.
 
-A cut bag (a run that was killed) is salvaged: what was recovered is summarized up to the last
-step for which every agent's every signal is present, with a warning on stderr. Exit codes: 0 when
-the recovered data is consistent, 1 when it is not (a hole, a duplicate, a sample that is not
-attributable to a step, nothing complete) or when the recorded run failed, 2 for bad input
-(not an MCAP file, MCAP but not a deltasync bag, a bad output path).
+A cut bag is salvaged up to its last complete step, with a warning. Exit codes: 0 consistent
+data, 1 an inconsistency or a recorded run that failed, 2 bad input (not MCAP, not ours, a bad
+output path).
 """
 
 from __future__ import annotations

@@ -1,37 +1,8 @@
-"""Agent node: the shared kernel (deltasync_ros.kernel) stepped in lock-step over DDS.
+"""Agent node: the shared kernel stepped in lock-step over DDS, for one agent or several.
 
-An agent knows only its id, the model/protocol/simulation sections of the scenario (it
-synthesizes the design itself), its own adjacency row (parameters ``neighbours``/``weights``),
-its own row of x(0) and its disturbance channel, which the supervisor feeds. One process can
-host several agents in one rclpy context (one DDS participant): an ``AgentHost`` drives its
-``AgentNode`` s together and calls the kernel once per step for all of them; the kernel is
-batch-exact, so every agent gets the bits it would get alone (k = 1).
-
-Topics (relative to the run namespace, names from ``deltasync_ros.wire.topics``): each agent
-publishes ``agent_<i>/y`` (and ``agent_<i>/xhat``) and subscribes to its in-neighbours' ones;
-the process subscribes to its w and publishes its telemetry on ``agent_<i>/w`` and
-``agent_<i>/telemetry`` when it hosts one agent, on ``group_<ids>/w`` and
-``group_<ids>/telemetry`` (the same per-agent layout, agent after agent) when it hosts several;
-plus ``status`` (out) and ``control`` (in).
-
-Run one agent::
-
-    agent_node --ros-args -r __ns:=/deltasync/<run_id> -r __node:=agent_3 -p agent_id:=3 \\
-        -p neighbours:=[1,2] -p weights:=[1.0,1.0] -p scenario:=/path/scenario.yaml
-
-or several (one params file section ``/deltasync/<run_id>/agent_<i>`` per agent)::
-
-    agent_node --agents 3,4,5 --ros-args -r __ns:=/deltasync/<run_id> --params-file host.yaml
-
-Parameters (declared with these defaults, validated at start; a bad one is a one-line error and
-exit code 2): agent_id (int, 0 = unset), neighbours (int[], default empty: a root), weights
-(double[], one a_ij > 0 per neighbour), scenario (string, the YAML file), steps (int, 0 = the
-scenario's horizon), hello_period (double s, 0.2), idle_timeout (double s, 60: give up when
-nothing is heard that long), fault (string, testing only: "crash@K", "hang@K", "drop@K",
-"duplicate@K" act on this agent's y at step K).
-
-Exit codes: 0 after the supervisor's stop, 1 on a detected fault (gap, duplicate, divergence,
-silence), 2 on bad parameters, 130 on SIGINT/SIGTERM. SIGUSR1 dumps the stacks to stderr.
+An agent knows only its id, the scenario's model (it synthesizes the design itself), its own
+adjacency row and its own x_i(0); an ``AgentHost`` steps the agents of one process together.
+Parameters, topics and exit codes: docs/architecture.md ("Running the nodes by hand").
 """
 
 from __future__ import annotations

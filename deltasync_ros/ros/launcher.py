@@ -1,37 +1,8 @@
 """Launcher of a distributed run: spawns the supervisor and the agent processes, watches them.
 
-Process layout. One supervisor process and ``ceil(N / K)`` agent processes, K agents per
-process (one rclpy context, hence one DDS participant, per process). The threshold is P, the
-number of CPU cores clamped to 2..MAX_AGENT_PROCESSES (32): K = 1 while N <= P, above that
-K = ceil(N / P), so there are at most P agent processes and P + 1 participants, far below the
-~100 at which Fast DDS gives up on one host. ``agents_per_process`` overrides it. Why cores:
-a process steps its agents in one batched kernel call and sends one w and one telemetry sample
-per step, so processes beyond the cores only add per-message and per-call overhead (measured
-on 2 cores, noncollaborative N = 25, steps/s for K = 1/4/13/25 agents per process: ~140/229/
-642/1072; N = 5, K = 1/3/5: 415/824/1664). Each agent process gets only its agents'
-adjacency rows, in its own params file.
-
-Isolation. Every run gets a unique namespace ``/deltasync/<run_id>`` (run_id = pid + random)
-and a ROS domain of its own: the first free id in DOMAIN_RANGE, starting from a hash of the
-pid, claimed by an exclusive ``flock`` on ``/tmp/deltasync-domains/<id>.lock`` held for the
-run (the kernel drops it when the launcher dies, so a crash never leaks a domain). Discovery
-is ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` unless ``discovery="subnet"``.
-
-Transport. By default the run's processes talk UDPv4 on loopback only
-(``FASTDDS_BUILTIN_TRANSPORTS=UDPv4``): no shared-memory segments, so a killed process leaves
-nothing in /dev/shm, and Fast DDS's SHM port files, which all participants on the machine
-share whatever their domain (fastdds_port7000, ...), are never contended. Measured here it
-costs nothing that matters (N = 5/25/121 default layout: 822/642/333 steps/s against 991/682/
-354 with shared memory). ``transport="shm"`` keeps Fast DDS's default (SHM + UDP).
-
-Watching. A child that exits before the supervisor's result is a lost agent: the supervisor is
-told on its stdin at once (it fails the run naming the agents and still closes the bag);
-SIGINT/SIGTERM are forwarded (supervisor first, so it finalizes the bag), and children that do
-not exit within the grace period get SIGTERM, then SIGKILL. Children die with the launcher
-(PR_SET_PDEATHSIG). Afterwards the /dev/shm/fastdds_* files that appeared during the run, or
-that our processes were seen to map (the shared port files may predate the run), and whose
-segment no live process maps or holds open any more (left by our dead processes) are removed
-(with the default UDP transport there are none).
+It plans the process layout (one agent process per core by default), isolates the run (its own
+namespace and ROS domain, UDP-only Fast DDS), forwards signals, reports lost processes to the
+supervisor and removes what dead processes left behind. See docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -324,7 +295,7 @@ class LaunchResult:
 
 
 class Launch:
-    """One distributed run of a scenario (see the module docstring)."""
+    """One distributed run of a scenario (see docs/architecture.md)."""
 
     def __init__(self, scenario, *, t_final: float | None = None, out: str | None = None,
                  agents_per_process: int | None = None, domain_id: int | None = None,

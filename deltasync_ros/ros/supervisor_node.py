@@ -1,15 +1,8 @@
-"""Supervisor node: the run's clock, disturbance injection, log and verdict.
+"""Supervisor node: the run's clock, disturbance injection, bag and verdict.
 
-It waits until every agent has heard a hello on each of its inputs (and it has heard one on
-every telemetry topic), publishes "start", then drives the lock-step clock with flow control:
-w_i of step k goes to every agent only once every agent has reported step k - window. Each
-complete sample time t_k (the telemetry of all N agents) is fed to the run summary and the bag,
-followed by the w of step k exactly as it was injected. Faults end the run: an agent's error
-report (gap, duplicate, divergence), a telemetry sample out of sequence, no progress within
-``progress_timeout`` (a hung or lost agent, long before the 20 s DDS lease) or a lost process
-reported by the launcher on stdin. The bag is closed in every exit path.
-
-With ``report`` set it writes JSON lines on stdout for the launcher: started, progress, result.
+After the start handshake it drives the lock-step clock with a flow-control window, records
+every complete t_k and the w it injected, and ends the run on the first fault; the bag is
+closed in every exit path. With ``report`` it writes JSON lines for the launcher.
 """
 
 from __future__ import annotations

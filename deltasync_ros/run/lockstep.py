@@ -1,9 +1,8 @@
 """The reference engine in lock-step mode: all N kernels in one process, stepped together.
 
-It follows the exchange rule of the ROS runtime exactly (docs/architecture.md): at each
-t_k every agent "publishes" y_i (and x_hat_i), every agent forms its neighbour sums from its
-own adjacency row, the disturbance samples of step k are drawn, and ``kernel.step`` advances all
-agents at once. Because the kernel is batch-exact, this equals the distributed run bit for bit.
+At each t_k it follows the exchange rule of the ROS runtime (docs/architecture.md): outputs,
+neighbour sums from each agent's own row, the w of step k, one ``kernel.step`` for all agents.
+Because the kernel is batch-exact, this equals the distributed run bit for bit.
 """
 
 from __future__ import annotations

@@ -1,10 +1,8 @@
 """Topic names and message layouts of the project (pure data): the one source of truth.
 
-The runtime nodes and the bag both take their names and JointState labels from here; the table
-of every topic is docs/wire-format.md. Agents are numbered 1..N everywhere.
-
-Runtime topics live under the run namespace ``/deltasync/<run_id>``; recorded topics are the
-same relative names under ``/``, so that a bag reads like the run it came from.
+The runtime nodes and the bag take their names and JointState labels from here (the table of
+every topic is docs/wire-format.md). Runtime topics live under ``/deltasync/<run_id>``, recorded
+ones under ``/`` with the same relative names. Agents are numbered 1..N.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Issue 6: a foreign publisher, SIGKILL of an agent or of the supervisor, SIGTERM to the
+"""Fault handling: a foreign publisher, SIGKILL of an agent or of the supervisor, SIGTERM to the
 launcher, and the repeatability of a ROS run. Each test prints what it measured."""
 
 from __future__ import annotations

@@ -211,7 +211,7 @@ def test_layout_labels():
 
 # (2) CDR bytes against rclpy --------------------------------------------------------------------
 def _joint_state_padding(frame_id: str, names, n_position: int) -> set:
-    """Payload offsets of the alignment bytes of a JointState (independent of bag.py)."""
+    """Payload offsets of the alignment bytes of a JointState (independent of wire.cdr)."""
     pad, pos = set(), 4 + 8
 
     def align(n):
