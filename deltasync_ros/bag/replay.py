@@ -20,7 +20,7 @@ def rebuild_summary(bag: Bag) -> dict:
     ``bag`` says status, reason, engine, complete_step/complete_t and whether it was cut.
     Like ``simulate --json`` it also has ``engine`` and ``graph`` (from the stored scenario).
     """
-    from deltasync_ros.metrics import SummaryAccumulator
+    from deltasync_ros.run.summary import SummaryAccumulator
 
     K = bag.complete_step
     meta = bag.metadata

@@ -26,13 +26,13 @@ from std_msgs.msg import String
 from deltasync_ros.errors import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, InputError
 from deltasync_ros.files import clean_json
 from deltasync_ros.kernel import make_kernel, step_time, step_times
-from deltasync_ros.metrics import SummaryAccumulator
 from deltasync_ros.ros.checks import SampleError, check_step_sample
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
 from deltasync_ros.ros.params import ParameterError, check_overrides, declare, node_options
 from deltasync_ros.ros.process import node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
 from deltasync_ros.run.lockstep import DIVERGENCE_HINT
+from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 from deltasync_ros.wire.cdr import JointStateWire, WireError, stamp_ns

@@ -1,1 +1,2 @@
-"""In-process engines: the lock-step reference (the ROS runtime's exact twin) and solve_ivp."""
+"""Running a scenario in one process: the lock-step reference engine (the ROS runtime's exact
+twin), the continuous solve_ivp engine, the graph wiring, and the run summary."""

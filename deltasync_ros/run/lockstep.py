@@ -14,7 +14,7 @@ import numpy as np
 
 from deltasync_ros.errors import DivergenceError
 from deltasync_ros.kernel import make_kernel, step_time, step_times
-from deltasync_ros.metrics import SummaryAccumulator
+from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
 from deltasync_ros.scenario import horizon_steps
 

@@ -282,7 +282,7 @@ def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner
 
     from rosbags.highlevel import AnyReader
 
-    from deltasync_ros.metrics import SummaryAccumulator
+    from deltasync_ros.run.summary import SummaryAccumulator
     from deltasync_ros.wire import topics as T
 
     path = paper("collab_vicsek_n5")

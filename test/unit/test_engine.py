@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from deltasync_ros.cli.common import load_and_design
-from deltasync_ros.metrics import SummaryAccumulator, tail_start_index
 from deltasync_ros.run.continuous import run_continuous
 from deltasync_ros.run.lockstep import run_lockstep
+from deltasync_ros.run.summary import SummaryAccumulator, tail_start_index
 
 
 @pytest.mark.parametrize("path", sorted(glob.glob("config/paper/*.yaml")))
