@@ -1,1 +1,2 @@
-"""rclpy-free wire data: topic names and layouts, QoS descriptions."""
+"""No rclpy: topic names and layouts, QoS descriptions, the one CDR codec, the .msg texts and
+the packed telemetry row, shared by the ROS nodes and the bag (docs/wire-format.md)."""
