@@ -1,22 +1,20 @@
 """``deltasync inspect RUN.mcap``: the run summary, topics, CSV and figures, from the bag alone.
 
-A cut bag (a run that was killed) is salvaged: what was recovered is summarized up to the last
-step for which every agent's every signal is present, with a warning on stderr. Exit codes: 0 when
-the recovered data is consistent, 1 when it is not (a hole, a duplicate, a sample that is not
-attributable to a step, nothing complete) or when the recorded run failed, 2 for bad input
-(not an MCAP file, MCAP but not a deltasync bag, a bad output path).
+A cut bag is salvaged up to its last complete step, with a warning. Exit codes: 0 consistent
+data, 1 an inconsistency or a recorded run that failed, 2 bad input (not MCAP, not ours, a bad
+output path).
 """
 
 from __future__ import annotations
 
 import os
 import sys
-import tempfile
 
 import numpy as np
 
 from deltasync_ros.cli.common import check_output_path, dump_json, warn
 from deltasync_ros.errors import InputError, RunFailed
+from deltasync_ros.files import atomic_path
 
 COMPACT_N = 8  # list every agent's final gains up to this N
 
@@ -63,7 +61,7 @@ def _gains_line(label: str, values) -> str:
 
 def _topic_lines(bag) -> list:
     """Topics grouped by signal: /agent_<i>/<signal> for i = 1..N, with their counts."""
-    from deltasync_ros import topics as T
+    from deltasync_ros.wire import topics as T
 
     lines = []
     n_agents = bag.n_agents
@@ -136,26 +134,13 @@ def write_csv(folder: str, bag) -> list:
         flat = values.reshape(steps * n_agents, -1)
         table = np.column_stack([t, agent, flat])
         path = os.path.join(folder, f"{name}.csv")
-        handle, tmp = tempfile.mkstemp(suffix=".csv", dir=folder)
-        try:
-            with os.fdopen(handle, "w", encoding="utf-8") as out:
-                out.write(",".join(["t", "agent", *columns]) + "\n")
-                # t = k dt to 12 digits (0.07, not 0.070000000000000007); values exact
-                fmt = ["%.12g", "%d"] + ["%.17g"] * flat.shape[1]
-                np.savetxt(out, table, fmt=fmt, delimiter=",")
-            os.chmod(tmp, 0o666 & ~_umask())
-            os.replace(tmp, path)
-        finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
+        with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8") as out:
+            out.write(",".join(["t", "agent", *columns]) + "\n")
+            # t = k dt to 12 digits (0.07, not 0.070000000000000007); values exact
+            fmt = ["%.12g", "%d"] + ["%.17g"] * flat.shape[1]
+            np.savetxt(out, table, fmt=fmt, delimiter=",")
         written.append(path)
     return written
-
-
-def _umask() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return mask
 
 
 def _groups(bag):

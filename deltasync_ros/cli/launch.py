@@ -53,7 +53,7 @@ def _faults(specs) -> dict:
         agent, sep, what = spec.partition(":")
         if not sep or not agent.isdigit():
             raise InputError(f"--inject-fault: expected AGENT:KIND@STEP, found {spec!r}")
-        from deltasync_ros.ros.agent_node import parse_fault
+        from deltasync_ros.ros.faults import parse_fault
 
         parse_fault(what, "--inject-fault")
         faults[int(agent)] = what
@@ -68,7 +68,7 @@ def run(args) -> int:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
     scenario, _design = load_and_design(args.scenario, "launch")
-    from deltasync_ros.launcher import Launch
+    from deltasync_ros.ros.launcher import Launch
 
     launch = Launch(scenario, t_final=args.t_final, out=args.out,
                     agents_per_process=args.agents_per_process, domain_id=args.domain_id,

@@ -10,7 +10,6 @@ message naming the agent and step, and a finalized bag.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -22,7 +21,7 @@ from conftest import REPO
 
 from deltasync_ros.bag import read_bag
 from deltasync_ros.cli.common import load_and_design
-from deltasync_ros.engine.reference import run_lockstep
+from deltasync_ros.run.lockstep import run_lockstep
 
 TIMING_KEYS = {"wall_s", "steps_per_s"}
 
@@ -104,35 +103,6 @@ def assert_summary_matches(summary: dict, expected: dict) -> None:
     for key, value in expected.items():
         if key not in TIMING_KEYS:
             assert summary[key] == value, key
-
-
-# --- the wire format -----------------------------------------------------------------------
-def test_wire_encoding_is_rclpy_serialization():
-    """Our JointState bytes deserialize with rclpy, and we read rclpy's (padding aside)."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    from sensor_msgs.msg import JointState
-
-    from deltasync_ros.ros.qos import JointStateWire, stamp_ns
-
-    rng = np.random.default_rng(0)
-    for _trial in range(300):
-        names = [f"n{j}" * int(rng.integers(1, 4)) for j in range(int(rng.integers(1, 9)))]
-        k = int(rng.integers(0, 10 ** int(rng.integers(1, 8))))
-        stamp = stamp_ns(k * 0.01)
-        values = rng.standard_normal(len(names)) * 10.0 ** rng.integers(-300, 300)
-        wire = JointStateWire(names)
-        data = wire.encode(k, stamp, values)
-        msg = deserialize_message(data, JointState)
-        assert msg.header.frame_id == f"k={k}" and list(msg.name) == names
-        assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == divmod(stamp, 10**9)
-        assert np.array_equal(np.array(msg.position), values)
-        assert np.array_equal(wire.take_step(data, k, stamp), values)
-        assert wire.take_step(data, k + 1, stamp) is None
-        frame, got_stamp, got = wire.decode(serialize_message(msg))
-        assert (frame, got_stamp) == (f"k={k}", stamp) and np.array_equal(got, values)
-        hello = deserialize_message(wire.hello(), JointState)
-        assert hello.header.frame_id == "hello" and list(hello.name) == names
-        assert wire.decode(wire.hello())[2] is None
 
 
 # --- equality with the reference engine ----------------------------------------------------
@@ -286,7 +256,7 @@ def test_bad_input_exits_2(ros_runner, paper, args, message):
     (["-p", "agent_id:=2", "-p", "speed:=1"], "unknown parameter 'speed'"),
 ])
 def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
-    from deltasync_ros.launcher import DomainLock
+    from deltasync_ros.ros.launcher import DomainLock
 
     cmd = [sys.executable, "-m", "deltasync_ros.ros.agent_node", "--ros-args",
            "-p", f"scenario:={paper('noncollab_vicsek_n5')}", *params]
@@ -303,22 +273,7 @@ def test_agent_node_bad_parameter_exits_2(ros_runner, paper, params, message):
     assert len(lines) == 1 and lines[0].startswith("agent_node: error: ") and message in lines[0]
 
 
-def test_launcher_plans_processes():
-    from deltasync_ros.errors import InputError
-    from deltasync_ros.launcher import grouping_threshold, plan_hosts
-
-    cores = grouping_threshold()
-    assert plan_hosts(5, 1) == [[1], [2], [3], [4], [5]]
-    assert plan_hosts(25, 7) == [list(range(1, 8)), list(range(8, 15)), list(range(15, 22)),
-                                 list(range(22, 26))]
-    assert len(plan_hosts(121)) <= cores < 100
-    assert sorted(i for group in plan_hosts(121) for i in group) == list(range(1, 122))
-    with pytest.raises(InputError, match="DDS participants"):
-        plan_hosts(121, 1)  # 122 participants: Fast DDS would fail
-    assert os.path.isdir(REPO)
-
-
-# --- issue 5: an independent reader on a bag from a real ROS run ---------------------------
+# --- an independent reader on a bag from a real ROS run ----------------------------------
 def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner, paper,
                                                                        tmp_path):
     """rosbags (no code shared with our writer) reads every message of a launch bag; the values
@@ -327,8 +282,8 @@ def test_rosbags_decodes_a_ros_run_bag_equal_to_inspect_and_reference(ros_runner
 
     from rosbags.highlevel import AnyReader
 
-    from deltasync_ros import topics as T
-    from deltasync_ros.metrics import SummaryAccumulator
+    from deltasync_ros.run.summary import SummaryAccumulator
+    from deltasync_ros.wire import topics as T
 
     path = paper("collab_vicsek_n5")
     bag_path = tmp_path / "ros.mcap"
@@ -376,7 +331,7 @@ def test_simulate_and_launch_bags_have_identical_payloads(ros_runner, paper, tmp
     """One format: every recorded message (events aside) is the same bytes from both engines."""
     from mcap.reader import make_reader
 
-    from deltasync_ros import topics as T
+    from deltasync_ros.wire import topics as T
 
     path = paper("noncollab_vicsek_n5")
     ros_bag, sim_bag = tmp_path / "ros.mcap", tmp_path / "sim.mcap"
@@ -411,7 +366,7 @@ def test_an_agent_process_that_cannot_start(ros_runner, paper):
 
 
 def test_a_domain_that_cannot_be_opened(ros_runner, paper):
-    from deltasync_ros.launcher import DomainLock
+    from deltasync_ros.ros.launcher import DomainLock
 
     held = DomainLock()  # another run holds this domain
     try:

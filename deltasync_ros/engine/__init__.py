@@ -1,1 +1,0 @@
-"""In-process engines: the lock-step reference (the ROS runtime's exact twin) and solve_ivp."""
