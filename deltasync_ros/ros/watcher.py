@@ -1,0 +1,164 @@
+"""Live telemetry of a running deltasync run, read from its DDS topics from any process.
+
+The watcher joins the run's ROS domain as a plain reader, finds the run's telemetry topics in
+the ROS graph (``/deltasync/<run_id>/agent_<i>/telemetry`` or ``.../group_<ids>/telemetry``)
+and keeps the newest sample of each agent. Its readers are best effort with a history of one:
+a reliable keep-all reader would take part in the writers' flow control and could slow the run
+down; a best-effort reader is never waited for, and a watcher that is slow just sees newer
+samples. It publishes nothing, so the run's readers (which drop foreign writers' samples) never
+see it.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import time
+from dataclasses import dataclass, field
+
+from deltasync_ros import topics
+
+# best effort, newest sample only: never part of the run's flow control
+QOS_MONITOR = {"reliability": "best_effort", "history": "keep_last", "durability": "volatile",
+               "depth": 1}
+
+TELEMETRY_TOPIC = re.compile(
+    r"^/deltasync/(?P<run>[A-Za-z][A-Za-z0-9_]*)/"
+    r"(?:agent_(?P<agent>\d+)|group_[0-9to_]+)/telemetry$"
+)
+AGENT_LABEL = re.compile(r"^agent_(?P<agent>\d+)/(?P<label>.+)$")
+
+
+def telemetry_topics(names) -> dict:
+    """{run_id: [telemetry topic, ...]} of the fully qualified topic names given."""
+    runs = {}
+    for name in names:
+        match = TELEMETRY_TOPIC.match(name)
+        if match:
+            runs.setdefault(match["run"], []).append(name)
+    return {run: sorted(found) for run, found in runs.items()}
+
+
+def parse_telemetry(topic: str, labels, values) -> dict:
+    """{agent: {label: value}} of one telemetry sample.
+
+    A single agent's topic (``agent_<i>/telemetry``) has plain labels (``rho``, ``zeta1``);
+    a process hosting several agents prefixes them (``agent_<i>/rho``), agent after agent.
+    """
+    match = TELEMETRY_TOPIC.match(topic)
+    single = int(match["agent"]) if match and match["agent"] else None
+    rows = {}
+    for label, value in zip(labels, values, strict=True):
+        prefixed = AGENT_LABEL.match(label)
+        if prefixed:
+            agent, label = int(prefixed["agent"]), prefixed["label"]
+        elif single is not None:
+            agent = single
+        else:
+            raise ValueError(f"{topic}: label {label!r} names no agent")
+        rows.setdefault(agent, {})[label] = float(value)
+    return rows
+
+
+@dataclass
+class AgentRow:
+    """The newest telemetry of one agent: step k, t_k and the telemetry values."""
+
+    agent: int
+    k: int
+    t: float
+    values: dict
+    seen: float  # wall clock (monotonic) of its arrival
+
+
+@dataclass
+class LiveTable:
+    """The newest row of every agent seen so far."""
+
+    rows: dict = field(default_factory=dict)
+    last_sample: float | None = None
+
+    def add(self, topic: str, frame_id: str, stamp_s: float, labels, values,
+            now: float | None = None) -> bool:
+        """Add a telemetry sample; False for a hello (frame_id 'hello') or a foreign layout."""
+        k = topics.parse_step_frame_id(frame_id)
+        if k is None:
+            return False
+        try:
+            parsed = parse_telemetry(topic, labels, values)
+        except ValueError:
+            return False
+        now = time.monotonic() if now is None else now
+        for agent, data in parsed.items():
+            old = self.rows.get(agent)
+            if old is None or k >= old.k:
+                self.rows[agent] = AgentRow(agent, k, stamp_s, data, now)
+        self.last_sample = now
+        return True
+
+    def step(self) -> int | None:
+        """The step every agent has reached (the slowest one's), None before any sample."""
+        return min(row.k for row in self.rows.values()) if self.rows else None
+
+
+class Watcher:
+    """A reader of one run's telemetry in ROS domain ``domain_id`` (see the module docstring)."""
+
+    def __init__(self, domain_id: int, *, discovery: str = "localhost", transport: str = "udp"):
+        # the run's DDS settings (deltasync_ros.launcher): localhost discovery, UDPv4 only
+        os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery.upper()
+        os.environ.pop("ROS_LOCALHOST_ONLY", None)
+        os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+        if transport == "udp":
+            os.environ["FASTDDS_BUILTIN_TRANSPORTS"] = "UDPv4"
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.node import Node
+
+        from deltasync_ros.ros.agent_node import node_options
+        from deltasync_ros.ros.qos import Inbox, qos_profile
+
+        self._rclpy = rclpy
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=int(domain_id),
+                   signal_handler_options=rclpy.signals.SignalHandlerOptions.NO)
+        self.node = Node(f"deltasync_watch_{os.getpid()}", context=self.context,
+                         **node_options())
+        self.inbox = Inbox(self.context)
+        self.qos = qos_profile(QOS_MONITOR)
+        self.subscribed = set()
+        self.table = LiveTable()
+
+    def runs(self) -> dict:
+        """{run_id: telemetry topics} visible in the domain now."""
+        return telemetry_topics(name for name, _types in self.node.get_topic_names_and_types())
+
+    def follow(self, run_id: str) -> int:
+        """Subscribe to the run's telemetry topics not followed yet; returns how many are."""
+        from sensor_msgs.msg import JointState
+
+        for topic in self.runs().get(run_id, []):
+            if topic in self.subscribed:
+                continue
+
+            def handle(msg, topic=topic):
+                stamp = msg.header.stamp.sec + 1e-9 * msg.header.stamp.nanosec
+                self.table.add(topic, msg.header.frame_id, stamp, msg.name, msg.position)
+
+            sub = self.node.create_subscription(JointState, topic, lambda _m: None, self.qos)
+            self.inbox.add(sub, handle, raw=False)
+            self.subscribed.add(topic)
+        return len(self.subscribed)
+
+    def poll(self, timeout_s: float) -> int:
+        """Take the newest samples (waiting up to timeout_s for the first)."""
+        if not self.subscribed:
+            time.sleep(timeout_s)
+            return 0
+        return self.inbox.poll(timeout_s)
+
+    def close(self) -> None:
+        try:
+            self.node.destroy_node()
+        finally:
+            self._rclpy.try_shutdown(context=self.context)
