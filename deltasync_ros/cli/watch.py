@@ -18,7 +18,7 @@ def add_parser(verbs) -> None:
     parser.add_argument("--domain", type=int, default=None, metavar="D",
                         help="ROS domain of the run (default: from the live runs of this "
                              "machine)")
-    parser.add_argument("--run", default=None, metavar="NAME",
+    parser.add_argument("--run", dest="run_name", default=None, metavar="NAME",
                         help="the run id (namespace /deltasync/NAME; default: the only live "
                              "run)")
     parser.add_argument("--interval", type=float, default=1.0, metavar="S",
@@ -116,16 +116,16 @@ def render(table, identity: dict, *, max_rows: int | None = None) -> str:
 def _resolve(args) -> dict:
     from deltasync_ros.ros.registry import find_run
 
-    identity = find_run(args.run, args.domain)
+    identity = find_run(args.run_name, args.domain)
     if identity is not None:
         return identity
     if args.domain is None:
-        if args.run:
-            raise InputError(f"--run {args.run}: no live run of that name on this machine "
+        if args.run_name:
+            raise InputError(f"--run {args.run_name}: no live run of that name on this machine "
                              f"(for a run started elsewhere, give --domain D)")
         raise InputError("no live deltasync run on this machine (start one with "
                          "deltasync launch, or give --domain D)")
-    return {"run_id": args.run, "domain_id": args.domain, "registered": False}
+    return {"run_id": args.run_name, "domain_id": args.domain, "registered": False}
 
 
 def run(args) -> int:
