@@ -57,6 +57,11 @@ class RunFailed(RuntimeError):
     """A run that failed: divergence, a lost agent, a missing sample (exit code 1)."""
 
 
+class RunInterrupted(KeyboardInterrupt):
+    """A run stopped by SIGINT/SIGTERM at a step boundary; what completed is summarized (exit
+    code 130)."""
+
+
 class DivergenceError(RunFailed):
     """An agent state that became non-finite or exceeded the divergence bound."""
 

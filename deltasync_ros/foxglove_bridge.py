@@ -4,7 +4,7 @@ protocol (foxglove-sdk), decimated in wall time.
 The bridge is a sink like the bag writer: the supervisor (or an engine) calls
 ``sample(k, t, outputs, telemetry)`` at every t_k and ``disturbance(k, times, w_nodes)`` for
 every step. It serves the topics a bag has (``/agent_<i>/rho``, ``/agent_<i>/zeta_norm``, ...;
-``deltasync_ros.bag``) with the same ``ros2msg`` schemas and the same CDR payloads, stamped with
+docs/wire-format.md) with the same ``ros2msg`` schemas and the same CDR payloads, stamped with
 the sim time, so Foxglove decodes and plots them as it does a bag. Decimation: at most ``rate``
 sample times per wall second are forwarded (all topics of one t_k together, so a snapshot is
 consistent across agents), plus the last one; a topic no client subscribes to costs nothing.
@@ -26,7 +26,7 @@ class FoxgloveBridge:
 
     Parameters
     ----------
-    layout : deltasync_ros.bag.BagLayout
+    layout : deltasync_ros.bag.layout.BagLayout
         Agents, dimensions and protocol of the run (the bag's topics).
     steps : int
         The run's last step (always forwarded).
@@ -46,27 +46,27 @@ class FoxgloveBridge:
         import foxglove
         from foxglove import Channel, Context, Schema
 
-        from deltasync_ros import bag
+        from deltasync_ros.wire import cdr, messages
 
         if not (rate > 0 and np.isfinite(rate)):
             raise ValueError(f"--foxglove-rate: expected a number > 0, found {rate}")
         self.layout, self.steps, self.rate = layout, int(steps), float(rate)
         self.period = 1.0 / self.rate
         self.clock = clock
-        self._bag = bag
+        self._cdr = cdr
         self.context = Context()
         self.server = foxglove.start_server(name=name, host=host, port=int(port),
                                             context=self.context)
-        self.port = self.server.port
+        self.port, self.host = self.server.port, host
         schemas = {}
-        for type_name in (bag.JOINT_STATE, bag.FLOAT64):
+        for type_name in (messages.JOINT_STATE, messages.FLOAT64):
             schemas[type_name] = Schema(name=type_name, encoding="ros2msg",
-                                        data=bag.message_definition(type_name).encode())
+                                        data=messages.message_definition(type_name).encode())
         self.channels = {}  # signal -> [Channel of agent 1..N]
         self.labels = {}
         for signal in layout.signals:
             labels = layout.labels(signal)
-            type_name = bag.FLOAT64 if labels is None else bag.JOINT_STATE
+            type_name = messages.FLOAT64 if labels is None else messages.JOINT_STATE
             self.labels[signal] = labels
             self.channels[signal] = [
                 Channel(f"/agent_{i}/{signal}", schema=schemas[type_name],
@@ -76,6 +76,13 @@ class FoxgloveBridge:
         self.forwarded_k = None
         self.samples_forwarded = 0
         self.messages = 0
+
+    @classmethod
+    def for_run(cls, scenario, design, **options) -> FoxgloveBridge:
+        """A bridge for a run of ``scenario`` (options: steps, port, rate, host, name)."""
+        from deltasync_ros.bag.layout import BagLayout
+
+        return cls(BagLayout.for_run(scenario, design), **options)
 
     @property
     def topics(self) -> list:
@@ -89,14 +96,14 @@ class FoxgloveBridge:
         return False
 
     def _log(self, signal: str, values, ns: int) -> None:
-        bag, labels = self._bag, self.labels[signal]
+        cdr, labels = self._cdr, self.labels[signal]
         for agent, channel in enumerate(self.channels[signal]):
             if not channel.has_sinks():
                 continue
             if labels is None:
-                payload = bag.encode_float64(float(values[agent]))
+                payload = cdr.encode_float64(float(values[agent]))
             else:
-                payload = bag.encode_joint_state(ns, labels, np.ravel(values[agent]))
+                payload = cdr.encode_joint_state(ns, labels, np.ravel(values[agent]))
             channel.log(payload, log_time=ns)
             self.messages += 1
 

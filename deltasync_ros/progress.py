@@ -53,15 +53,19 @@ class Progress:
         Default ``sys.stderr``.
     interval : float, optional
         Seconds between plain lines (default ``PLAIN_INTERVAL_S``).
+    reached : bool
+        Say "t = ... s reached" (an adaptive integrator reports how far it got, not steps).
     clock : callable, optional
         Wall clock for the throttle and for calls without ``wall`` (tests pass a fake one).
     """
 
     def __init__(self, total: int, *, dt: float | None = None, label: str = "deltasync",
                  unit: str = "step", quiet: bool = False, tty: bool | None = None,
-                 stream=None, interval: float | None = None, clock=time.monotonic):
+                 stream=None, interval: float | None = None, reached: bool = False,
+                 clock=time.monotonic):
         self.total = max(int(total), 0)
         self.dt, self.label, self.unit, self.quiet = dt, label, unit, quiet
+        self.reached = reached
         self.stream = sys.stderr if stream is None else stream
         if tty is None:
             isatty = getattr(self.stream, "isatty", None)
@@ -148,8 +152,8 @@ class Progress:
         share = 100.0 * self.k / self.total if self.total else 100.0
         parts = [f"{self.unit} {self.k}/{self.total} ({share:.1f} %)"]
         if self.sim_time is not None:
-            parts.append(f"t = {self.sim_time:.2f} s" + (" reached" if self.t is not None
-                                                        else ""))
+            reached = self.reached or self.t is not None
+            parts.append(f"t = {self.sim_time:.2f} s" + (" reached" if reached else ""))
         rate = self.rate
         if rate is None:
             parts.append(f"? {self.unit}s/s")

@@ -12,6 +12,7 @@ from deltasync_ros.wire import topics as T
 FORMAT = "deltasync-bag/1"
 METADATA_NAME = "deltasync"
 SUMMARY_METADATA_NAME = "deltasync.summary"
+ROSBAG2_METADATA_NAME = "rosbag2"  # {"ROS_DISTRO": ...}, as rosbag2's MCAP plugin writes it
 SCENARIO_ATTACHMENT = "scenario.yaml"
 DESIGN_ATTACHMENT = "design.json"
 
@@ -43,6 +44,14 @@ class BagLayout:
         if self.protocol == "collaborative":
             return all_signals
         return tuple(s for s in all_signals if s not in COLLABORATIVE_ONLY)
+
+    @classmethod
+    def for_run(cls, scenario, design) -> BagLayout:
+        """The layout of a run of ``scenario`` with ``design`` (bag writer, live bridges)."""
+        sim, model = scenario.simulation, scenario.model
+        return cls(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
+                   n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
+                   dt=float(sim.dt))
 
     def labels(self, signal_name: str) -> list | None:
         if signal_name == "w":
@@ -90,6 +99,10 @@ class Bag:
     problems: list  # inconsistencies (holes, duplicates, unattributable stamps)
     stored: dict | None = None  # the "deltasync.summary" record, parsed
     topic_types: dict = field(default_factory=dict)
+    # where the run's identity came from: "metadata" (the records we wrote), or "topics" (the
+    # latched /deltasync/scenario and /deltasync/design messages and the start/stop events,
+    # when a tool dropped the metadata and attachments)
+    identity_source: str = "metadata"
 
     @property
     def n_agents(self) -> int:

@@ -16,9 +16,11 @@ import numpy as np
 from deltasync_ros.bag import records as R
 from deltasync_ros.bag.layout import (
     COLLABORATIVE_ONLY,
+    DESIGN_ATTACHMENT,
     METADATA_NAME,
     SAMPLE_SCALARS,
     SAMPLE_VECTORS,
+    SCENARIO_ATTACHMENT,
     STEP_VECTORS,
     SUMMARY_METADATA_NAME,
     Bag,
@@ -417,6 +419,7 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
     collector = _Collector(path)
     records_meta, attachments = {}, {}
     finished, cut_reason, header = False, None, None
+    source = "metadata"
     pending = []  # top-level messages: (cid, log_ns, payload)
     hint = {}
     handle = open(path, "rb")
@@ -436,7 +439,10 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
                     attachments.setdefault(record.name, record.data)
                 elif isinstance(record, Chunk):
                     if METADATA_NAME not in records_meta:
-                        raise _not_ours(path, "no 'deltasync' metadata record before the data")
+                        if not _recover_identity(path, collector, records_meta, attachments):
+                            raise _not_ours(path, "no 'deltasync' metadata record before the "
+                                                  "data")
+                        source = "topics"
                     if stop_after_attachments:
                         break
                     stream, size = get_chunk_data_stream(record, validate_crc=True)
@@ -458,6 +464,9 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
                 cut_reason = _cut_reason(exc)
     finally:
         handle.close()
+    if METADATA_NAME not in records_meta and cut_reason is None and \
+            _recover_identity(path, collector, records_meta, attachments):
+        source = "topics"  # an unchunked file that lost its metadata
     if METADATA_NAME not in records_meta:
         if header is not None and header.profile != R.PROFILE:
             raise _not_ours(path, f"MCAP profile {header.profile!r}, not 'ros2'")
@@ -487,6 +496,12 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
             collector.problem("the stored run summary is not valid JSON")
         stored = {"status": raw.get("status", "unknown"), "reason": raw.get("reason") or None,
                   "summary": summary, "last_step": int(raw.get("last_step", "-1"))}
+    if stored is None and source == "topics":  # the stop event carries the same record
+        stop = next((e for e in reversed(collector.events) if e.get("kind") == "stop"), None)
+        if stop is not None:
+            stored = {"status": stop.get("status", "unknown"),
+                      "reason": stop.get("reason") or None, "summary": stop.get("summary"),
+                      "last_step": int(stop.get("last_step", -1))}
     topics = {}
     topic_types = {}
     for cid, (topic, sid) in sorted(collector.channels.items()):
@@ -495,10 +510,45 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
     bag = Bag(path=path, metadata=metadata, attachments=attachments, signals=signals,
               events=collector.events, topics=topics, finished=finished, cut_reason=cut_reason,
               complete_step=complete_step, problems=collector.problems, stored=stored,
-              topic_types=topic_types)
+              topic_types=topic_types, identity_source=source)
     if decode and not stop_after_attachments:
         _check_against_summary(bag)
     return bag
+
+
+def _recover_identity(path: str, collector, records_meta: dict, attachments: dict) -> bool:
+    """The run's identity from its topics, for a bag whose metadata and attachments a tool
+    dropped (rosbags-convert does): the start event's ``run`` record stands for the "deltasync"
+    metadata, and the latched /deltasync/scenario and /deltasync/design messages for the
+    attachments. False when the bag has none of them (it is not ours)."""
+    from mcap.reader import make_reader
+
+    wanted = {T.RECORDED_SCENARIO_TOPIC: SCENARIO_ATTACHMENT,
+              T.RECORDED_DESIGN_TOPIC: DESIGN_ATTACHMENT}
+    found, run = {}, None
+    try:
+        with open(path, "rb") as handle:
+            messages = make_reader(handle).iter_messages(topics=[*wanted, T.EVENTS_TOPIC])
+            for _schema, channel, message in messages:
+                if channel.topic in wanted:
+                    found.setdefault(wanted[channel.topic],
+                                     decode_string(message.data).encode("utf-8"))
+                elif run is None:
+                    event = json.loads(decode_string(message.data))
+                    if isinstance(event, dict) and event.get("kind") == "start":
+                        run = event.get("run")
+                if isinstance(run, dict) and len(found) == len(wanted):
+                    break
+    except Exception:
+        return False
+    if not isinstance(run, dict) or SCENARIO_ATTACHMENT not in found:
+        return False
+    metadata = {str(k): str(v) for k, v in run.items()}
+    records_meta[METADATA_NAME] = metadata
+    collector.set_layout(metadata)
+    for name, data in found.items():
+        attachments.setdefault(name, data)
+    return True
 
 
 def _cut_reason(exc: Exception) -> str:

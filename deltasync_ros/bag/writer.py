@@ -28,6 +28,7 @@ from deltasync_ros.bag.layout import (
     DESIGN_ATTACHMENT,
     FORMAT,
     METADATA_NAME,
+    ROSBAG2_METADATA_NAME,
     SAMPLE_SCALARS,
     SCENARIO_ATTACHMENT,
     SIGNAL_SOURCE,
@@ -43,11 +44,12 @@ from deltasync_ros.wire.cdr import encode_float64, encode_string, joint_state_at
 from deltasync_ros.wire.messages import (
     FLOAT64,
     JOINT_STATE,
+    ROS_DISTRO,
     STRING,
     TYPE_HASHES,
     message_definition,
 )
-from deltasync_ros.wire.qos import QOS_EXCHANGE, offered_qos_yaml
+from deltasync_ros.wire.qos import QOS_EXCHANGE, QOS_LATCHED, offered_qos_yaml
 
 
 def _git_revision() -> str:
@@ -130,10 +132,7 @@ class BagWriter:
         sim = scenario.simulation
         horizon = sim.t_final if t_final is None else float(t_final)
         steps = horizon_steps(horizon, sim.dt)
-        model = scenario.model
-        layout = BagLayout(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
-                           n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
-                           dt=float(sim.dt))
+        layout = BagLayout.for_run(scenario, design)
         metadata = {
             "format": FORMAT,
             "scenario": scenario.name,
@@ -216,13 +215,22 @@ class BagWriter:
                 self._blocks[signal_name] = Block(signal_name, channels, payload, values_at,
                                                   len(labels))
         self._events_channel = self._add_channel(T.EVENTS_TOPIC, STRING, names)
+        # the attachments again, as latched messages: they survive tools that drop MCAP
+        # metadata and attachments, and ros2 bag play republishes them transient-local
+        latched = {"offered_qos_profiles": offered_qos_yaml(QOS_LATCHED)}
+        identity = dict((name, data) for name, _media, data in attachments)
+        self._identity = [
+            (self._add_channel(T.RECORDED_SCENARIO_TOPIC, STRING, latched),
+             identity.get(SCENARIO_ATTACHMENT, b"")),
+            (self._add_channel(T.RECORDED_DESIGN_TOPIC, STRING, latched),
+             identity.get(DESIGN_ATTACHMENT, b""))]
         self._fh.flush()
         # chunk state
         # the open chunk: records built in place in one growing buffer
         self._buf = bytearray(min(self.policy.max_bytes, 1 << 20) + (64 << 10))
         self._used = 0
         self._index_parts = {}  # signal -> (block offsets in the chunk, stamps)
-        self._event_index = []  # (stamp, offset in the chunk) of the events
+        self._string_index = {}  # String channel -> [(stamp, offset in the chunk)]
         self._chunk_t0 = self._chunk_start = self._chunk_end = None
         self._chunk_wall0 = time.monotonic()
         self._chunk_indexes = []
@@ -232,8 +240,12 @@ class BagWriter:
         self._event_seq = 0
         self.last_k, self.last_ns, self.last_w_k = -1, 0, -1
         self.messages = 0
+        for cid, data in self._identity:
+            self._string_record(cid, 0, data.decode("utf-8"), sequence=0)
+        # the start event carries the metadata record: with the two topics above, a bag whose
+        # metadata and attachments were dropped still says everything about the run
         self.event(0.0, "start", engine=metadata.get("engine"), N=layout.n_agents,
-                   protocol=layout.protocol)
+                   protocol=layout.protocol, run=dict(metadata))
 
     def _add_channel(self, topic: str, type_name: str, meta: dict) -> int:
         cid = len(self._channel_records) + 1
@@ -374,15 +386,18 @@ class BagWriter:
             self.flush()
 
     def _event_record(self, t: float, kind: str, fields: dict) -> None:
-        ns = stamp_ns(t)
-        payload = encode_string(dumps_json({"t": float(t), "kind": str(kind), **fields}))
-        cid = self._events_channel
         self._event_seq += 1
-        head = struct.pack("<HIQQ", cid, self._event_seq & 0xFFFFFFFF, ns, ns)
-        record = R.record(R.MESSAGE, head + payload)
+        self._string_record(self._events_channel, stamp_ns(t),
+                            dumps_json({"t": float(t), "kind": str(kind), **fields}),
+                            sequence=self._event_seq)
+
+    def _string_record(self, cid: int, ns: int, text: str, sequence: int) -> None:
+        """A std_msgs/String message on channel cid into the open chunk."""
+        head = struct.pack("<HIQQ", cid, sequence & 0xFFFFFFFF, ns, ns)
+        record = R.record(R.MESSAGE, head + encode_string(text))
         at = self._reserve(len(record))
         self._buf[at : at + len(record)] = record
-        self._event_index.append((ns, at))
+        self._string_index.setdefault(cid, []).append((ns, at))
         self.messages += 1
         self._note_times(ns)
 
@@ -432,12 +447,11 @@ class BagWriter:
             refs.append((block.channels, self._pos + np.arange(len(block.channels)) * size))
             self._write(message_index_records(block, bases, stamps))
             self._counts[block.channels] += np.uint64(count)
-        if self._event_index:
-            cid = self._events_channel
-            entries = np.array(self._event_index, np.uint64).tobytes()
+        for cid, index in sorted(self._string_index.items()):
+            entries = np.array(sorted(index), np.uint64).tobytes()
             refs.append((np.array([cid], np.uint16), np.array([self._pos])))
             self._write(R.record(R.MESSAGE_INDEX, struct.pack("<HI", cid, len(entries)) + entries))
-            self._counts[cid] += np.uint64(len(self._event_index))
+            self._counts[cid] += np.uint64(len(index))
         chans = np.concatenate([c for c, _ in refs]) if refs else np.empty(0, np.uint16)
         where = np.concatenate([o for _, o in refs]) if refs else np.empty(0, np.int64)
         refs = np.empty(len(chans), R.CHANNEL_OFFSET)
@@ -451,7 +465,7 @@ class BagWriter:
                                                                              start)
         self._message_end = end if self._message_end is None else max(self._message_end, end)
         self._chunk_count += 1
-        self._used, self._index_parts, self._event_index = 0, {}, []
+        self._used, self._index_parts, self._string_index = 0, {}, {}
         self._chunk_start = self._chunk_end = None
 
     # -- close ----------------------------------------------------------------------------
@@ -474,8 +488,10 @@ class BagWriter:
 
     def _finish(self, summary, status, reason) -> None:
         self.status = status
+        # the stop event carries the summary too (a copy that survives metadata-dropping tools)
         self._event_record(max(self.last_k, 0) * self.dt, "stop",
-                           {"status": status, "reason": reason, "last_step": self.last_k})
+                           {"status": status, "reason": reason, "last_step": self.last_k,
+                            "summary": summary})
         if self._used:
             self._write_chunk()
         self._add_metadata(SUMMARY_METADATA_NAME, {
@@ -484,6 +500,8 @@ class BagWriter:
             "last_step": str(self.last_k), "messages": str(self.messages),
             "closed_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         })
+        # what rosbag2's MCAP storage writes when a recording closes (update_metadata)
+        self._add_metadata(ROSBAG2_METADATA_NAME, {"ROS_DISTRO": ROS_DISTRO})
         self._write(R.record(R.DATA_END, struct.pack("<I", 0)))
         summary_start = self._pos
         groups = []
@@ -531,6 +549,9 @@ class BagWriter:
                 self.close(None, "failed", f"{type(exc).__name__}: {exc}")
             else:
                 self.close(None, "failed", "the run returned no result")
+        elif isinstance(getattr(result, "failure", None), KeyboardInterrupt):
+            self.close(result.summary, "interrupted",
+                       f"interrupted (SIGINT/SIGTERM) {result.failure}".rstrip())
         elif getattr(result, "failure", None) is not None:
             self.close(result.summary, "failed", str(result.failure))
         else:

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 
 from deltasync_ros.errors import InputError
 from deltasync_ros.files import dumps_json
@@ -63,22 +65,112 @@ def check_output_path(path: str | None, option: str, suffixes: tuple[str, ...]) 
         )
 
 
-class TerminalProgress:
-    """A progress line on stderr (sim time, steps/s, ETA), only when stderr is a terminal."""
+def progress_for(verb: str, steps: int, dt: float, quiet: bool, **options):
+    """The progress report of a run on stderr (``deltasync_ros.progress``)."""
+    from deltasync_ros.progress import Progress
 
-    def __init__(self, dt: float, enabled: bool | None = None):
-        self.dt = dt
-        self.enabled = sys.stderr.isatty() if enabled is None else enabled
+    return Progress(steps, dt=dt, label=f"deltasync {verb}", quiet=quiet, **options)
 
-    def __call__(self, k: int, steps: int, wall: float) -> None:
-        if not self.enabled:
+
+class StopFlag:
+    """SIGINT/SIGTERM set a flag that the engine checks at every step boundary, so a run stops
+    cleanly with the summary of what completed; a second signal goes to the handler that was
+    there before (the bag writer's, or KeyboardInterrupt). Use as a context manager."""
+
+    def __init__(self):
+        self.event = threading.Event()
+        self.signum = None
+        self._previous = {}
+
+    def is_set(self) -> bool:
+        return self.event.is_set()
+
+    def _handle(self, signum, frame):
+        if not self.event.is_set():
+            self.signum = signum
+            self.event.set()
             return
-        rate = k / wall if wall > 0 else 0.0
-        eta = (steps - k) / rate if rate > 0 else float("nan")
-        sys.stderr.write(
-            f"\r  t = {k * self.dt:9.3f} s  step {k}/{steps}  {rate:8.0f} steps/s"
-            f"  ETA {eta:6.1f} s "
-        )
-        if k == steps:
-            sys.stderr.write("\n")
-        sys.stderr.flush()
+        previous = self._previous.get(signum)
+        if callable(previous):
+            previous(signum, frame)
+        elif previous != signal.SIG_IGN:
+            raise KeyboardInterrupt
+
+    def __enter__(self) -> StopFlag:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                self._previous[signum] = signal.signal(signum, self._handle)
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+        self._previous = {}
+
+
+# -- figures -----------------------------------------------------------------------------------
+def add_plot_arguments(parser) -> None:
+    """--plot FIG.{png,pdf,svg}, --dpi and --plot-outputs (simulate, launch, inspect)."""
+    parser.add_argument("--plot", metavar="FIG", default=None,
+                        help="write a figure: FIG.png, FIG.pdf or FIG.svg")
+    parser.add_argument("--dpi", type=float, default=None,
+                        help="resolution of a PNG figure (default 300)")
+    parser.add_argument("--plot-outputs", action="store_true",
+                        help="add the y_i(t) panel(s) to the figure")
+
+
+def check_plot_arguments(args) -> None:
+    """Refuse a bad --plot path or --dpi before any work."""
+    from deltasync_ros.figures import FORMATS
+
+    check_output_path(args.plot, "--plot", FORMATS)
+    if args.dpi is not None and not (args.dpi > 0 and args.dpi < 1e4):
+        raise InputError(f"--dpi: expected a number in (0, 10000), found {args.dpi:g}")
+
+
+def write_plot(args, arrays: dict, summary: dict, title: str, graph=None) -> None:
+    """The figure of a run, as the --plot options ask (one column per weakly connected part)."""
+    from deltasync_ros.figures import panel_groups, plot_run
+
+    plot_run(args.plot, arrays, summary, title=title,
+             groups=None if graph is None else panel_groups(graph), dpi=args.dpi,
+             outputs=args.plot_outputs)
+
+
+# -- the verdict, in words ---------------------------------------------------------------------
+def verdict_lines(summary: dict) -> list:
+    """'coherent after' and 'verdict' lines that cannot contradict each other.
+
+    The verdict needs the whole tail window (the last 20 % of the horizon) within delta. A run
+    can be within delta from some time on (``coherent_after``) and still miss the verdict when
+    that time falls inside the window: the run is then too short for its tail window, and the
+    lines say so, with the horizon that would put the window after it.
+    """
+    from deltasync_ros.metrics import TAIL_FRACTION, tail_start_index
+    from deltasync_ros.scenario import horizon_steps
+
+    dt, horizon = summary["dt"], summary["t_final"]
+    planned = horizon_steps(horizon, dt)
+    tail_t = tail_start_index(planned) * dt
+    window = f"the tail window t >= {tail_t:.4g} s (the last {TAIL_FRACTION:.0%})"
+    after = summary.get("coherent_after")
+    if summary.get("max_zeta_tail") is None:
+        reached_t = max(summary.get("steps") or 0, 0) * dt
+        return [f"  coherent after: {'n/a' if after is None else f'{after:.4g} s'} (of the "
+                f"{reached_t:.4g} s completed)",
+                f"  verdict: none: the run stopped at t = {reached_t:.4g} s, before {window}"]
+    if summary.get("coherent"):
+        return [f"  coherent after: {after:.4g} s (within delta from then to the end)",
+                "  verdict: delta-level coherence REACHED"]
+    if after is None:
+        return ["  coherent after: never (the last sample is outside delta)",
+                f"  verdict: delta-level coherence NOT reached ({window} leaves delta)"]
+    if after > tail_t:
+        needed = dt * (int(after / (1.0 - TAIL_FRACTION) / dt - 1e-9) + 1)
+        return [f"  coherent after: {after:.4g} s (within delta from then to the end, but "
+                f"{window} starts earlier)",
+                f"  verdict: delta-level coherence NOT reached: the run is too short for its "
+                f"tail window; a horizon above {needed:.4g} s puts the window after "
+                f"{after:.4g} s"]
+    return [f"  coherent after: {after:.4g} s",
+            f"  verdict: delta-level coherence NOT reached ({window} leaves delta)"]

@@ -12,9 +12,17 @@ import sys
 
 import numpy as np
 
-from deltasync_ros.cli.common import check_output_path, dump_json, warn
+from deltasync_ros.cli.common import (
+    add_plot_arguments,
+    check_plot_arguments,
+    dump_json,
+    verdict_lines,
+    warn,
+    write_plot,
+)
 from deltasync_ros.errors import InputError, RunFailed
 from deltasync_ros.files import atomic_path
+from deltasync_ros.wire import topics as T
 
 COMPACT_N = 8  # list every agent's final gains up to this N
 
@@ -24,7 +32,7 @@ def add_parser(verbs) -> None:
     parser.add_argument("bag", metavar="RUN.mcap", help="a bag written by simulate/launch --out")
     parser.add_argument("--json", action="store_true",
                         help="print the run summary (and topic counts) as JSON")
-    parser.add_argument("--plot", metavar="FIG.png", default=None, help="write a figure")
+    add_plot_arguments(parser)
     parser.add_argument("--csv", metavar="DIR", default=None,
                         help="write one CSV per signal (t, agent, components) into DIR")
     parser.set_defaults(run=run)
@@ -76,7 +84,8 @@ def _topic_lines(bag) -> list:
         lines.append(f"  /agent_<i>/{name:<17} {kind:<27} i = 1..{n_agents}: {what}")
     for topic, count in bag.topics.items():
         if topic not in seen:
-            lines.append(f"  {topic:<28} {bag.topic_types.get(topic, ''):<27} {count} messages")
+            noun = "message" if count == 1 else "messages"
+            lines.append(f"  {topic:<28} {bag.topic_types.get(topic, ''):<27} {count} {noun}")
     return lines
 
 
@@ -93,9 +102,7 @@ def human(bag, summary: dict) -> str:
         f"{info['planned_steps']} planned",
         f"  {summary['protocol']}, N = {summary['N']}, d = {summary['d']:.6g}, "
         f"delta = {summary['delta']:.6g}",
-        f"  verdict: delta-level coherence {'REACHED' if summary['coherent'] else 'NOT reached'}"
-        f"; coherent after: "
-        + ("never" if summary["coherent_after"] is None else f"{summary['coherent_after']:.4g} s"),
+        *verdict_lines(summary),
         f"  max ||zeta_i|| over the last 20 %: {_fmt(summary['max_zeta_tail'])}"
         + (f"; max ||C zeta~_i||: {_fmt(summary['max_czeta_tilde_tail'])}"
            if summary.get("max_czeta_tilde_tail") is not None else ""),
@@ -143,21 +150,17 @@ def write_csv(folder: str, bag) -> list:
     return written
 
 
-def _groups(bag):
-    """Panel groups from the graph of the stored scenario (None when it cannot be rebuilt)."""
-    from deltasync_ros.bag import stored_graph
-    from deltasync_ros.figures import panel_groups
-
-    graph = stored_graph(bag)
-    return None if graph is None else panel_groups(graph)
-
-
 def run(args) -> int:
     from deltasync_ros.bag import read_bag, rebuild_summary
 
-    check_output_path(args.plot, "--plot", (".png",))
+    check_plot_arguments(args)
     check_csv_dir(args.csv)
     bag = read_bag(args.bag)
+    if bag.identity_source == "topics":
+        warn("inspect", f"{args.bag}: the 'deltasync' metadata record and attachments are "
+                        f"missing (a conversion tool drops them); the run was read from the "
+                        f"latched {T.RECORDED_SCENARIO_TOPIC} and {T.RECORDED_DESIGN_TOPIC} "
+                        f"topics and the start/stop events")
     if bag.cut_reason is not None:
         warn("inspect", f"{args.bag}: {bag.cut_reason}; salvaged: data complete up to step "
                         f"{bag.complete_step} (t = {bag.complete_t:g} s of "
@@ -168,10 +171,10 @@ def run(args) -> int:
     if args.csv:
         write_csv(args.csv, bag)
     if args.plot:
-        from deltasync_ros.figures import plot_run
+        from deltasync_ros.bag import stored_graph
 
-        plot_run(args.plot, bag.arrays(), summary, title=bag.metadata.get("scenario", "run"),
-                 groups=_groups(bag))
+        write_plot(args, bag.arrays(), summary, bag.metadata.get("scenario", "run"),
+                   stored_graph(bag))
     print(dump_json(summary) if args.json else human(bag, summary))
     sys.stdout.flush()
     if bag.problems:

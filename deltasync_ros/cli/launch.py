@@ -3,16 +3,22 @@
 from __future__ import annotations
 
 import argparse
+import os
+import shutil
 import sys
+import tempfile
 
 from deltasync_ros.cli.common import (
-    TerminalProgress,
+    add_plot_arguments,
     check_output_path,
+    check_plot_arguments,
     dump_json,
     load_and_design,
+    progress_for,
+    write_plot,
 )
 from deltasync_ros.cli.simulate import human_summary
-from deltasync_ros.errors import InputError, RunFailed
+from deltasync_ros.errors import InputError, RunFailed, RunInterrupted
 
 
 def add_parser(verbs) -> None:
@@ -21,10 +27,23 @@ def add_parser(verbs) -> None:
     parser.add_argument("--t-final", type=float, default=None, metavar="T",
                         help="override simulation.t_final (seconds)")
     parser.add_argument("--out", metavar="RUN.mcap", default=None, help="write an MCAP bag")
+    add_plot_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (the run identity, warnings and errors "
+                             "still go there)")
+    parser.add_argument("--run-id", default=None, metavar="NAME",
+                        help="name the run: namespace /deltasync/NAME (refused while a run of "
+                             "that name is live); default run_<pid>_<hex>")
+    parser.add_argument("--foxglove", type=int, nargs="?", const=8765, default=None,
+                        metavar="PORT",
+                        help="serve the run live over the Foxglove WebSocket protocol on "
+                             "127.0.0.1:PORT (default 8765; 0: any free port)")
+    parser.add_argument("--foxglove-rate", type=float, default=20.0, metavar="HZ",
+                        help="sample times forwarded to Foxglove per second (default 20)")
     parser.add_argument("--agents-per-process", type=int, default=None, metavar="K",
-                        help="agents hosted by one process (default: one agent process per "
-                             "CPU core, at least 2 and at most 32: ceil(N / cores))")
+                        help="agents hosted by one process (default: one process per agent "
+                             "up to N = 8, beyond that one agent process per CPU core)")
     parser.add_argument("--domain-id", type=int, default=None, metavar="D",
                         help="ROS domain id (default: a free one in 1..101, locked for the run)")
     parser.add_argument("--discovery", choices=("localhost", "subnet"), default="localhost",
@@ -62,48 +81,87 @@ def _faults(specs) -> dict:
 
 def run(args) -> int:
     check_output_path(args.out, "--out", (".mcap",))
+    check_plot_arguments(args)
     if args.t_final is not None and not args.t_final > 0:
         raise InputError(f"--t-final: expected a number > 0, found {args.t_final}")
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
-    scenario, _design = load_and_design(args.scenario, "launch")
-    from deltasync_ros.ros.launcher import Launch
+    scenario, design = load_and_design(args.scenario, "launch")
+    from deltasync_ros.ros.launcher import Launch, describe_layout
 
-    launch = Launch(scenario, t_final=args.t_final, out=args.out,
-                    agents_per_process=args.agents_per_process, domain_id=args.domain_id,
-                    discovery=args.discovery, window=args.window,
-                    progress_timeout=args.progress_timeout,
-                    startup_timeout=args.startup_timeout,
-                    progress=TerminalProgress(scenario.simulation.dt),
-                    faults=_faults(args.inject_fault), keep_logs=args.keep_logs,
-                    transport=args.transport)
-    result = launch.run()
-    for line in result.log_tail:
-        print(f"deltasync launch: {line}", file=sys.stderr)
-    if result.status == "interrupted":
-        raise KeyboardInterrupt
-    if result.summary is not None:
-        from deltasync_ros.graphs import graph_summary
-
-        graph_info = graph_summary(scenario.build_graph())
-        if args.json:
-            print(dump_json({**result.summary, "engine": "ros2", "graph": graph_info,
-                             "ros": result.runtime()}))
-        else:
-            print(human_summary(result.summary, scenario.name))
-            comps = graph_info["basic_bicomponents"]
-            tree = "yes" if graph_info["has_directed_spanning_tree"] else "no"
-            print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
-                  f"basic bi-components: {len(comps)}")
-            rt = result.runtime()
-            startup = "n/a" if rt["startup_s"] is None else f"{rt['startup_s']:.2f} s"
-            print(f"  ros: {rt['processes']} processes ({rt['agents_per_process']} agents per "
-                  f"process), domain {rt['domain_id']}, startup {startup}, "
-                  f"peak RSS {rt['peak_rss_mb']:.0f} MB")
-    sys.stdout.flush()
+    scratch = None
+    out = args.out
+    if args.plot and not out:  # the figure is drawn from the run's bag: a temporary one
+        scratch = tempfile.mkdtemp(prefix="deltasync-launch-plot-")
+        out = os.path.join(scratch, "run.mcap")
+    try:
+        launch = Launch(scenario, t_final=args.t_final, out=out,
+                        agents_per_process=args.agents_per_process, domain_id=args.domain_id,
+                        discovery=args.discovery, window=args.window,
+                        progress_timeout=args.progress_timeout,
+                        startup_timeout=args.startup_timeout,
+                        faults=_faults(args.inject_fault), keep_logs=args.keep_logs,
+                        transport=args.transport, run_id=args.run_id,
+                        foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,
+                        design=design)
+        bag = "none" if not args.out else os.path.abspath(args.out)
+        print(f"deltasync launch: run {launch.run_id}: domain {launch.domain.domain_id}, "
+              f"namespace {launch.namespace}, bag {bag}", file=sys.stderr)
+        print(f"deltasync launch: layout: {describe_layout(launch.hosts)}; watch it with "
+              f"'deltasync watch --run {launch.run_id}'", file=sys.stderr, flush=True)
+        progress = progress_for("launch", launch.steps, scenario.simulation.dt, args.quiet)
+        launch.progress = progress
+        result = launch.run()
+        interrupted = result.status == "interrupted"
+        progress.close("interrupted" if interrupted else None)
+        for line in result.log_tail:
+            print(f"deltasync launch: {line}", file=sys.stderr)
+        if result.summary is not None:
+            _report(args, scenario, result)
+            if args.plot:
+                _plot(args, out, result.summary, scenario)
+        sys.stdout.flush()
+    finally:
+        if scratch is not None:
+            shutil.rmtree(scratch, ignore_errors=True)
+    if interrupted:
+        done = (result.summary or {}).get("steps")
+        raise RunInterrupted("" if done is None else
+                             f"at t = {done * scenario.simulation.dt:.6g} s (step {done} of "
+                             f"{launch.steps})")
     if result.status != "ok":
         if result.code == 2:
             raise InputError(result.reason or "bad input")
         raise RunFailed(result.reason or "the run failed")
     return 0
+
+
+def _report(args, scenario, result) -> None:
+    from deltasync_ros.graphs import graph_summary
+
+    graph_info = graph_summary(scenario.build_graph())
+    if args.json:
+        print(dump_json({**result.summary, "engine": "ros2", "graph": graph_info,
+                         "ros": result.runtime()}))
+        return
+    print(human_summary(result.summary, scenario.name))
+    comps = graph_info["basic_bicomponents"]
+    tree = "yes" if graph_info["has_directed_spanning_tree"] else "no"
+    print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
+          f"basic bi-components: {len(comps)}")
+    rt = result.runtime()
+    startup = "n/a" if rt["startup_s"] is None else f"{rt['startup_s']:.2f} s"
+    print(f"  ros: {rt['processes']} processes ({rt['agents_per_process']} agents per "
+          f"process), run {rt['run_id']}, domain {rt['domain_id']}, startup {startup}, "
+          f"peak RSS {rt['peak_rss_mb']:.0f} MB")
+
+
+def _plot(args, bag_path: str, summary: dict, scenario) -> None:
+    """The figure from the run's bag (what the supervisor recorded), as simulate draws it."""
+    from deltasync_ros.bag import read_bag
+
+    bag = read_bag(bag_path)
+    if bag.complete_step < 0:
+        return
+    write_plot(args, bag.arrays(), summary, scenario.name, scenario.build_graph())

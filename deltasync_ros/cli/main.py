@@ -21,7 +21,7 @@ from deltasync_ros.errors import (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from deltasync_ros.cli import design, inspect, launch, simulate
+    from deltasync_ros.cli import design, inspect, launch, simulate, watch
 
     parser = argparse.ArgumentParser(
         prog="deltasync",
@@ -29,7 +29,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"deltasync {__version__}")
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
-    for module in (design, simulate, launch, inspect):  # launch imports rclpy only when run
+    for module in (design, simulate, launch, inspect, watch):  # rclpy only when run
         module.add_parser(verbs)
     return parser
 
@@ -46,8 +46,10 @@ def main(argv=None) -> int:
     except RunFailed as exc:
         print(f"deltasync {args.verb}: run failed: {exc}", file=sys.stderr)
         return EXIT_FAILED
-    except KeyboardInterrupt:
-        print(f"deltasync {args.verb}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as exc:
+        detail = str(exc)  # RunInterrupted: where the run stopped
+        print(f"deltasync {args.verb}: interrupted" + (f" {detail}" if detail else ""),
+              file=sys.stderr)
         return EXIT_INTERRUPTED
     except BrokenPipeError:
         return EXIT_OK

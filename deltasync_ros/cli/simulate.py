@@ -5,12 +5,17 @@ from __future__ import annotations
 import sys
 
 from deltasync_ros.cli.common import (
-    TerminalProgress,
+    StopFlag,
+    add_plot_arguments,
     check_output_path,
+    check_plot_arguments,
     dump_json,
     load_and_design,
+    progress_for,
+    verdict_lines,
+    write_plot,
 )
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import InputError, RunInterrupted
 
 
 def add_parser(verbs) -> None:
@@ -22,8 +27,10 @@ def add_parser(verbs) -> None:
                         help="lockstep (default; what the ROS runtime runs) or continuous "
                              "(solve_ivp accuracy reference)")
     parser.add_argument("--out", metavar="RUN.mcap", default=None, help="write an MCAP bag")
-    parser.add_argument("--plot", metavar="FIG.png", default=None, help="write a figure")
+    add_plot_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    parser.add_argument("--quiet", action="store_true",
+                        help="no progress on stderr (warnings and errors still go there)")
     parser.set_defaults(run=run)
 
 
@@ -47,10 +54,7 @@ def human_summary(summary: dict, name: str) -> str:
     if summary["protocol"] == "collaborative":
         czeta = summary["max_czeta_tilde_tail"]
         lines.append(f"  max ||C zeta~_i|| over the last 20 %: {_fmt(czeta)}")
-    after = summary["coherent_after"]
-    lines.append(f"  coherent after: {'never' if after is None else f'{after:.4g} s'}")
-    verdict = "REACHED" if summary["coherent"] else "NOT reached"
-    lines.append(f"  verdict: delta-level coherence {verdict}")
+    lines.extend(verdict_lines(summary))
     lines.append(f"  rho_final in {_span(summary['rho_final'])}")
     if summary.get("alpha_final") is not None:
         lines.append(f"  alpha_final in {_span(summary['alpha_final'])}")
@@ -60,18 +64,27 @@ def human_summary(summary: dict, name: str) -> str:
 
 
 def run(args) -> int:
-    check_output_path(args.plot, "--plot", (".png",))
+    check_plot_arguments(args)
     check_output_path(args.out, "--out", (".mcap",))
     if args.t_final is not None and not args.t_final > 0:
         raise InputError(f"--t-final: expected a number > 0, found {args.t_final}")
     scenario, design = load_and_design(args.scenario, "simulate")
-    progress = TerminalProgress(scenario.simulation.dt)
+    from deltasync_ros.scenario import horizon_steps
+
+    sim = scenario.simulation
+    steps = horizon_steps(sim.t_final if args.t_final is None else args.t_final, sim.dt)
+    progress = progress_for("simulate", steps, sim.dt, args.quiet,
+                            reached=args.engine == "continuous")
     if args.engine == "continuous":
         from deltasync_ros.run.continuous import run_continuous
 
         if args.out:
             raise InputError("--out: bags are written by the lockstep engine only")
-        result = run_continuous(scenario, design, t_final=args.t_final, progress=progress)
+        try:
+            result = run_continuous(scenario, design, t_final=args.t_final, progress=progress)
+        except KeyboardInterrupt:
+            progress.close("interrupted")
+            raise RunInterrupted("(the continuous engine keeps no partial result)") from None
     else:
         from deltasync_ros.run.lockstep import run_lockstep
 
@@ -82,20 +95,21 @@ def run(args) -> int:
             sink = BagWriter.for_run(args.out, scenario, design, engine="lockstep",
                                      t_final=args.t_final, handle_signals=True)
         try:
-            result = run_lockstep(scenario, design, t_final=args.t_final, progress=progress,
-                                  sink=sink)
+            with StopFlag() as stop:  # Ctrl-C: stop at a step boundary, summarize, exit 130
+                result = run_lockstep(scenario, design, t_final=args.t_final,
+                                      progress=progress, sink=sink, interrupt=stop)
         finally:
             if sink is not None:
                 sink.close_with(locals().get("result"))
+    interrupted = isinstance(result.failure, KeyboardInterrupt)
+    progress.close("interrupted" if interrupted else None)
     summary = result.summary
     from deltasync_ros.graphs import graph_summary
 
     graph_info = graph_summary(scenario.build_graph())
     if args.plot and result.trajectory is not None:
-        from deltasync_ros.figures import panel_groups, plot_run
-
-        plot_run(args.plot, result.trajectory.arrays(), summary, title=scenario.name,
-                 groups=panel_groups(scenario.build_graph()))
+        write_plot(args, result.trajectory.arrays(), summary, scenario.name,
+                   scenario.build_graph())
     if args.json:
         print(dump_json(dict(summary, engine=args.engine, graph=graph_info)))
     else:
@@ -104,7 +118,7 @@ def run(args) -> int:
         tree = "yes" if graph_info["has_directed_spanning_tree"] else "no"
         print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
               f"basic bi-components: {len(comps)}")
+    sys.stdout.flush()
     if result.failure is not None:
         raise result.failure
-    sys.stdout.flush()
     return 0

@@ -1,8 +1,9 @@
 """Launcher of a distributed run: spawns the supervisor and the agent processes, watches them.
 
-It plans the process layout (one agent process per core by default), isolates the run (its own
-namespace and ROS domain, UDP-only Fast DDS), forwards signals, reports lost processes to the
-supervisor and removes what dead processes left behind. See docs/architecture.md.
+It plans the process layout (one process per agent up to ONE_PROCESS_PER_AGENT_MAX agents, then
+one per core), isolates the run (its own namespace and ROS domain, UDP-only Fast DDS), claims
+its run id in the machine's registry of live runs, forwards signals, reports lost processes to
+the supervisor and removes what dead processes left behind. See docs/architecture.md.
 """
 
 from __future__ import annotations
@@ -27,6 +28,11 @@ from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 
 MAX_AGENT_PROCESSES = 32
+# Up to this N every agent gets its own process by default (measured with scripts/bench_layout:
+# one process per agent costs CPU per step that grows with the processes; at N = 8 a run on 2
+# cores still goes a few times faster than real time at dt = 0.01, beyond that it falls
+# towards real time and below). Larger runs are grouped onto one process per core.
+ONE_PROCESS_PER_AGENT_MAX = 8
 TRANSPORTS = ("udp", "shm")
 MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host
 DOMAIN_RANGE = range(1, 102)  # 0 is everyone's default; > 101 collides with ephemeral ports
@@ -43,10 +49,26 @@ def grouping_threshold() -> int:
     return max(2, min(MAX_AGENT_PROCESSES, os.cpu_count() or 2))
 
 
+def default_agents_per_process(n_agents: int) -> int:
+    """K of the default layout: 1 up to ONE_PROCESS_PER_AGENT_MAX agents, else one agent
+    process per core (ceil(N / P), P = grouping_threshold())."""
+    if n_agents <= ONE_PROCESS_PER_AGENT_MAX:
+        return 1
+    return math.ceil(n_agents / grouping_threshold())
+
+
+def describe_layout(hosts: list) -> str:
+    """'5 agent processes (1 agent each) + the supervisor' and the like."""
+    sizes = sorted({len(h) for h in hosts})
+    each = (f"{sizes[0]} agent{'s' if sizes[0] > 1 else ''} each" if len(sizes) == 1
+            else f"{sizes[-1]} agents each, the last {sizes[0]}")
+    return f"{len(hosts)} agent process{'es' if len(hosts) > 1 else ''} ({each}) + the supervisor"
+
+
 def plan_hosts(n_agents: int, agents_per_process: int | None = None) -> list:
     """Agent ids 1..N in contiguous groups, one group per agent process."""
     if agents_per_process is None:
-        agents_per_process = math.ceil(n_agents / grouping_threshold())
+        agents_per_process = default_agents_per_process(n_agents)
     if agents_per_process < 1:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{agents_per_process}")
@@ -286,12 +308,15 @@ class LaunchResult:
     peak_rss_bytes: int
     log_tail: list = field(default_factory=list)
     shm_removed: list = field(default_factory=list)
+    namespace: str | None = None
+    foxglove_port: int | None = None
 
     def runtime(self) -> dict:
         return {"status": self.status, "reason": self.reason, "run_id": self.run_id,
-                "domain_id": self.domain_id, "processes": self.processes,
-                "agents_per_process": self.agents_per_process, "startup_s": self.startup_s,
-                "peak_rss_mb": round(self.peak_rss_bytes / 2**20, 1)}
+                "namespace": self.namespace, "domain_id": self.domain_id,
+                "processes": self.processes, "agents_per_process": self.agents_per_process,
+                "startup_s": self.startup_s, "peak_rss_mb": round(self.peak_rss_bytes / 2**20, 1),
+                "foxglove_port": self.foxglove_port}
 
 
 class Launch:
@@ -301,7 +326,9 @@ class Launch:
                  agents_per_process: int | None = None, domain_id: int | None = None,
                  discovery: str = "localhost", window: int = 8, progress_timeout: float = 10.0,
                  startup_timeout: float | None = None, progress=None, faults=None,
-                 keep_logs: bool = False, python: str | None = None, transport: str = "udp"):
+                 keep_logs: bool = False, python: str | None = None, transport: str = "udp",
+                 run_id: str | None = None, foxglove_port: int | None = None,
+                 foxglove_rate: float = 20.0, design=None):
         if discovery not in ("localhost", "subnet"):
             raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
         if transport not in TRANSPORTS:
@@ -337,9 +364,40 @@ class Launch:
                                  f"{scenario.n_agents}")
         self.keep_logs = keep_logs
         self.python = python or sys.executable
-        self.domain = DomainLock(domain_id)
-        self.run_id = f"run_{os.getpid()}_{secrets.token_hex(3)}"
+        if foxglove_port is not None and not 0 <= int(foxglove_port) <= 65535:
+            raise InputError(f"--foxglove: expected a port in 0..65535, found {foxglove_port}")
+        if not (foxglove_rate > 0 and math.isfinite(foxglove_rate)):
+            raise InputError(f"--foxglove-rate: expected a number > 0, found {foxglove_rate}")
+        self.foxglove_port, self.foxglove_rate = foxglove_port, float(foxglove_rate)
+        if run_id is not None:
+            try:
+                topics.run_namespace(run_id)
+            except ValueError as exc:
+                raise InputError(f"--run-id: {exc}") from None
+        self.run_id = run_id or f"run_{os.getpid()}_{secrets.token_hex(3)}"
         self.namespace = topics.run_namespace(self.run_id)
+        from deltasync_ros.ros.registry import RunClaim
+
+        self.claim = RunClaim(self.run_id)  # refused while a run of that name is live
+        try:
+            self.domain = DomainLock(domain_id)
+        except BaseException:
+            self.claim.release()
+            raise
+        self.claim.publish(self.identity(design))
+
+    def identity(self, design=None) -> dict:
+        """Who the run is, for ``deltasync watch`` and the start-up lines: run id, namespace,
+        domain, bag, layout, and what the watch table needs (N, protocol, delta, steps)."""
+        info = {"namespace": self.namespace, "domain_id": self.domain.domain_id,
+                "bag": self.out, "pid": os.getpid(), "started": time.time(),
+                "scenario": self.scenario.name, "N": self.scenario.n_agents,
+                "steps": self.steps, "discovery": self.discovery, "transport": self.transport,
+                "layout": [len(h) for h in self.hosts],
+                "foxglove_port": self.foxglove_port}
+        if design is not None:
+            info.update(protocol=design.kind, delta=float(design.delta))
+        return info
 
     # -- set-up ------------------------------------------------------------------------------
     def _env(self) -> dict:
@@ -378,7 +436,9 @@ class Launch:
             "groups": ";".join(",".join(map(str, agents)) for agents in self.hosts),
             "window": self.window,
             "progress_timeout": self.progress_timeout, "startup_timeout": self.startup_timeout,
-            "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True}})
+            "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True,
+            "foxglove_port": -1 if self.foxglove_port is None else int(self.foxglove_port),
+            "foxglove_rate": self.foxglove_rate}})
         return supervisor, files
 
     def _spawn(self, name: str, module: str, extra: list, params: str, run_dir: str, env,
@@ -449,6 +509,7 @@ class Launch:
             # before the domain is free again: its port files cannot be a newer run's yet
             removed = clean_shm(shm_before, self._shm_ours)
             self.domain.release()
+            self.claim.release()
         outcome.shm_removed = removed
         if outcome.status != "ok":
             outcome.log_tail = self._failure_tail(supervisor, hosts)
@@ -480,6 +541,12 @@ class Launch:
                     self.progress(int(event["k"]), steps, float(event["wall"]))
                 elif kind == "result":
                     result = event
+                elif kind == "foxglove":  # the live view is up (its port, if 0 was asked)
+                    self.foxglove_port = int(event["port"])
+                    print(f"deltasync launch: foxglove: ws://{event.get('host', '127.0.0.1')}:"
+                          f"{event['port']} ({event.get('topics')} topics, at most "
+                          f"{event.get('rate'):g} sample times per second)",
+                          file=sys.stderr, flush=True)
                 elif kind == "intrusion":  # a foreign writer's samples were dropped
                     print(f"deltasync launch: warning: {event.get('message')}",
                           file=sys.stderr, flush=True)
@@ -528,7 +595,8 @@ class Launch:
         per_process = max(len(h) for h in self.hosts)
         common = {"run_id": self.run_id, "domain_id": self.domain.domain_id,
                   "processes": len(hosts) + 1, "agents_per_process": per_process,
-                  "startup_s": startup, "peak_rss_bytes": peak}
+                  "startup_s": startup, "peak_rss_bytes": peak, "namespace": self.namespace,
+                  "foxglove_port": self.foxglove_port}
         if result is None:
             # the supervisor died without its result: no "stop" will reach the agents, so
             # interrupt them now rather than after the grace period

@@ -42,7 +42,7 @@ DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same st
 PROGRESS_INTERVAL_S = 0.2
 SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
                          "startup_timeout", "hello_period", "out", "run_id", "report",
-                         "watch_stdin")
+                         "watch_stdin", "foxglove_port", "foxglove_rate")
 
 
 class RunFailure(Exception):
@@ -100,6 +100,8 @@ class SupervisorNode(Node):
             self.run_id = declare(self, "run_id", S, "")
             self.report = declare(self, "report", B, False)
             self.watch_stdin = declare(self, "watch_stdin", B, False)
+            self.foxglove_port = declare(self, "foxglove_port", I, -1)  # -1: no live view
+            self.foxglove_rate = declare(self, "foxglove_rate", D, 20.0)
         except Exception as exc:
             raise ParameterError(f"supervisor: {exc}") from None
         check_overrides(self, SUPERVISOR_PARAMETERS)
@@ -109,7 +111,10 @@ class SupervisorNode(Node):
             raise ParameterError(f"supervisor: steps: expected >= 0, found {self.steps}")
         if self.window < 1:
             raise ParameterError(f"supervisor: window: expected >= 1, found {self.window}")
-        for key in ("progress_timeout", "startup_timeout", "hello_period"):
+        if not -1 <= self.foxglove_port <= 65535:
+            raise ParameterError(f"supervisor: foxglove_port: expected -1 (off) or 0..65535, "
+                                 f"found {self.foxglove_port}")
+        for key in ("progress_timeout", "startup_timeout", "hello_period", "foxglove_rate"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ParameterError(f"supervisor: {key}: expected a number > 0, found {value}")
@@ -124,6 +129,9 @@ class SupervisorNode(Node):
         self.w_pubs = [self.create_publisher(JointState, topics.group_disturbance_topic(g),
                                              EXCHANGE) for g in self.groups]
         self.control_pub = self.create_publisher(String, topics.CONTROL_TOPIC, LATCHED)
+        # what the run is, latched for any late reader (deltasync watch, a custom tool)
+        self.scenario_pub = self.create_publisher(String, topics.SCENARIO_TOPIC, LATCHED)
+        self.design_pub = self.create_publisher(String, topics.DESIGN_TOPIC, LATCHED)
         self.tel_expected = [0] * len(self.groups)
         self.tel_hello = [False] * len(self.groups)
         # legitimate writers' GIDs (hex) by topic: ours, and the agents' from their "ready";
@@ -361,7 +369,11 @@ class SupervisorNode(Node):
             return acc.summary(rho_final=rho, alpha_final=alpha, t_final=self.steps * self.dt,
                                wall_s=time.perf_counter() - wall0[0])
 
+        live = None
         try:
+            self._publish_identity()
+            if self.foxglove_port >= 0:
+                live = self._start_foxglove()
             if self.out:
                 from deltasync_ros.bag import BagWriter
 
@@ -378,7 +390,7 @@ class SupervisorNode(Node):
             self._control("start", steps=self.steps, writers=self.writers)
             wall0[0] = time.perf_counter()
             self.emit("started", handshake_s=startup, steps=self.steps)
-            self._lockstep(bag, acc, last, wall0[0])
+            self._lockstep(bag, acc, last, wall0[0], live)
         except RunFailure as failure:
             status, reason, code = "failed", str(failure), EXIT_FAILED
             if failure.kind == "input":
@@ -394,6 +406,8 @@ class SupervisorNode(Node):
             status, reason, code = "failed", f"supervisor: {type(exc).__name__}: {exc}", 1
         result = summary()
         self.bag = None
+        if live is not None:
+            live.close()
         try:
             if bag is not None:
                 bag.close(result, status=status, reason=reason)
@@ -409,7 +423,32 @@ class SupervisorNode(Node):
                 pass
         return code
 
-    def _lockstep(self, bag, acc, last, wall0) -> None:
+    def _publish_identity(self) -> None:
+        """The scenario (YAML) and the design (JSON) on the latched topics of the run."""
+        from deltasync_ros.files import dumps_json
+
+        for pub, text in ((self.scenario_pub, self.scenario.text or ""),
+                          (self.design_pub, dumps_json(self.design.to_json(), indent=2))):
+            msg = String()
+            msg.data = text
+            pub.publish(msg)
+
+    def _start_foxglove(self):
+        """The live Foxglove view (deltasync_ros.foxglove_bridge); a port in use is bad input."""
+        from deltasync_ros.foxglove_bridge import FoxgloveBridge
+
+        try:
+            live = FoxgloveBridge.for_run(self.scenario, self.design, steps=self.steps,
+                                          port=self.foxglove_port, rate=self.foxglove_rate,
+                                          name=f"deltasync {self.run_id or self.scenario.name}")
+        except (OSError, RuntimeError, ValueError) as exc:
+            raise RunFailure(f"--foxglove {self.foxglove_port}: cannot serve: {exc}",
+                             kind="input") from None
+        self.emit("foxglove", port=live.port, host=live.host, topics=len(live.topics),
+                  rate=live.rate)
+        return live
+
+    def _lockstep(self, bag, acc, last, wall0, live=None) -> None:
         steps, window, dt = self.steps, self.window, self.dt
         sent = {}  # k -> (times, w_nodes), until logged
         for k in range(min(window, steps)):
@@ -432,11 +471,14 @@ class SupervisorNode(Node):
                 t = step_time(next_k, dt)
                 if bag is not None:
                     bag.sample(next_k, t, outputs, telemetry)
-                    if next_k < steps:
-                        times, w_nodes = sent.pop(next_k)
+                if live is not None:
+                    live.sample(next_k, t, outputs, telemetry)
+                if next_k < steps:
+                    times, w_nodes = sent.pop(next_k)
+                    if bag is not None:
                         bag.disturbance(next_k, times, w_nodes)
-                else:
-                    sent.pop(next_k, None)
+                    if live is not None:
+                        live.disturbance(next_k, times, w_nodes)
                 last["k"], last["telemetry"] = next_k, telemetry
                 ahead = next_k + window
                 if ahead < steps:

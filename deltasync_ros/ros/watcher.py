@@ -16,7 +16,7 @@ import re
 import time
 from dataclasses import dataclass, field
 
-from deltasync_ros import topics
+from deltasync_ros.wire import topics
 
 # best effort, newest sample only: never part of the run's flow control
 QOS_MONITOR = {"reliability": "best_effort", "history": "keep_last", "durability": "volatile",
@@ -105,7 +105,7 @@ class Watcher:
     """A reader of one run's telemetry in ROS domain ``domain_id`` (see the module docstring)."""
 
     def __init__(self, domain_id: int, *, discovery: str = "localhost", transport: str = "udp"):
-        # the run's DDS settings (deltasync_ros.launcher): localhost discovery, UDPv4 only
+        # the run's DDS settings (deltasync_ros.ros.launcher): localhost discovery, UDPv4 only
         os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = discovery.upper()
         os.environ.pop("ROS_LOCALHOST_ONLY", None)
         os.environ.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
@@ -115,8 +115,9 @@ class Watcher:
         from rclpy.context import Context
         from rclpy.node import Node
 
-        from deltasync_ros.ros.agent_node import node_options
-        from deltasync_ros.ros.qos import Inbox, qos_profile
+        from deltasync_ros.ros.inbox import Inbox
+        from deltasync_ros.ros.params import node_options
+        from deltasync_ros.ros.qos import qos_profile
 
         self._rclpy = rclpy
         self.context = Context()

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deltasync_ros.errors import DivergenceError
+from deltasync_ros.errors import DivergenceError, RunInterrupted
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
@@ -110,6 +110,7 @@ def run_lockstep(
     keep_trajectory=True,
     sink=None,
     progress=None,
+    interrupt=None,
 ) -> RunResult:
     """Run the scenario in the lock-step reference engine.
 
@@ -126,11 +127,15 @@ def run_lockstep(
         w_nodes)`` for every step (the bag recorder).
     progress : callable, optional
         ``progress(k, steps, wall_seconds)``.
+    interrupt : threading.Event-like, optional
+        Checked at every step boundary: once set, the run stops there (a SIGINT handler sets
+        it, so that the summary and the bag end at the same completed step).
 
     Returns
     -------
     RunResult
-        With ``failure`` set (and the summary of what completed) when an agent diverged.
+        With ``failure`` set (and the summary of what completed) when an agent diverged
+        (DivergenceError) or the run was interrupted (RunInterrupted).
     """
     run = RunSetup.build(scenario, design, t_final)
     sim, dt, substeps, steps, horizon = run.sim, run.dt, run.sim.substeps, run.steps, run.horizon
@@ -168,6 +173,10 @@ def run_lockstep(
             # the diverged state is neither logged nor summarized: the run ends at t_k
             agent, detail = bad
             failure = DivergenceError(agent + 1, step_time(k + 1, dt), detail, DIVERGENCE_HINT)
+            break
+        if interrupt is not None and interrupt.is_set():
+            # like a divergence: the run ends at t_k, the last sample taken
+            failure = RunInterrupted(f"at t = {t:.6g} s (step {k} of {steps})")
             break
         state = stepped
         k += 1

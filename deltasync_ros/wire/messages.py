@@ -11,6 +11,7 @@ import re
 JOINT_STATE = "sensor_msgs/msg/JointState"
 FLOAT64 = "std_msgs/msg/Float64"
 STRING = "std_msgs/msg/String"
+ROS_DISTRO = "kilted"  # the distribution these texts and hashes are from (rosbag2's ROS_DISTRO)
 
 # .msg texts of ROS 2 Kilted (share/<pkg>/msg/<Type>.msg), keyed by the full type name.
 MSG_TEXTS = {

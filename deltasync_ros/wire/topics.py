@@ -49,6 +49,9 @@ def telemetry_topic(agent: int) -> str:
 
 STATUS_TOPIC = "status"  # agents -> supervisor: std_msgs/String (JSON: ready, error, bye)
 CONTROL_TOPIC = "control"  # supervisor -> agents: std_msgs/String (JSON: start, stop)
+# What the run is, latched (QOS_LATCHED) by the supervisor for late readers: std_msgs/String
+SCENARIO_TOPIC = "scenario"  # the scenario YAML, as loaded
+DESIGN_TOPIC = "design"  # the design JSON (design --json)
 
 # Recorded topics (bag), relative names under "/" ---------------------------------------------
 RECORDED_SCALARS = ("rho", "alpha", "zeta_norm", "czeta_tilde_norm")  # std_msgs/msg/Float64
@@ -61,6 +64,10 @@ def recorded_topic(agent: int, signal: str) -> str:
 
 
 EVENTS_TOPIC = "/deltasync/events"  # std_msgs/msg/String (JSON): faults, intrusions, stop
+# latched (transient local) copies of the attachments: they survive a conversion that drops
+# MCAP metadata and attachments (rosbags-convert), and a bag replayed with ros2 bag play
+RECORDED_SCENARIO_TOPIC = "/deltasync/scenario"  # std_msgs/msg/String: scenario.yaml
+RECORDED_DESIGN_TOPIC = "/deltasync/design"  # std_msgs/msg/String: design.json
 
 
 def component_labels(prefix: str, size: int) -> list:

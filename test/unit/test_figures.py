@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 
 from deltasync_ros.design import synthesize
-from deltasync_ros.engine.reference import run_lockstep
 from deltasync_ros.figures import (
     DEFAULT_DPI,
     LEGEND_MAX_AGENTS,
@@ -17,6 +16,7 @@ from deltasync_ros.figures import (
     figure_format,
     plot_run,
 )
+from deltasync_ros.run.lockstep import run_lockstep
 from deltasync_ros.scenario import load_scenario
 
 

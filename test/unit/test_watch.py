@@ -1,9 +1,9 @@
 """deltasync watch's pure parts: telemetry topics found in the graph, samples parsed (single
 and grouped layouts), hellos ignored, the table rendered."""
 
-from deltasync_ros import topics
 from deltasync_ros.cli.watch import render
 from deltasync_ros.ros.watcher import LiveTable, parse_telemetry, telemetry_topics
+from deltasync_ros.wire import topics
 
 
 def test_telemetry_topics_by_run():
