@@ -135,7 +135,8 @@ def test_profile_compliance(runs):
             assert "\n" + "=" * 80 + "\nMSG: builtin_interfaces/Time\n" in \
                 names[M.JOINT_STATE].data.decode()
             topics = {c.topic: c for c in summary.channels.values()}
-            expected = {T.EVENTS_TOPIC}
+            latched = {T.RECORDED_SCENARIO_TOPIC, T.RECORDED_DESIGN_TOPIC}
+            expected = {T.EVENTS_TOPIC} | latched
             signals = B.BagLayout(5, kind, 1, 1, 1, 3, dt).signals
             for i in range(1, 6):
                 expected |= {T.recorded_topic(i, s) for s in signals}
@@ -151,15 +152,19 @@ def test_profile_compliance(runs):
                                         "liveliness_lease_duration",
                                         "avoid_ros_namespace_conventions"]
                 assert qos[0]["reliability"] == "reliable"
-                assert qos[0]["durability"] == "volatile"
+                # the scenario and the design are latched, as the supervisor publishes them
+                assert qos[0]["durability"] == ("transient_local" if topic in latched
+                                                else "volatile")
                 assert qos[0]["deadline"] == {"sec": 9223372036, "nsec": 854775807}
                 assert parse_qos(channel.metadata["offered_qos_profiles"])
                 assert channel.metadata["topic_type_hash"] == M.TYPE_HASHES[schema]
-                if topic != T.EVENTS_TOPIC:
+                if topic in latched:
+                    assert schema == M.STRING
+                elif topic != T.EVENTS_TOPIC:
                     signal_name = topic.rsplit("/", 1)[1]
                     want = M.FLOAT64 if signal_name in T.RECORDED_SCALARS else M.JOINT_STATE
                     assert schema == want
-            counts = {}
+            counts, events, texts = {}, [], {}
             for schema, channel, message, decoded in reader.iter_decoded_messages(
                     log_time_order=False):
                 assert message.log_time == message.publish_time
@@ -167,6 +172,11 @@ def test_profile_compliance(runs):
                 if channel.topic == T.EVENTS_TOPIC:
                     event = json.loads(decoded.data)
                     assert message.log_time == round(event["t"] * 1e9)
+                    events.append(event)
+                    continue
+                if channel.topic in latched:
+                    assert message.log_time == 0
+                    texts[channel.topic] = decoded.data
                     continue
                 k = message.sequence
                 assert message.log_time == round((k * dt) * 1e9)
@@ -179,6 +189,8 @@ def test_profile_compliance(runs):
             for topic, count in counts.items():
                 if topic.endswith("/w"):
                     assert count == steps
+                elif topic in latched:
+                    assert count == 1
                 elif topic != T.EVENTS_TOPIC:
                     assert count == steps + 1
             assert summary.statistics.message_count == sum(counts.values())
@@ -198,6 +210,13 @@ def test_profile_compliance(runs):
             assert meta["deltasync.summary"]["status"] == "ok"
             stored = json.loads(meta["deltasync.summary"]["summary"])
             assert stored["steps"] == steps
+            # as rosbag2's MCAP storage writes it on close
+            assert meta["rosbag2"] == {"ROS_DISTRO": M.ROS_DISTRO}
+            # the copies that survive tools dropping metadata and attachments
+            assert texts[T.RECORDED_SCENARIO_TOPIC] == run["scenario"].text
+            assert texts[T.RECORDED_DESIGN_TOPIC] == attachments["design.json"].data.decode()
+            assert events[0]["kind"] == "start" and events[0]["run"] == info
+            assert events[-1]["kind"] == "stop" and events[-1]["summary"] == stored
 
 
 def test_layout_labels():
