@@ -43,7 +43,7 @@ def add_parser(verbs) -> None:
                         help="sample times forwarded to Foxglove per second (default 20)")
     parser.add_argument("--agents-per-process", type=int, default=None, metavar="K",
                         help="agents hosted by one process (default: one process per agent "
-                             "up to N = 8, beyond that one agent process per CPU core)")
+                             "up to N = 6, beyond that one agent process per CPU core)")
     parser.add_argument("--domain-id", type=int, default=None, metavar="D",
                         help="ROS domain id (default: a free one in 1..101, locked for the run)")
     parser.add_argument("--discovery", choices=("localhost", "subnet"), default="localhost",

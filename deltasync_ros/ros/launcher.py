@@ -28,11 +28,12 @@ from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 
 MAX_AGENT_PROCESSES = 32
-# Up to this N every agent gets its own process by default (measured with scripts/bench_layout:
-# one process per agent costs CPU per step that grows with the processes; at N = 8 a run on 2
-# cores still goes a few times faster than real time at dt = 0.01, beyond that it falls
-# towards real time and below). Larger runs are grouped onto one process per core.
-ONE_PROCESS_PER_AGENT_MAX = 8
+# Up to this N every agent gets its own process by default. One process per agent costs CPU per
+# step that grows with the processes and jumps once they far outnumber the cores
+# (scripts/bench_layout; docs/benchmarks.md): on 2 cores a collaborative run stays about twice
+# as fast as real time (dt = 0.01) up to N = 5-6, a noncollaborative one up to N = 8-12.
+# Larger runs are grouped onto one process per core.
+ONE_PROCESS_PER_AGENT_MAX = 6
 TRANSPORTS = ("udp", "shm")
 MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host
 DOMAIN_RANGE = range(1, 102)  # 0 is everyone's default; > 101 collides with ephemeral ports
