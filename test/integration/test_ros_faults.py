@@ -271,7 +271,7 @@ def test_sigterm_to_the_launcher(ros_runner, paper, tmp_path):
             proc.kill()
             proc.communicate()
     assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1] == "deltasync launch: interrupted"
+    assert err.strip().splitlines()[-1].startswith("deltasync launch: interrupted at t = ")
     assert launcher_s < 5.0 and teardown_s < 5.0
     assert not _processes_with(ros_runner.token)
     bag = read_bag(bag_path)

@@ -10,6 +10,7 @@ message naming the agent and step, and a finalized bag.
 from __future__ import annotations
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -223,11 +224,16 @@ def test_sigint_interrupts_and_finalizes_the_bag(ros_runner, paper, tmp_path):
             break
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(signal.SIGINT)
-    _out, err = proc.communicate(timeout=30)
+    out, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
-    assert err.strip().splitlines()[-1] == "deltasync launch: interrupted"
+    assert err.strip().splitlines()[-1].startswith("deltasync launch: interrupted at t = ")
     bag = read_bag(bag_path)
     assert bag.finished and bag.status == "interrupted" and bag.complete_step > 0
+    # the summary of what completed is printed before the exit
+    done = re.search(r"N = 5, (\d+) steps of 0.01 s", out)
+    assert done is not None, out
+    assert int(done.group(1)) == bag.stored["summary"]["steps"]
+    assert "verdict: none: the run stopped" in out
 
 
 # --- bad input -------------------------------------------------------------------------------
