@@ -146,7 +146,7 @@ def verdict_lines(summary: dict) -> list:
     that time falls inside the window: the run is then too short for its tail window, and the
     lines say so, with the horizon that would put the window after it.
     """
-    from deltasync_ros.metrics import TAIL_FRACTION, tail_start_index
+    from deltasync_ros.run.summary import TAIL_FRACTION, tail_start_index
     from deltasync_ros.scenario import horizon_steps
 
     dt, horizon = summary["dt"], summary["t_final"]
