@@ -354,7 +354,8 @@ def test_simulate_and_launch_bags_have_identical_payloads(ros_runner, paper, tmp
                           if channel.topic != T.EVENTS_TOPIC)
 
     ros, simulated = payloads(ros_bag), payloads(sim_bag)
-    assert len(ros) == 5 * (5 * 51 - 1)  # y, zeta, zeta_norm, rho at 51 samples, w at 50 steps
+    # y, zeta, zeta_norm, rho at 51 samples, w at 50 steps; the latched scenario and design
+    assert len(ros) == 5 * (5 * 51 - 1) + 2
     assert ros == simulated
 
 
