@@ -166,6 +166,11 @@ def run(args) -> int:
             while (left := deadline - time.monotonic()) > 0:
                 watcher.poll(min(left, 0.25))
             table = watcher.table
+            if watcher.design and identity.get("delta") is None:  # a run found by its topics
+                identity.setdefault("protocol", watcher.design.get("protocol"))
+                identity["delta"] = watcher.design.get("delta")
+            if watcher.n_agents and not identity.get("N"):
+                identity["N"] = watcher.n_agents
             now = time.monotonic()
             ended = None
             if registered and find_run(identity["run_id"], identity["domain_id"]) is None:
@@ -173,7 +178,9 @@ def run(args) -> int:
             elif (not registered and table.last_sample is not None
                   and now - table.last_sample > QUIET_END_S):
                 ended = f"no telemetry for {QUIET_END_S:g} s: the run has ended"
-            complete = bool(table.rows) and len(table.rows) >= (identity.get("N") or 1)
+            followed = watcher.telemetry_topics
+            complete = (bool(followed) and followed <= table.topics_heard
+                        and len(table.rows) >= (identity.get("N") or 1))
             if args.once:
                 if complete or (ended and table.rows):
                     print(render(table, identity))

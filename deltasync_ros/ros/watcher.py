@@ -77,6 +77,7 @@ class LiveTable:
 
     rows: dict = field(default_factory=dict)
     last_sample: float | None = None
+    topics_heard: set = field(default_factory=set)  # telemetry topics with a step sample
 
     def add(self, topic: str, frame_id: str, stamp_s: float, labels, values,
             now: float | None = None) -> bool:
@@ -94,6 +95,7 @@ class LiveTable:
             if old is None or k >= old.k:
                 self.rows[agent] = AgentRow(agent, k, stamp_s, data, now)
         self.last_sample = now
+        self.topics_heard.add(topic)
         return True
 
     def step(self) -> int | None:
@@ -129,14 +131,46 @@ class Watcher:
         self.qos = qos_profile(QOS_MONITOR)
         self.subscribed = set()
         self.table = LiveTable()
+        self.design = None  # the run's design JSON (dict) from its latched design topic
+        self.n_agents = None  # N from its latched scenario topic
 
     def runs(self) -> dict:
         """{run_id: telemetry topics} visible in the domain now."""
         return telemetry_topics(name for name, _types in self.node.get_topic_names_and_types())
 
     def follow(self, run_id: str) -> int:
-        """Subscribe to the run's telemetry topics not followed yet; returns how many are."""
+        """Subscribe to the run's telemetry topics not followed yet (and once to its latched
+        design, for delta and the protocol); returns how many telemetry topics are followed."""
+        import json
+
         from sensor_msgs.msg import JointState
+        from std_msgs.msg import String
+
+        from deltasync_ros.ros.qos import LATCHED_READER
+
+        namespace = topics.run_namespace(run_id)
+        design_topic = f"{namespace}/{topics.DESIGN_TOPIC}"
+        scenario_topic = f"{namespace}/{topics.SCENARIO_TOPIC}"
+        if design_topic not in self.subscribed:
+            def on_design(msg):
+                try:
+                    self.design = json.loads(msg.data)
+                except ValueError:
+                    pass
+
+            def on_scenario(msg):
+                import yaml
+
+                try:
+                    self.n_agents = int(yaml.safe_load(msg.data)["graph"]["n"])
+                except (ValueError, TypeError, KeyError, yaml.YAMLError):
+                    pass
+
+            for topic, handler in ((design_topic, on_design), (scenario_topic, on_scenario)):
+                sub = self.node.create_subscription(String, topic, lambda _m: None,
+                                                    LATCHED_READER)
+                self.inbox.add(sub, handler, raw=False)
+                self.subscribed.add(topic)
 
         for topic in self.runs().get(run_id, []):
             if topic in self.subscribed:
@@ -149,7 +183,11 @@ class Watcher:
             sub = self.node.create_subscription(JointState, topic, lambda _m: None, self.qos)
             self.inbox.add(sub, handle, raw=False)
             self.subscribed.add(topic)
-        return len(self.subscribed)
+        return len(self.telemetry_topics)
+
+    @property
+    def telemetry_topics(self) -> set:
+        return {t for t in self.subscribed if t.endswith("/telemetry")}
 
     def poll(self, timeout_s: float) -> int:
         """Take the newest samples (waiting up to timeout_s for the first)."""
