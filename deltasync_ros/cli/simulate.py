@@ -15,7 +15,7 @@ from deltasync_ros.cli.common import (
     verdict_lines,
     write_plot,
 )
-from deltasync_ros.errors import InputError, RunInterrupted
+from deltasync_ros.errors import InputError
 
 
 def add_parser(verbs) -> None:
@@ -80,11 +80,9 @@ def run(args) -> int:
 
         if args.out:
             raise InputError("--out: bags are written by the lockstep engine only")
-        try:
-            result = run_continuous(scenario, design, t_final=args.t_final, progress=progress)
-        except KeyboardInterrupt:
-            progress.close("interrupted")
-            raise RunInterrupted("(the continuous engine keeps no partial result)") from None
+        with StopFlag() as stop:  # Ctrl-C: end after the current solver step, summarize
+            result = run_continuous(scenario, design, t_final=args.t_final, progress=progress,
+                                    interrupt=stop)
     else:
         from deltasync_ros.run.lockstep import run_lockstep
 

@@ -12,7 +12,7 @@ import time
 import numpy as np
 from scipy.integrate import solve_ivp
 
-from deltasync_ros.errors import DivergenceError
+from deltasync_ros.errors import DivergenceError, RunInterrupted
 from deltasync_ros.kernel import AgentState, step_time
 from deltasync_ros.run.lockstep import RunResult, RunSetup, Trajectory
 
@@ -28,10 +28,13 @@ def run_continuous(
     atol: float = ATOL,
     keep_trajectory=True,
     progress=None,
+    interrupt=None,
 ) -> RunResult:
     """Integrate the coupled closed loop with solve_ivp (DOP853) and summarize on the t_k grid.
 
     Parameters are those of ``run_lockstep``; ``rtol``/``atol`` are solve_ivp's tolerances.
+    Once ``interrupt`` is set, a terminal event ends the integration after the current step,
+    and the samples reached are summarized (``failure``: RunInterrupted).
     """
     run = RunSetup.build(scenario, design, t_final)
     sim, dt, steps, horizon = run.sim, run.dt, run.steps, run.horizon
@@ -56,6 +59,15 @@ def run_continuous(
             progress(min(int(t / dt), steps), steps, time.perf_counter() - start)
         return rates.ravel()
 
+    noticed = {}
+
+    def interrupted(t, _vector):  # > 0 until the flag is seen, then a root at that t
+        if interrupt is None or not interrupt.is_set():
+            return 1.0
+        noticed.setdefault("t", t)
+        return noticed["t"] - t - 1e-12
+
+    interrupted.terminal, interrupted.direction = True, -1
     t_eval = np.array([step_time(k, dt) for k in range(steps + 1)])
     t_eval[-1] = min(t_eval[-1], horizon)
     solution = solve_ivp(
@@ -67,6 +79,7 @@ def run_continuous(
         rtol=rtol,
         atol=atol,
         max_step=max(dt, 1e-3),
+        events=None if interrupt is None else interrupted,
     )
     acc = run.accumulator
     trajectory = Trajectory() if keep_trajectory else None
@@ -86,6 +99,9 @@ def run_continuous(
         if trajectory is not None:
             trajectory.add(float(solution.t[k]), outputs, telemetry)
         last = state
+    if failure is None and solution.status == 1:  # the interrupt event ended it
+        failure = RunInterrupted(f"at t = {float(solution.t[-1]) if solution.t.size else 0.0:.6g}"
+                                 f" s reached (of {horizon:g} s)")
     if failure is None and not solution.success:
         failure = DivergenceError(
             0,

@@ -117,3 +117,18 @@ def test_bad_figure_options_are_refused_before_any_work(tmp_path):
     proc = deltasync("simulate", "config/paper/noncollab_vicsek_n5.yaml", "--plot",
                      tmp_path / "fig.png", "--dpi", "0")
     assert proc.returncode == 2 and "--dpi" in proc.stderr
+
+
+def test_ctrl_c_of_the_continuous_engine_summarizes_the_time_reached():
+    proc = subprocess.Popen([sys.executable, "-m", "deltasync_ros.cli.main", "simulate",
+                             "config/paper/noncollab_vicsek_n25.yaml", "--engine", "continuous",
+                             "--json"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    time.sleep(12.0)  # start-up (imports, design) and some integration
+    assert proc.poll() is None
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err
+    summary = json.loads(out)
+    assert 0 < summary["steps"] < 10_000
+    assert "interrupted at t = " in err and "s reached (of 100 s)" in err
