@@ -99,7 +99,7 @@ class Progress:
         if t is not None:
             self.t = t if self.t is None else max(self.t, float(t))
         self.wall = (now - self.started) if wall is None else float(wall)
-        if self.quiet or self._closed:
+        if self.quiet or self._closed or self.k == 0:  # nothing done yet: nothing to say
             return
         due = self._last_report is None or now - self._last_report >= self.interval
         if due or (self.k >= self.total and self._printed_k is not None):

@@ -152,7 +152,8 @@ def _report(args, scenario, result) -> None:
           f"basic bi-components: {len(comps)}")
     rt = result.runtime()
     startup = "n/a" if rt["startup_s"] is None else f"{rt['startup_s']:.2f} s"
-    print(f"  ros: {rt['processes']} processes ({rt['agents_per_process']} agents per "
+    per = rt["agents_per_process"]
+    print(f"  ros: {rt['processes']} processes ({per} agent{'s' if per != 1 else ''} per "
           f"process), run {rt['run_id']}, domain {rt['domain_id']}, startup {startup}, "
           f"peak RSS {rt['peak_rss_mb']:.0f} MB")
 

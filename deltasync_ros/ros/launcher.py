@@ -370,6 +370,16 @@ class Launch:
         if not (foxglove_rate > 0 and math.isfinite(foxglove_rate)):
             raise InputError(f"--foxglove-rate: expected a number > 0, found {foxglove_rate}")
         self.foxglove_port, self.foxglove_rate = foxglove_port, float(foxglove_rate)
+        if foxglove_port:  # refuse a busy port before anything starts
+            import socket
+
+            with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
+                probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as a server does
+                try:
+                    probe.bind(("127.0.0.1", int(foxglove_port)))
+                except OSError as exc:
+                    raise InputError(f"--foxglove {foxglove_port}: cannot listen on "
+                                     f"127.0.0.1:{foxglove_port} ({exc.strerror})") from None
         if run_id is not None:
             try:
                 topics.run_namespace(run_id)
