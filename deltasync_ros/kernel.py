@@ -319,9 +319,16 @@ class CollaborativeKernel(_KernelBase):
         self.rho_row, self.alpha_row = 2 * n, 2 * n + 1
 
     def initial_state(self, x0: np.ndarray) -> AgentState:
-        """x_i(0) = x0, x_hat_i(0) = 0, rho_i(0) = rho0, alpha_i(0) = alpha0."""
+        """x_i(0) = x0, x_hat_i(0) = 0, rho_i(0) = rho0, alpha_i(0) = alpha0.
+
+        With Theorem 2a's precompensator the plant state is x~ = [x; x_p] and x0 gives x
+        alone: the precompensator starts at x_p(0) = 0.
+        """
         x0 = np.asarray(x0, float)
-        k, n = x0.shape
+        n = self.n
+        if x0.shape[1] != n:
+            x0 = np.hstack([x0, np.zeros((x0.shape[0], n - x0.shape[1]))])
+        k = x0.shape[0]
         Z = np.vstack(
             [
                 x0.T,

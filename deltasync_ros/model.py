@@ -2,12 +2,13 @@
 
 These are the checks behind Assumptions 1 and 2 of the paper: stabilizability, detectability,
 invertibility, relative degree, invariant zeros (minimum phase), uniform rank and Im E in Im B.
+The zero structure (zeros, normal rank, infinite-zero orders, Kronecker indices) comes from
+SLICOT through slycot; the PBH tests are ours.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import NamedTuple
 
 import numpy as np
 import scipy.linalg
@@ -20,7 +21,8 @@ from deltasync_ros.errors import ModelError
 #     RANK_TOLERANCE_FACTOR * max(M.shape) * eps * scale,
 # where ``scale`` is sigma_max(M) unless a function says otherwise: the PBH tests use the norm of
 # [A B] (or [A; C]); the zeros, normal rank and uniform rank the norm of the whole data
-# [[A, B], [C, D]] (D = 0 for the agent model); the rank of C B the product ||C|| ||B||. The
+# [[A, B], [C, D]] (D = 0 for the agent model), passed to SLICOT as its relative tolerance; the
+# rank of C B the product ||C|| ||B||. The
 # factor is a safety margin over numpy's ``max(M.shape) * eps * sigma_max(M)`` for the rounding
 # accumulated in transformed data, products and computed eigenvalues.
 EPS = float(np.finfo(np.float64).eps)
@@ -260,22 +262,99 @@ def is_detectable(A, C) -> bool:
     return _pbh_full_rank(A.T, C.T, unstable_only=True)
 
 
+@dataclass(frozen=True)
+class SystemStructure:
+    """The zero structure of (A, B, C, D), as SLICOT's AG08BD computes it.
+
+    Attributes
+    ----------
+    invariant_zeros : tuple of complex
+        The finite invariant zeros with multiplicity, sorted by real then imaginary part.
+    normal_rank : int
+        The normal rank of G(s) = C (sI - A)^{-1} B + D.
+    infinite_zero_orders : tuple of int
+        The orders of the infinite zeros of G, ascending (one entry per infinite zero; an
+        order-k infinite zero is an infinite elementary divisor of degree k + 1 of the system
+        pencil). Empty for D of full rank or G = 0.
+    right_kronecker_indices, left_kronecker_indices : tuple of int
+        The column and row minimal indices of the system pencil (the singular part).
+    """
+
+    invariant_zeros: tuple[complex, ...]
+    normal_rank: int
+    infinite_zero_orders: tuple[int, ...]
+    right_kronecker_indices: tuple[int, ...]
+    left_kronecker_indices: tuple[int, ...]
+
+
+def system_structure(A, B, C, D=None) -> SystemStructure:
+    """Return the zero structure of (A, B, C, D) from SLICOT (slycot) AG08BD.
+
+    AG08BD (Varga's algorithm for the system pencil [[A - s E, B], [C, D]], here E = I)
+    separates the pencil by orthogonal transformations into its finite, infinite and singular
+    parts: a regular pencil (Af, Ef) whose generalized eigenvalues are the invariant zeros, the
+    normal rank of the pencil (n + rank G), the degrees of its infinite elementary divisors and
+    the Kronecker indices. Rank decisions use the relative tolerance
+    ``RANK_TOLERANCE_FACTOR * max(n + p, n + m) * eps`` (AG08BD scales it by the norms of the
+    data). The older AB08ND of the same library is not used: slycot 0.7.1's AB08ND reports
+    normal rank 1 for diag(1/(s+1), 1/s^2) in any state coordinates (a test keeps that case).
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+    B : array_like, shape (n, m)
+    C : array_like, shape (p, n)
+    D : array_like, shape (p, m), optional
+        Feedthrough; zero when omitted.
+
+    Returns
+    -------
+    SystemStructure
+
+    Raises
+    ------
+    ModelError
+        If the matrices are not finite or their shapes are inconsistent.
+    """
+    A, B, C, D = _validate_system_with_feedthrough(A, B, C, D)
+    return _structure(A, B, C, D)
+
+
+def _structure(A, B, C, D) -> SystemStructure:
+    from slycot import ag08bd
+
+    n, m, p = A.shape[0], B.shape[1], C.shape[0]
+    tol = RANK_TOLERANCE_FACTOR * max(n + p, n + m) * EPS
+    Af, Ef, pencil_rank, _, infz, kronr, _, kronl = ag08bd(
+        n, n, m, p, np.array(A, order="F"), np.eye(n, order="F"), np.array(B, order="F"),
+        np.array(C, order="F"), np.array(D, order="F"), equil="N", tol=tol,
+    )
+    if Af.size:
+        zeros = scipy.linalg.eigvals(Af, Ef)
+    else:
+        zeros = np.zeros(0, dtype=complex)
+    orders = []
+    for degree, count in enumerate(np.asarray(infz, int), start=1):
+        orders.extend([degree] * int(count))
+    return SystemStructure(
+        invariant_zeros=tuple(complex(z) for z in np.sort_complex(zeros.astype(complex))),
+        normal_rank=int(pencil_rank) - n,
+        infinite_zero_orders=tuple(orders),
+        right_kronecker_indices=tuple(int(k) for k in kronr),
+        left_kronecker_indices=tuple(int(k) for k in kronl),
+    )
+
+
 def invariant_zeros(A, B, C, D=None) -> np.ndarray:
     """Return the finite invariant zeros of (A, B, C, D).
 
     The invariant zeros are the finite s where the Rosenbrock system matrix
     R(s) = [[A - s I, B], [C, D]] loses rank below its normal rank, counted with multiplicity.
-
-    Method (Emami-Naeini and Van Dooren, Automatica 18, 1982): orthogonal, SVD rank-revealing
-    deflations of R(s), first on the system then on its dual, remove the infinite zeros and
-    the singular (non-square) part without changing the finite zero structure, and leave a
-    system whose D is square and invertible. Compressing the columns of its [C D] to [0 D']
-    gives a regular n_f x n_f pencil whose generalized eigenvalues (``scipy.linalg.eigvals``)
-    are the zeros. Rank decisions use ``rank_tolerance`` relative to ||[[A, B], [C, D]]||;
-    eigenvalues with |beta| / ||N|| <= RANK_TOLERANCE_FACTOR * n_f * eps * |alpha| / ||M||
-    are treated as infinite and dropped. Plain QZ on the full pencil is not used because the
-    infinite eigenvalues of a system of relative degree k form Jordan blocks of size k + 1,
-    which rounding turns into spurious finite "zeros" of size eps**(-1/(k+1)).
+    They are the generalized eigenvalues of the regular pencil that SLICOT AG08BD extracts
+    from R(s) by orthogonal transformations (:func:`system_structure`). A plain generalized
+    eigenvalue solve on R(s) itself is not used: the infinite eigenvalues of a system of
+    relative degree k form Jordan blocks of size k + 1, which rounding turns into spurious
+    finite "zeros" of size eps**(-1/(k+1)).
 
     Parameters
     ----------
@@ -295,38 +374,15 @@ def invariant_zeros(A, B, C, D=None) -> np.ndarray:
     ModelError
         If the matrices are not finite or their shapes are inconsistent.
     """
-    A, B, C, D = _validate_system_with_feedthrough(A, B, C, D)
-    tolerance = _system_tolerance(A, B, C, D)
-    A, B, C, D, _ = _deflate(A, B, C, D, tolerance)
-    At, Ct, Bt, Dt, _ = _deflate(A.T, C.T, B.T, D.T, tolerance)
-    A, B, C, D = At.T, Bt.T, Ct.T, Dt.T
-    n_f, p_f = A.shape[0], D.shape[0]
-    if n_f == 0:
-        return np.zeros(0, dtype=complex)
-    if p_f == 0:
-        zeros = scipy.linalg.eigvals(A)
-    else:
-        # [C D] has full row rank p_f; the last n_f columns of Q span its null space.
-        Q, _ = np.linalg.qr(np.hstack([C, D]).T, mode="complete")
-        null_basis = Q[:, p_f:]
-        pencil_M = np.hstack([A, B]) @ null_basis
-        pencil_N = null_basis[:n_f, :]
-        alpha, beta = scipy.linalg.eigvals(pencil_M, pencil_N, homogeneous_eigvals=True)
-        alpha_size = np.abs(alpha) / max(_norm2(pencil_M), np.finfo(float).tiny)
-        beta_size = np.abs(beta) / max(_norm2(pencil_N), np.finfo(float).tiny)
-        finite = beta_size > RANK_TOLERANCE_FACTOR * n_f * EPS * alpha_size
-        zeros = alpha[finite] / beta[finite]
-    return np.sort_complex(np.asarray(zeros, dtype=complex))
+    zeros = system_structure(A, B, C, D).invariant_zeros
+    return np.array(zeros, dtype=complex).reshape(-1)
 
 
 def normal_rank_transfer(A, B, C, D=None) -> int:
     """Return the normal rank of G(s) = C (sI - A)^{-1} B + D.
 
-    It is read off the deflation of :func:`invariant_zeros`: when D has full row rank the
-    normal rank of R(s) = [[A - sI, B], [C, D]] is n + p, every step removes as much normal
-    rank as states and dropped rows carry none, so the normal rank of G(s) (that of R(s)
-    minus n) is the number of rows of the final D. Rank decisions are relative to
-    ||[[A, B], [C, D]]||.
+    It is the normal rank of the system pencil R(s) = [[A - sI, B], [C, D]] minus n, as
+    SLICOT AG08BD determines it (:func:`system_structure`).
 
     Parameters
     ----------
@@ -346,8 +402,33 @@ def normal_rank_transfer(A, B, C, D=None) -> int:
     ModelError
         If the matrices are not finite or their shapes are inconsistent.
     """
-    A, B, C, D = _validate_system_with_feedthrough(A, B, C, D)
-    return _deflate(A, B, C, D, _system_tolerance(A, B, C, D)).D.shape[0]
+    return system_structure(A, B, C, D).normal_rank
+
+
+def infinite_zero_orders(A, B, C) -> tuple[int, ...]:
+    """Return the orders q_1 <= ... <= q_r of the infinite zeros of (A, B, C) (D = 0).
+
+    For D = 0 there is one infinite zero per unit of normal rank, of order >= 1: for a square
+    invertible system these are the relative degrees of the input channels once they are
+    decoupled (the lengths of the integrator chains of the special coordinate basis).
+
+    Parameters
+    ----------
+    A : array_like, shape (n, n)
+    B : array_like, shape (n, m)
+    C : array_like, shape (p, n)
+
+    Returns
+    -------
+    tuple of int
+        Ascending; empty when G is identically zero.
+
+    Raises
+    ------
+    ModelError
+        If the matrices are not finite or their shapes are inconsistent.
+    """
+    return system_structure(A, B, C).infinite_zero_orders
 
 
 def unstable_zeros(A, B, C, D=None) -> np.ndarray:
@@ -480,11 +561,10 @@ def uniform_rank_order(A, B, C) -> int | None:
     """Return the order k of the infinite zeros of (A, B, C) when they all have the same order.
 
     That is the k >= 1 with C A^j B = 0 for j < k - 1 and rank(C A^{k-1} B) equal to the normal
-    rank of G(s) = C (sI - A)^{-1} B (k <= n). It is read off the deflation of
-    :func:`invariant_zeros` rather than from the Markov parameters, whose size relative to
-    ||C|| ||A||^j ||B|| collapses in badly scaled coordinates: the ranks of D before the
-    successive steps count the infinite zeros of order at most 0, 1, 2, ..., so the system has
-    uniform rank k when the first nonzero count, that of step k + 1, is already the normal rank.
+    rank of G(s) = C (sI - A)^{-1} B (k <= n). It is read off the infinite zero structure of
+    :func:`system_structure` rather than from the Markov parameters, whose size relative to
+    ||C|| ||A||^j ||B|| collapses in badly scaled coordinates: the system has uniform rank k
+    when all of its normal-rank-many infinite zeros have order k.
 
     Parameters
     ----------
@@ -495,22 +575,23 @@ def uniform_rank_order(A, B, C) -> int | None:
     Returns
     -------
     int or None
-        The order k, or None when the first nonzero Markov parameter has rank below the normal
-        rank or G is identically zero.
+        The order k, or None when the orders differ or G is identically zero.
 
     Raises
     ------
     ModelError
         If the matrices are not finite or their shapes are inconsistent.
     """
-    A, B, C, D = _validate_system_with_feedthrough(A, B, C, None)
-    deflated = _deflate(A, B, C, D, _system_tolerance(A, B, C, D))
-    normal_rank = deflated.D.shape[0]
-    if normal_rank == 0:
+    return _uniform_order(system_structure(A, B, C))
+
+
+def _uniform_order(structure: SystemStructure) -> int | None:
+    orders = structure.infinite_zero_orders
+    if structure.normal_rank == 0 or len(set(orders)) != 1:
         return None
-    ranks = deflated.feedthrough_ranks
-    order = next(step for step, rank in enumerate(ranks) if rank > 0)
-    return order if ranks[order] == normal_rank else None
+    if len(orders) != structure.normal_rank:
+        return None
+    return orders[0]
 
 
 def is_uniform_rank(A, B, C) -> bool:
@@ -595,10 +676,11 @@ def analyze(model: AgentModel) -> StructuralReport:
         The properties, with the invariant zeros sorted as by :func:`invariant_zeros`.
     """
     A, B, C, E = model.A, model.B, model.C, model.E
-    zeros = invariant_zeros(A, B, C)
+    structure = _structure(A, B, C, np.zeros((model.p, model.m)))
+    zeros = np.array(structure.invariant_zeros, dtype=complex).reshape(-1)
     margin = STABILITY_RTOL * _norm2(np.block([[A, B], [C, np.zeros((model.p, model.m))]]))
-    rank = normal_rank_transfer(A, B, C)
-    order = uniform_rank_order(A, B, C)
+    rank = structure.normal_rank
+    order = _uniform_order(structure)
     return StructuralReport(
         stabilizable=is_stabilizable(A, B),
         detectable=is_detectable(A, C),
@@ -649,76 +731,6 @@ def _cluster_means(values: np.ndarray, scale: float) -> np.ndarray:
             if np.count_nonzero(group) > 1:
                 means.append(values[group].mean())
     return np.asarray(means, dtype=complex)
-
-
-# ---------------------------------------------------------------------------------------------
-# Zero structure
-
-
-def _system_tolerance(A, B, C, D) -> float:
-    """Return the absolute rank tolerance for the deflations of [[A, B], [C, D]]."""
-    return rank_tolerance(np.block([[A, B], [C, D]]))
-
-
-def _row_compression(M: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
-    """Return an orthogonal U and r = rank M with the rows of U.T @ M below r negligible."""
-    if M.size == 0:
-        return np.eye(M.shape[0]), 0
-    U, singular_values, _ = np.linalg.svd(M)
-    return U, int(np.count_nonzero(singular_values > tolerance))
-
-
-def _column_compression(M: np.ndarray, tolerance: float) -> tuple[np.ndarray, int]:
-    """Return an orthogonal V and r = rank M with the first columns of M @ V but r negligible."""
-    if M.size == 0:
-        return np.eye(M.shape[1]), 0
-    _, singular_values, Vt = np.linalg.svd(M)
-    rank = int(np.count_nonzero(singular_values > tolerance))
-    return np.hstack([Vt[rank:].T, Vt[:rank].T]), rank
-
-
-class _Deflated(NamedTuple):
-    """A deflated system and the rank of its D before each deflation step."""
-
-    A: np.ndarray
-    B: np.ndarray
-    C: np.ndarray
-    D: np.ndarray
-    feedthrough_ranks: tuple[int, ...]
-
-
-def _deflate(A, B, C, D, tolerance: float) -> _Deflated:
-    """Deflate R(s) = [[A - sI, B], [C, D]] until D has full row rank.
-
-    Each step compresses the rows of [C D] to [[C1, D1], [C2, 0]] with D1 of full row rank
-    sigma, then the columns of C2 to [0, C2'] with C2' of full column rank rho, and eliminates
-    the rho states that C2' pins down: the reduced system (A11, B1, [A21; C11], [B2; D1]) has
-    the same finite zeros (the elimination is unimodular) and rho less normal rank and states.
-    Rows whose [C2, 0] part is negligible are dropped. For D = 0 the sigma of step j + 1 is the
-    number of infinite zeros of order at most j (Emami-Naeini and Van Dooren, 1982).
-    """
-    ranks = []
-    while C.shape[0] > 0:
-        n = A.shape[0]
-        U, sigma = _row_compression(D, tolerance)
-        ranks.append(sigma)
-        rotated = U.T @ np.hstack([C, D])
-        C_top, D_top, C_bottom = rotated[:sigma, :n], rotated[:sigma, n:], rotated[sigma:, :n]
-        if sigma == C.shape[0]:
-            break
-        V, rho = _column_compression(C_bottom, tolerance)
-        if rho == 0:
-            C, D = C_top, D_top
-            break
-        kept = n - rho
-        A_rotated, B_rotated, C_rotated = V.T @ A @ V, V.T @ B, C_top @ V
-        A, B, C, D = (
-            A_rotated[:kept, :kept],
-            B_rotated[:kept],
-            np.vstack([A_rotated[kept:, :kept], C_rotated[:, :kept]]),
-            np.vstack([B_rotated[kept:], D_top]),
-        )
-    return _Deflated(A, B, C, D, tuple(ranks))
 
 
 # ---------------------------------------------------------------------------------------------

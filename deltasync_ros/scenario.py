@@ -24,7 +24,8 @@ REQUIRED_SECTIONS = ("model", "protocol", "graph", "disturbance")
 MODEL_KEYS = ("A", "B", "C", "E")
 PROTOCOL_KEYS = {
     "noncollaborative": ("kind", "d", "delta", "S", "T", "H1", "rho0"),
-    "collaborative": ("kind", "d", "delta", "eta", "epsilon", "Q", "rho0", "alpha0"),
+    "collaborative": ("kind", "d", "delta", "eta", "epsilon", "Q", "rho0", "alpha0",
+                      "precompensator"),
 }
 GRAPH_KEYS = {
     "vicsek": ("kind", "n", "directed"),
@@ -174,6 +175,7 @@ class ProtocolSpec:
     eta: float | None = None
     epsilon: float | None = None
     Q: np.ndarray | None = None
+    precompensator: Any = "auto"  # "auto", "none" or (A_p, B_p, C_p), collaborative only
 
 
 @dataclass(frozen=True)
@@ -282,7 +284,35 @@ def _parse_protocol(section: Any, model) -> ProtocolSpec:
     Q = matrix(section["Q"], "protocol.Q", (n, n)) if "Q" in section else None
     if Q is not None and eta is None:
         raise ScenarioError("protocol.Q: an override of Q needs protocol.eta, the eta it is for")
-    return ProtocolSpec(kind, d, delta, rho0=rho0, alpha0=alpha0, eta=eta, epsilon=epsilon, Q=Q)
+    precompensator = _parse_precompensator(section.get("precompensator", "auto"), m)
+    return ProtocolSpec(kind, d, delta, rho0=rho0, alpha0=alpha0, eta=eta, epsilon=epsilon, Q=Q,
+                        precompensator=precompensator)
+
+
+PRECOMPENSATOR_KEYS = ("A_p", "B_p", "C_p")
+
+
+def _parse_precompensator(value: Any, m: int):
+    """protocol.precompensator: auto | none | {A_p, B_p, C_p} (Theorem 2a)."""
+    path = "protocol.precompensator"
+    if isinstance(value, str):
+        if value not in ("auto", "none"):
+            raise _fail(path, "auto, none or a mapping with A_p, B_p, C_p", value)
+        return value
+    if not isinstance(value, dict):
+        raise _fail(path, "auto, none or a mapping with A_p, B_p, C_p", value)
+    section = _mapping(value, path)
+    _check_keys(section, PRECOMPENSATOR_KEYS, path)
+    for key in PRECOMPENSATOR_KEYS:
+        if key not in section:
+            raise ScenarioError(f"{path}.{key}: missing; expected a list of rows")
+    A_p = matrix(section["A_p"], f"{path}.A_p")
+    n_p = A_p.shape[0]
+    if A_p.shape != (n_p, n_p):
+        raise ScenarioError(f"{path}.A_p: expected a square matrix, found shape {A_p.shape}")
+    B_p = matrix(section["B_p"], f"{path}.B_p", (n_p, None))
+    C_p = matrix(section["C_p"], f"{path}.C_p", (m, n_p))
+    return (A_p, B_p, C_p)
 
 
 def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:

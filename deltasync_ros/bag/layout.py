@@ -48,7 +48,8 @@ class BagLayout:
     @classmethod
     def for_run(cls, scenario, design) -> BagLayout:
         """The layout of a run of ``scenario`` with ``design`` (bag writer, live bridges)."""
-        sim, model = scenario.simulation, scenario.model
+        # design.model: the augmented agent under Theorem 2a's precompensator
+        sim, model = scenario.simulation, design.model
         return cls(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
                    n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
                    dt=float(sim.dt))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from deltasync_ros.cli.common import dump_json, load_and_design
+from deltasync_ros.cli.common import dump_json
 
 ASSUMPTION_LABELS = {
     "noncollaborative": {
@@ -54,8 +54,86 @@ def _graph_lines(scenario) -> list:
     ]
 
 
+def _orders_text(orders) -> str:
+    return ", ".join(str(k) for k in orders) if orders else "none"
+
+
+def _zeros_text(zeros) -> str:
+    if not len(zeros):
+        return "none"
+    return ", ".join(f"{complex(z).real:.6g}" if abs(complex(z).imag) < 1e-12
+                     else f"{complex(z).real:.6g}{complex(z).imag:+.6g}j" for z in zeros)
+
+
+def _assumption_lines(kind: str, flags: dict) -> list:
+    lines = ["assumptions:"]
+    for key, label in ASSUMPTION_LABELS[kind].items():
+        lines.append(f"  {'✓' if flags[key] else '✗'} {label}")
+    return lines
+
+
+def _structure_line(model) -> str:
+    from deltasync_ros.model import system_structure
+
+    structure = system_structure(model.A, model.B, model.C)
+    return (f"structure: infinite-zero orders {_orders_text(structure.infinite_zero_orders)}; "
+            f"invariant zeros {_zeros_text(structure.invariant_zeros)}")
+
+
+def _refusal_table(scenario) -> list:
+    """Every check of the agent, for a refused design (the error follows on stderr)."""
+    from deltasync_ros.design.collaborative import collaborative_assumptions
+    from deltasync_ros.design.noncollaborative import noncollaborative_assumptions
+
+    kind = scenario.protocol.kind
+    checks = collaborative_assumptions if kind == "collaborative" else noncollaborative_assumptions
+    flags, _ = checks(scenario.model)
+    return [f"scenario: {scenario.name}", f"protocol: {kind}", _structure_line(scenario.model),
+            *_assumption_lines(kind, flags)]
+
+
+def _precompensator_lines(design) -> list:
+    pre = design.precompensator
+    if pre is None:
+        return []
+    why = ("constructed, because the agent is not uniform rank" if pre.source == "auto"
+           else "given in protocol.precompensator")
+    plant = design.agent
+    lines = [
+        f"precompensator (Theorem 2a): {why}; the protocol is designed for the augmented agent",
+        f"  x_p' = A_p x_p + B_p v, u = C_p x_p: {pre.n_p} states, "
+        f"augmented agent n = {plant.n} + {pre.n_p}",
+        f"  infinite-zero orders: {_orders_text(pre.orders_before)} (agent) -> "
+        f"{_orders_text(pre.orders_after)} (augmented agent)",
+        _matrix_text("A_p", pre.A_p),
+        _matrix_text("B_p", pre.B_p),
+        _matrix_text("C_p", pre.C_p),
+        "  augmented agent (A~, B~, C~):",
+    ]
+    labels = ASSUMPTION_LABELS["collaborative"]
+    for key, label in labels.items():
+        lines.append(f"    {'✓' if pre.checks[key] else '✗'} {label}")
+    from deltasync_ros.design.precompensator import same_zeros
+
+    same = "the agent's" if same_zeros(pre.zeros_before, pre.zeros_after) else "changed"
+    lines.append(f"    invariant zeros: {_zeros_text(pre.zeros_after)} ({same})")
+    return lines
+
+
 def run(args) -> int:
-    scenario, design = load_and_design(args.scenario, "design")
+    from deltasync_ros.cli.common import load_scenario_or_bag, warn
+    from deltasync_ros.design import synthesize
+    from deltasync_ros.errors import AssumptionError, DesignError
+
+    scenario = load_scenario_or_bag(args.scenario)
+    try:
+        design = synthesize(scenario.model, scenario.protocol)
+    except (AssumptionError, DesignError):
+        if not args.json:  # the whole table, then the one-line refusal last on stderr
+            print("\n".join(_refusal_table(scenario)), flush=True)
+        raise
+    for message in design.warnings:
+        warn("design", message)
     data = design.to_json()
     if args.json:
         from deltasync_ros.graphs import graph_summary
@@ -63,9 +141,10 @@ def run(args) -> int:
         data["graph"] = graph_summary(scenario.build_graph())
         print(dump_json(data))
         return 0
-    lines = [f"scenario: {scenario.name}", f"protocol: {design.kind}", "assumptions:"]
-    for key, label in ASSUMPTION_LABELS[design.kind].items():
-        lines.append(f"  {'✓' if data['assumptions'][key] else '✗'} {label}")
+    lines = [f"scenario: {scenario.name}", f"protocol: {design.kind}",
+             _structure_line(scenario.model), *_assumption_lines(design.kind,
+                                                                 data["assumptions"])]
+    lines.extend(_precompensator_lines(design))
     lines.append("design:")
     if design.kind == "noncollaborative":
         for name in ("S", "T", "A_tilde", "B_tilde", "C_tilde", "H1", "P", "PBBtP", "BtP"):

@@ -25,6 +25,7 @@ def synthesize(model, protocol):
         Q=protocol.Q,
         rho0=protocol.rho0,
         alpha0=protocol.alpha0,
+        precompensator=protocol.precompensator,
     )
 
 

@@ -1,7 +1,9 @@
 """Synthesis of the collaborative adaptive protocol, boxes (protocol2.1)-(protocol2.4), Section 4.
 
-It checks Assumption 2 and the uniform rank of Theorem 2, picks eta and Q > 0 of (are0), picks
-eps of (are) and sets up the fast P_alpha solver. A published Q that does not solve (are0) can
+It checks Assumption 2 and the uniform rank of Theorem 2; an agent that is not uniform rank gets
+the precompensator of Theorem 2a (``precompensator.py``) and the protocol is designed for the
+augmented agent. It picks eta and Q > 0 of (are0), picks eps of (are) and sets up the fast
+P_alpha solver. A published Q that does not solve (are0) can
 still be used as an explicit override, if it satisfies the Riccati inequality that the proof of
 Lemma (lem1col) actually uses; a warning says so.
 """
@@ -13,14 +15,17 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sla
 
+from deltasync_ros.design import precompensator as precomp
 from deltasync_ros.design.common import DELTA_SAFETY, as_list, max_real_eig, relative_tol
 from deltasync_ros.design.riccati import PAlphaSolver, care_residual
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import (
     AgentModel,
     analyze,
+    infinite_zero_orders,
     is_minimum_phase,
     is_stabilizable,
+    system_structure,
     unstable_zeros,
 )
 
@@ -34,7 +39,12 @@ EPSILON_MAX = 0.1
 
 @dataclass(frozen=True, eq=False)
 class CollaborativeDesign:
-    """Everything the collaborative protocol needs: Q and eta of (are0), eps of (are), d."""
+    """Everything the collaborative protocol needs: Q and eta of (are0), eps of (are), d.
+
+    ``model`` is the agent the protocol runs on: the scenario's agent, or the augmented agent
+    (A~, B~, C~, E~) of Theorem 2a when ``precompensator`` is set; ``plant`` is always the
+    scenario's agent and ``assumptions`` its checks.
+    """
 
     model: AgentModel
     Q: np.ndarray
@@ -46,7 +56,11 @@ class CollaborativeDesign:
     are0_residual: float
     are0_residual_max_eig: float
     assumptions: dict
-    uniform_rank_order: int
+    uniform_rank_order: int | None
+    plant: AgentModel | None = None
+    precompensator: precomp.Precompensator | None = None
+    infinite_zero_orders: tuple = ()
+    invariant_zeros: tuple = ()
     rho0: float = 0.0
     alpha0: float = 1.0
     warnings: tuple = field(default=())
@@ -54,6 +68,11 @@ class CollaborativeDesign:
     delta_requested: float | None = None
 
     kind = "collaborative"
+
+    @property
+    def agent(self) -> AgentModel:
+        """The scenario's agent (``plant``), the same as ``model`` without precompensator."""
+        return self.model if self.plant is None else self.plant
 
     def p_alpha_solver(self) -> PAlphaSolver:
         """A solver for P_alpha of (are) with this design's eps."""
@@ -79,6 +98,10 @@ class CollaborativeDesign:
             "are0_residual": self.are0_residual,
             "are0_residual_max_eig": self.are0_residual_max_eig,
             "uniform_rank_order": self.uniform_rank_order,
+            "infinite_zero_orders": list(self.infinite_zero_orders),
+            "invariant_zeros": precomp.complex_pairs(self.invariant_zeros),
+            "precompensator": (None if self.precompensator is None
+                               else self.precompensator.to_json()),
             "rho0": self.rho0,
             "alpha0": self.alpha0,
             "P_alpha_samples": sample,
@@ -101,8 +124,12 @@ def collaborative_assumptions(model: AgentModel):
     }, report
 
 
-def check_assumption_2(model: AgentModel):
-    """Raise ``AssumptionError`` for the first violated item of Assumption 2 / Theorem 2."""
+def check_assumption_2(model: AgentModel, uniform_rank: bool = True):
+    """Raise ``AssumptionError`` for the first violated item of Assumption 2 / Theorem 2.
+
+    With ``uniform_rank=False`` the uniform rank of Theorem 2 is not required (Theorem 2a's
+    precompensator, or the conjecture's plain protocol, takes care of it).
+    """
     flags, report = collaborative_assumptions(model)
     if not flags["stabilizable"]:
         raise AssumptionError("Assumption 2.1 (stabilizable)", "(A, B) is not stabilizable")
@@ -116,11 +143,12 @@ def check_assumption_2(model: AgentModel):
         z = unstable_zeros(model.A, model.B, model.C)[0]
         text = f"{z.real:+.6g}" if abs(z.imag) < 1e-12 else f"{z.real:+.6g}{z.imag:+.6g}j"
         raise AssumptionError("Assumption 2.2 (minimum-phase)", f"invariant zero at {text}")
-    if not flags["uniform_rank"]:
+    if uniform_rank and not flags["uniform_rank"]:
         raise AssumptionError(
             "Theorem 2 (uniform rank)",
-            "the agent is not uniform rank; Theorem 2a's precompensator is required, "
-            "which deltasync_ros does not provide yet",
+            f"the agent is not uniform rank (infinite-zero orders "
+            f"{', '.join(str(k) for k in infinite_zero_orders(model.A, model.B, model.C))}); "
+            f"Theorem 2a's precompensator makes it so (protocol.precompensator: auto)",
         )
     return flags, report
 
@@ -204,6 +232,7 @@ def synthesize_collaborative(
     Q=None,
     rho0: float = 0.0,
     alpha0: float = 1.0,
+    precompensator=None,
 ) -> CollaborativeDesign:
     """Synthesize boxes (protocol2.1)-(protocol2.4) for an agent satisfying Assumption 2.
 
@@ -224,6 +253,14 @@ def synthesize_collaborative(
     rho0, alpha0 : float
         Initial adaptive gains; alpha0 = 0 needs A + eps I Hurwitz (P_0 then is a Lyapunov
         solution, and the input is zero until alpha grows).
+    precompensator : None, "auto", "none" or (A_p, B_p, C_p)
+        None (the default): Theorem 2 alone, an agent that is not uniform rank is refused.
+        Theorem (theorem2a), the scenario's default ``"auto"``: an agent that is not uniform
+        rank gets the precompensator of :func:`precompensator.construct`, verified, and the
+        protocol is designed for the augmented agent; a uniform-rank agent gets none.
+        ``"none"``: the plain protocol even for an agent that is not uniform rank, with a
+        warning (the paper's conjecture; Theorem 2 does not cover it). Given matrices are
+        verified by :func:`precompensator.verify` and used for any agent.
 
     Raises
     ------
@@ -231,9 +268,39 @@ def synthesize_collaborative(
     """
     if (d is None) == (delta is None):
         raise DesignError("protocol: expected exactly one of d and delta")
-    flags, report = check_assumption_2(model)
-    A, C = model.A, model.C
+    plant = model
+    flags, report = check_assumption_2(plant, uniform_rank=precompensator is None)
+    structure = system_structure(plant.A, plant.B, plant.C)
     warnings = []
+    pre = None
+    if precompensator is None:
+        pass
+    elif isinstance(precompensator, str):
+        if precompensator not in ("auto", "none"):
+            raise DesignError(
+                f"protocol.precompensator: expected auto, none or a mapping with A_p, B_p, "
+                f"C_p, found {precompensator!r}"
+            )
+        if not flags["uniform_rank"]:
+            if precompensator == "auto":
+                pre = precomp.build(plant)
+            else:
+                warnings.append(
+                    f"the agent is not uniform rank (infinite-zero orders "
+                    f"{', '.join(str(k) for k in structure.infinite_zero_orders)}) and "
+                    f"protocol.precompensator is none: Theorem 2 does not cover this agent "
+                    f"(the paper conjectures that the protocol still works)"
+                )
+    else:
+        pre = precomp.verify(plant, *precompensator, source="given")
+    if pre is not None:
+        if Q is not None:
+            raise DesignError(
+                "protocol.Q: with a precompensator the protocol is designed for the augmented "
+                f"agent ({plant.n + pre.n_p} states); an override of Q is not supported there"
+            )
+        model = precomp.augment(plant, pre.A_p, pre.B_p, pre.C_p)
+    A, C = model.A, model.C
     source = "are0"
     if Q is None:
         if eta is None:
@@ -276,7 +343,7 @@ def synthesize_collaborative(
             source = "override (solves are0)"
     res = are0_residual(A, C, Q, eta)
     res_max_eig = float(np.linalg.eigvalsh(0.5 * (res + res.T))[-1])
-    zeros = list(report.invariant_zeros)
+    zeros = list(report.invariant_zeros if pre is None else pre.zeros_after)
     if epsilon is None:
         epsilon = choose_epsilon(model, zeros)
     else:
@@ -301,7 +368,12 @@ def synthesize_collaborative(
         are0_residual=float(np.max(np.abs(res))),
         are0_residual_max_eig=res_max_eig,
         assumptions=flags,
-        uniform_rank_order=int(report.uniform_rank_order),
+        uniform_rank_order=(report.uniform_rank_order if pre is None
+                            else int(pre.orders_after[0])),
+        plant=None if pre is None else plant,
+        precompensator=pre,
+        infinite_zero_orders=structure.infinite_zero_orders,
+        invariant_zeros=structure.invariant_zeros,
         rho0=float(rho0),
         alpha0=float(alpha0),
         warnings=tuple(warnings),

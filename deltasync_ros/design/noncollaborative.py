@@ -21,7 +21,7 @@ from deltasync_ros.design.common import (
 )
 from deltasync_ros.design.riccati import care, care_residual
 from deltasync_ros.errors import AssumptionError, DesignError
-from deltasync_ros.model import AgentModel, analyze, unstable_zeros
+from deltasync_ros.model import AgentModel, analyze, system_structure, unstable_zeros
 
 
 @dataclass(frozen=True, eq=False)
@@ -94,6 +94,11 @@ class NoncollaborativeDesign:
             "observer_poles": _eig_list(self.A11 + self.H1 @ self.C1),
             "warnings": list(self.warnings),
         }
+        structure = system_structure(self.model.A, self.model.B, self.model.C)
+        out["infinite_zero_orders"] = list(structure.infinite_zero_orders)
+        out["invariant_zeros"] = [[float(z.real), float(z.imag)]
+                                  for z in structure.invariant_zeros]
+        out["precompensator"] = None
         if self.delta_requested is not None:
             out["delta_requested"] = self.delta_requested
         return out

@@ -174,3 +174,50 @@ def assumption2_violation(seed: int, item: str) -> AgentModel:
         C = np.array([[1, 0, 0], [0, 0, 1.0]])
         return _hide(rng, A, B, C, B.copy(), output_mix=False)
     raise ValueError(item)
+
+
+def nonuniform_rank_system(seed: int) -> AgentModel:
+    """A random agent satisfying Assumption 2 that is not uniform rank (Theorem 2a's case).
+
+    Built in the special coordinate basis of a square invertible system and then hidden
+    behind random state, input and output transformations: m = 2 or 3 integrator chains
+    y_k = x_k1, x_k1' = x_k2, ..., x_kq' = u_k + F_k x with mixed lengths q (the infinite-zero
+    orders), and zero dynamics x_a' = A_aa x_a + L y with A_aa Hurwitz (the invariant zeros).
+    F couples every chain end to every state, including the ends of the other chains. A is
+    unstable (random F), neutral (chains of pure integrators, F = 0 on them) or Hurwitz.
+    """
+    rng = np.random.default_rng(20000 + seed)
+    m = 2 + seed % 2
+    while True:
+        orders = sorted(int(q) for q in rng.integers(1, 4, m))
+        if len(set(orders)) > 1:
+            break
+    n_a = int(rng.integers(0, 3))
+    n = n_a + sum(orders)
+    A = np.zeros((n, n))
+    B = np.zeros((n, m))
+    C = np.zeros((m, n))
+    A[:n_a, :n_a] = _hurwitz(rng, n_a)
+    starts = np.cumsum([n_a] + orders[:-1])
+    for k, (start, q) in enumerate(zip(starts, orders, strict=True)):
+        for j in range(q - 1):
+            A[start + j, start + j + 1] = 1.0
+        B[start + q - 1, k] = 1.0
+        C[k, start] = 1.0
+    kind = seed % 3
+    ends = [start + q - 1 for start, q in zip(starts, orders, strict=True)]
+    if kind == 0:  # random coupling of every chain end: A generically unstable
+        A[ends, :] = rng.standard_normal((m, n))
+    elif kind == 1:  # neutral: pure integrator chains, fed by the zero dynamics only
+        A[ends, :n_a] = rng.standard_normal((m, n_a))
+    else:  # chain ends damped: A Hurwitz with some coupling
+        A[ends, :] = 0.3 * rng.standard_normal((m, n))
+        for start, q in zip(starts, orders, strict=True):
+            coefficients = np.poly(-np.arange(1.0, q + 1.0))[1:][::-1]
+            A[start + q - 1, start:start + q] -= coefficients
+    if n_a:
+        A[:n_a, n_a:] = rng.standard_normal((n_a, m)) @ C[:, n_a:]  # L y
+    E = rng.standard_normal((n, int(rng.integers(1, 3))))
+    model = _hide(rng, A, B, C, E)
+    Gamma_i = rng.standard_normal((m, m)) + 3 * np.eye(m)
+    return AgentModel.from_matrices(model.A, model.B @ Gamma_i, model.C, model.E)
