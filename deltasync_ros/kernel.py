@@ -310,6 +310,8 @@ class CollaborativeKernel(_KernelBase):
         self.A_map = LinearMap(model.A)
         self.B_map = LinearMap(model.B)
         self.AE = LinearMap(np.hstack([model.A, model.E]))
+        # Theorem 2a: the plant state is x~ = [x; x_p] with the precompensator state last
+        self.n_p = 0 if design.precompensator is None else design.precompensator.n_p
         self.layout = {
             "x": slice(0, n),
             "xhat": slice(n, 2 * n),
@@ -429,13 +431,17 @@ class CollaborativeKernel(_KernelBase):
         return _Field(signals, rates)
 
     def _telemetry(self, state: AgentState, signals) -> dict:
-        """Logged at t_k: zeta_i, ||zeta_i||, ||C zeta~_i||, ||e~_i||, rho_i, alpha_i."""
+        """Logged at t_k: zeta_i, ||zeta_i||, ||C zeta~_i||, ||e~_i||, rho_i, alpha_i, and the
+        precompensator state x_p,i of Theorem 2a when there is one."""
         L, _ = signals
         p = self.p
         zeta = L[:p]
-        return {"zeta": zeta.T.copy(), "zeta_norm": colnorm(zeta),
-                "czeta_tilde_norm": colnorm(L[p : 2 * p]), "e_tilde_norm": colnorm(L[2 * p :]),
-                "rho": self.rho(state), "alpha": self.alpha(state)}
+        out = {"zeta": zeta.T.copy(), "zeta_norm": colnorm(zeta),
+               "czeta_tilde_norm": colnorm(L[p : 2 * p]), "e_tilde_norm": colnorm(L[2 * p :]),
+               "rho": self.rho(state), "alpha": self.alpha(state)}
+        if self.n_p:
+            out["xp"] = state.Z[self.n - self.n_p : self.n].T.copy()
+        return out
 
 
 def make_kernel(design, rho0: float = 0.0):

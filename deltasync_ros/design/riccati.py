@@ -32,13 +32,26 @@ def care_residual(A, B, Qw, P, R=None) -> float:
     return float(np.linalg.norm(res, "fro") / scale)
 
 
-def _lyapunov_batch(F: np.ndarray, W: np.ndarray) -> np.ndarray:
-    """Solve F[b]^T X + X F[b] = -W[b] for a batch, via the Kronecker form (row-major vec).
+# Up to this state dimension the batched Lyapunov solve uses the Kronecker form (one gufunc call
+# for the whole batch, O(n^6) each); above it, Bartels-Stewart (scipy) agent by agent, O(n^3),
+# which the augmented agents of Theorem 2a (n ~ 10-20) need. Either is exact per agent.
+KRONECKER_MAX_N = 5
 
-    The operator is kron(F^T, I) + kron(I, F^T); it is assembled with elementwise operations
-    and solved with numpy's gufunc, which calls LAPACK on each matrix independently.
+
+def _lyapunov_batch(F: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Solve F[b]^T X + X F[b] = -W[b] for a batch, each matrix on its own.
+
+    For n <= KRONECKER_MAX_N via the Kronecker form (row-major vec): the operator
+    kron(F^T, I) + kron(I, F^T) is assembled with elementwise operations and solved with
+    numpy's gufunc, which calls LAPACK on each matrix independently. For larger n with
+    ``scipy.linalg.solve_continuous_lyapunov`` in a loop over the batch.
     """
     k, n, _ = F.shape
+    if n > KRONECKER_MAX_N:
+        X = np.empty_like(W)
+        for b in range(k):
+            X[b] = sla.solve_continuous_lyapunov(F[b].T, -W[b])
+        return 0.5 * (X + np.swapaxes(X, 1, 2))
     eye = np.eye(n)
     Ft = np.swapaxes(F, 1, 2)
     left = Ft[:, :, None, :, None] * eye[None, None, :, None, :]

@@ -215,7 +215,7 @@ def nonuniform_rank_system(seed: int) -> AgentModel:
         for start, q in zip(starts, orders, strict=True):
             coefficients = np.poly(-np.arange(1.0, q + 1.0))[1:][::-1]
             A[start + q - 1, start:start + q] -= coefficients
-    if n_a:
+    if n_a and kind != 1:  # (the neutral kind keeps A block triangular: eig 0 and A_aa)
         A[:n_a, n_a:] = rng.standard_normal((n_a, m)) @ C[:, n_a:]  # L y
     E = rng.standard_normal((n, int(rng.integers(1, 3))))
     model = _hide(rng, A, B, C, E)

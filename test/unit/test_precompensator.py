@@ -1,0 +1,188 @@
+"""Theorem 2a: the precompensator that makes an agent uniform rank, verified on a random bank.
+
+Every construction is read back from SLICOT: the augmented agent is uniform rank of order
+q_m + 1, satisfies Assumption 2, keeps the agent's invariant zeros, and the collaborative
+synthesis for it has small residuals. Given precompensators are refused naming what fails.
+"""
+
+import numpy as np
+import pytest
+from systems import assumption2_system, nonuniform_rank_system
+
+from deltasync_ros.design import precompensator as precomp
+from deltasync_ros.design.collaborative import synthesize_collaborative
+from deltasync_ros.design.riccati import PAlphaSolver
+from deltasync_ros.errors import AssumptionError, DesignError
+from deltasync_ros.model import AgentModel, analyze, system_structure
+from deltasync_ros.scenario import load_scenario
+
+BANK_SIZE = 50
+
+
+@pytest.fixture(scope="module")
+def bank():
+    return [nonuniform_rank_system(seed) for seed in range(BANK_SIZE)]
+
+
+def test_bank_is_valid_and_not_uniform_rank(bank):
+    kinds = {"unstable": 0, "neutral": 0, "stable": 0}
+    inputs = set()
+    for model in bank:
+        report = analyze(model)
+        assert report.stabilizable and report.observable
+        assert report.right_invertible and report.minimum_phase
+        assert not report.uniform_rank
+        orders = system_structure(model.A, model.B, model.C).infinite_zero_orders
+        assert len(set(orders)) > 1 and len(orders) == model.m
+        top = np.max(np.linalg.eigvals(model.A).real)
+        # a chain of k integrators has computed eigenvalues of size eps**(1/k)
+        kinds["unstable" if top > 1e-4 else "neutral" if top > -1e-4 else "stable"] += 1
+        inputs.add(model.m)
+    assert inputs == {2, 3}
+    assert min(kinds.values()) >= 10, kinds
+
+
+@pytest.mark.parametrize("seed", range(BANK_SIZE))
+def test_precompensator_exists_verifies_and_the_synthesis_is_accurate(bank, seed):
+    model = bank[seed]
+    before = system_structure(model.A, model.B, model.C)
+    orders = before.infinite_zero_orders
+    pre = precomp.build(model)
+    # q_m - q_k + 1 integrators in front of channel k: every order becomes q_m + 1
+    assert pre.n_p == sum(orders[-1] - q for q in orders) + model.m
+    assert pre.orders_before == orders
+    augmented = precomp.augment(model, pre.A_p, pre.B_p, pre.C_p)
+    after = system_structure(augmented.A, augmented.B, augmented.C)
+    assert after.infinite_zero_orders == (orders[-1] + 1,) * model.m == pre.orders_after
+    assert all(pre.checks.values())
+    assert precomp.same_zeros(before.invariant_zeros, after.invariant_zeros)
+    report = analyze(augmented)
+    assert report.stabilizable and report.observable and report.minimum_phase
+    assert report.right_invertible and report.uniform_rank
+    np.testing.assert_array_equal(augmented.C[:, model.n:], 0.0)  # y = C x
+    design = synthesize_collaborative(model, d=0.2, precompensator="auto")
+    assert design.precompensator is not None and design.model.n == model.n + pre.n_p
+    assert design.agent is model and not design.assumptions["uniform_rank"]
+    Q = design.Q
+    assert np.all(np.linalg.eigvalsh(Q) > 0)
+    assert design.are0_residual < 1e-9 * max(1.0, np.linalg.norm(Q, 2) ** 2)
+    A, B, C = design.model.A, design.model.B, design.model.C
+    solver = PAlphaSolver(A, B, C, design.epsilon)
+    shifted = A + design.epsilon * np.eye(A.shape[0])
+    for alpha in (1.0, 10.0):
+        P = solver.cold(alpha)
+        res = A.T @ P + P @ A - alpha * P @ B @ B.T @ P + 2 * design.epsilon * P + C.T @ C
+        assert np.max(np.abs(res)) < 1e-8 * max(1.0, np.max(np.abs(P)), np.max(np.abs(A)))
+        assert np.max(np.linalg.eigvals(shifted - alpha * B @ B.T @ P).real) < 0
+
+
+def _coupled_chains():
+    """Orders (1, 3) where the order-1 channel sees the end of the order-3 chain.
+
+    y1 = x1, x1' = u1 + x4; y2 = x2, x2' = x3, x3' = x4, x4' = u2. Plain integrators
+    diag(1/s^3, 1/s) in front of the channels are not enough here: v2 reaches y1 after three
+    integrations, so the orders of the cascade are not all equal. The decoupling input
+    transformation of each delay step is what makes it work.
+    """
+    A = np.zeros((4, 4))
+    A[0, 3] = A[1, 2] = A[2, 3] = 1.0
+    B = np.array([[1.0, 0], [0, 0], [0, 0], [0, 1]])
+    C = np.array([[1.0, 0, 0, 0], [0, 1, 0, 0]])
+    return AgentModel.from_matrices(A, B, C, B)
+
+
+def test_plain_integrators_fail_where_the_decoupling_succeeds():
+    model = _coupled_chains()
+    assert system_structure(model.A, model.B, model.C).infinite_zero_orders == (1, 3)
+    A_p = np.zeros((4, 4))
+    A_p[0, 1] = A_p[1, 2] = 1.0  # 1/s^3 in front of u1, 1/s in front of u2
+    B_p = np.zeros((4, 2))
+    B_p[2, 0] = B_p[3, 1] = 1.0
+    C_p = np.zeros((2, 4))
+    C_p[0, 0] = C_p[1, 3] = 1.0
+    with pytest.raises(DesignError, match="not uniform rank"):
+        precomp.verify(model, A_p, B_p, C_p, "given")
+    pre = precomp.build(model)
+    assert pre.orders_after == (4, 4) and pre.n_p == 4
+
+
+def _given(pre):
+    return pre.A_p, pre.B_p, pre.C_p
+
+
+def test_a_given_precompensator_is_verified_and_used():
+    model = nonuniform_rank_system(3)
+    pre = precomp.build(model)
+    design = synthesize_collaborative(model, d=0.2, precompensator=_given(pre))
+    assert design.precompensator.source == "given"
+    np.testing.assert_array_equal(design.model.A, precomp.augment(model, *_given(pre)).A)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda A_p, B_p, C_p: (A_p, B_p, C_p[:, :-1]), r"C_p: expected shape"),
+        (lambda A_p, B_p, C_p: (A_p[:, :-1], B_p, C_p), r"A_p: expected a square"),
+        (lambda A_p, B_p, C_p: (A_p, B_p[:-1], C_p), r"B_p: expected shape"),
+        # one integrator on every channel keeps the orders apart
+        (lambda A_p, B_p, C_p: (np.zeros((C_p.shape[0],) * 2), np.eye(C_p.shape[0]),
+                                np.eye(C_p.shape[0])), r"not uniform rank \(infinite-zero"),
+    ],
+)
+def test_a_bad_given_precompensator_is_refused_naming_what_fails(change, message):
+    model = nonuniform_rank_system(3)
+    given = change(*_given(precomp.build(model)))
+    with pytest.raises(DesignError, match=r"^protocol\.precompensator.*" + message) as info:
+        synthesize_collaborative(model, d=0.2, precompensator=given)
+    assert "\n" not in str(info.value)
+
+
+def test_a_given_precompensator_with_an_unstable_zero_is_refused():
+    # P (s - 1)/(s + 1): the same orders, plus m invariant zeros at +1
+    model = nonuniform_rank_system(4)
+    A_p, B_p, C_p = _given(precomp.build(model))
+    n_p, m = A_p.shape[0], B_p.shape[1]
+    A_bad = np.block([[A_p, -2 * B_p], [np.zeros((m, n_p)), -np.eye(m)]])
+    B_bad = np.vstack([B_p, np.eye(m)])
+    C_bad = np.hstack([C_p, np.zeros((C_p.shape[0], m))])
+    with pytest.raises(DesignError, match=r"invariant zero at \+1"):
+        synthesize_collaborative(model, d=0.2, precompensator=(A_bad, B_bad, C_bad))
+
+
+def test_none_is_allowed_with_a_warning_and_default_refuses():
+    model = nonuniform_rank_system(5)
+    design = synthesize_collaborative(model, d=0.2, precompensator="none")
+    assert design.precompensator is None and design.uniform_rank_order is None
+    assert any("Theorem 2 does not cover" in w for w in design.warnings)
+    with pytest.raises(AssumptionError, match="Theorem 2a's precompensator"):
+        synthesize_collaborative(model, d=0.2)
+
+
+def test_uniform_rank_agents_get_no_precompensator():
+    for seed in range(6):
+        design = synthesize_collaborative(assumption2_system(seed), d=0.2,
+                                          precompensator="auto")
+        assert design.precompensator is None and design.plant is None
+
+
+def test_a_wide_agent_is_refused_by_the_construction():
+    base = nonuniform_rank_system(0)
+    B = np.hstack([base.B, np.random.default_rng(0).standard_normal((base.n, 1))])
+    model = AgentModel.from_matrices(base.A, B, base.C, base.E)
+    with pytest.raises(DesignError, match="as many inputs as outputs"):
+        precomp.build(model)
+
+
+def test_the_example_scenario():
+    scenario = load_scenario("config/examples/collab_mixed_degrees_n4.yaml")
+    from deltasync_ros.design import synthesize
+
+    design = synthesize(scenario.model, scenario.protocol)
+    pre = design.precompensator
+    assert pre.orders_before == (1, 2) and pre.orders_after == (3, 3)
+    assert pre.zeros_after == pytest.approx((-2.0 + 0j,))
+    json = design.to_json()
+    assert json["infinite_zero_orders"] == [1, 2]
+    assert json["invariant_zeros"] == [[pytest.approx(-2.0), 0.0]]
+    assert json["precompensator"]["infinite_zero_orders"] == [3, 3]
+    assert np.array(json["Q"]).shape == (7, 7)
