@@ -16,12 +16,14 @@ ROSBAG2_METADATA_NAME = "rosbag2"  # {"ROS_DISTRO": ...}, as rosbag2's MCAP plug
 SCENARIO_ATTACHMENT = "scenario.yaml"
 DESIGN_ATTACHMENT = "design.json"
 
-SAMPLE_VECTORS = ("y", "xhat", "zeta")  # JointState at every t_k
+SAMPLE_VECTORS = ("y", "xhat", "zeta", "xp")  # JointState at every t_k
 SAMPLE_SCALARS = ("zeta_norm", "rho", "alpha", "czeta_tilde_norm")  # Float64 at every t_k
 STEP_VECTORS = ("w",)  # JointState once per step k < steps
-COLLABORATIVE_ONLY = ("xhat", "alpha", "czeta_tilde_norm")
+COLLABORATIVE_ONLY = ("xhat", "alpha", "czeta_tilde_norm", "xp")
+PRECOMPENSATOR_ONLY = ("xp",)  # the state x_p of Theorem 2a's precompensator, when there is one
 SIGNAL_SOURCE = {"y": "outputs", "xhat": "outputs", "zeta": "telemetry", "zeta_norm": "telemetry",
-                 "rho": "telemetry", "alpha": "telemetry", "czeta_tilde_norm": "telemetry"}
+                 "rho": "telemetry", "alpha": "telemetry", "czeta_tilde_norm": "telemetry",
+                 "xp": "telemetry"}
 assert set(SAMPLE_VECTORS + STEP_VECTORS) == set(T.RECORDED_VECTORS)
 assert set(SAMPLE_SCALARS) == set(T.RECORDED_SCALARS)
 
@@ -37,22 +39,21 @@ class BagLayout:
     q: int
     nodes_per_step: int
     dt: float
+    n_p: int = 0  # precompensator states (Theorem 2a); n includes them
 
     @property
     def signals(self) -> tuple:
-        all_signals = SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
-        if self.protocol == "collaborative":
-            return all_signals
-        return tuple(s for s in all_signals if s not in COLLABORATIVE_ONLY)
+        return recorded_signals(self.protocol, self.n_p)
 
     @classmethod
     def for_run(cls, scenario, design) -> BagLayout:
         """The layout of a run of ``scenario`` with ``design`` (bag writer, live bridges)."""
         # design.model: the augmented agent under Theorem 2a's precompensator
         sim, model = scenario.simulation, design.model
+        pre = getattr(design, "precompensator", None)  # n_p: the /agent_i/xp topic's width
         return cls(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
                    n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
-                   dt=float(sim.dt))
+                   dt=float(sim.dt), n_p=0 if pre is None else int(pre.n_p))
 
     def labels(self, signal_name: str) -> list | None:
         if signal_name == "w":
@@ -61,7 +62,17 @@ class BagLayout:
             return T.component_labels(signal_name, self.p)
         if signal_name == "xhat":
             return T.component_labels("xhat", self.n)
+        if signal_name == "xp":
+            return T.component_labels("xp", self.n_p)
         return None
+
+
+def recorded_signals(protocol: str, n_p: int = 0) -> tuple:
+    """The signals a bag of this protocol records, in topic order."""
+    all_signals = SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
+    return tuple(s for s in all_signals
+                 if (protocol == "collaborative" or s not in COLLABORATIVE_ONLY)
+                 and (n_p > 0 or s not in PRECOMPENSATOR_ONLY))
 
 
 @dataclass
@@ -149,7 +160,7 @@ class Bag:
         for name in ("zeta_norm", "rho", "alpha", "czeta_tilde_norm"):
             data = self.signals.get(name)
             out[name] = None if data is None else data.values[: K + 1]
-        for name in ("zeta", "y", "xhat"):
+        for name in ("zeta", "y", "xhat", "xp"):
             data = self.signals.get(name)
             out[name] = None if data is None else data.values[: K + 1]
         return out

@@ -15,17 +15,16 @@ import numpy as np
 
 from deltasync_ros.bag import records as R
 from deltasync_ros.bag.layout import (
-    COLLABORATIVE_ONLY,
     DESIGN_ATTACHMENT,
     METADATA_NAME,
     SAMPLE_SCALARS,
-    SAMPLE_VECTORS,
     SCENARIO_ATTACHMENT,
     STEP_VECTORS,
     SUMMARY_METADATA_NAME,
     Bag,
     BagLayout,
     SignalData,
+    recorded_signals,
 )
 from deltasync_ros.errors import InputError
 from deltasync_ros.wire import topics as T
@@ -141,14 +140,18 @@ class _Collector:
             self.dt = float(metadata["dt"])
         except (KeyError, ValueError):
             return  # read_bag refuses such metadata
-        signals = [s for s in SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
-                   if protocol == "collaborative" or s not in COLLABORATIVE_ONLY]
+        try:
+            n_p = int(metadata.get("n_p", 0))
+        except ValueError:
+            n_p = 0
+        signals = list(recorded_signals(protocol, n_p))
         self.signal_names = signals
         self.n_agents = n_agents
         self.expected_labels = {}
         try:
             layout = BagLayout(n_agents, protocol, int(metadata["p"]), int(metadata["n"]),
-                               int(metadata["q"]), int(metadata["nodes_per_step"]), self.dt)
+                               int(metadata["q"]), int(metadata["nodes_per_step"]), self.dt,
+                               n_p)
             self.expected_labels = {s: layout.labels(s) for s in signals}
         except (KeyError, ValueError):
             pass

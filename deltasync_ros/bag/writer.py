@@ -149,6 +149,7 @@ class BagWriter:
             "p": str(layout.p),
             "n": str(layout.n),
             "q": str(layout.q),
+            "n_p": str(layout.n_p),
             "nodes_per_step": str(layout.nodes_per_step),
             "engine": str(engine),
             "version": __version__,
@@ -591,5 +592,3 @@ def _critical():
         if not _DEFER["depth"] and _DEFER["pending"] is not None:
             signum, _DEFER["pending"] = _DEFER["pending"], None
             raise KeyboardInterrupt(f"signal {signum}")
-
-

@@ -14,9 +14,9 @@ from systems import nonuniform_rank_system
 
 from deltasync_ros.design import synthesize
 from deltasync_ros.design.riccati import PAlphaSolver
-from deltasync_ros.engine.reference import run_lockstep
 from deltasync_ros.errors import InputError
 from deltasync_ros.model import system_structure
+from deltasync_ros.run.lockstep import run_lockstep
 from deltasync_ros.scenario import parse_scenario
 
 # A small directed graph with a directed spanning tree (root 1) and two paths into agent 3.
