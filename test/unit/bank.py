@@ -23,16 +23,18 @@ from deltasync_ros.scenario import parse_scenario
 GRAPH = {"kind": "edges", "n": 3, "edges": [[1, 2], [2, 3], [1, 3]], "directed": True}
 D = 1.0  # delta = 2 sqrt(d) = 2
 DT = 0.002
-T_FINAL = 10.0
+T_FINAL = 3.0
+ALPHA0 = 20.0  # alpha_i(0): the adaptation of alpha (rate <= 1) is slow on short horizons
 
 
 def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
-                  dt: float = DT, d: float = D):
+                  dt: float = DT, d: float = D, alpha0: float = ALPHA0):
     """The scenario of bank agent ``seed``: chirp disturbance, x_i(0) ~ N(0, I) from ``seed``."""
     model = nonuniform_rank_system(seed)
     data = {
         "model": {key: getattr(model, key).tolist() for key in "ABCE"},
-        "protocol": {"kind": "collaborative", "d": d, "precompensator": precompensator},
+        "protocol": {"kind": "collaborative", "d": d, "alpha0": alpha0,
+                     "precompensator": precompensator},
         "graph": dict(GRAPH),
         "disturbance": {"kind": "chirp"},
         "simulation": {"t_final": t_final, "dt": dt, "seed": seed},
@@ -62,10 +64,10 @@ def synthesis_residual(design) -> float:
 
 
 def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
-                   dt: float = DT) -> dict:
+                   dt: float = DT, d: float = D, alpha0: float = ALPHA0) -> dict:
     """Design and simulate bank agent ``seed``; a dict of what happened (never raises)."""
     start = time.perf_counter()
-    scenario = bank_scenario(seed, precompensator, t_final, dt)
+    scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0)
     record = {"seed": seed, "structure": structure_label(scenario.model),
               "precompensator": precompensator}
     try:

@@ -7,6 +7,7 @@ synthesis for it has small residuals. Given precompensators are refused naming w
 
 import numpy as np
 import pytest
+from bank import run_bank_agent
 from systems import assumption2_system, nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
@@ -186,3 +187,28 @@ def test_the_example_scenario():
     assert json["invariant_zeros"] == [[pytest.approx(-2.0), 0.0]]
     assert json["precompensator"]["infinite_zero_orders"] == [3, 3]
     assert np.array(json["Q"]).shape == (7, 7)
+
+
+def test_p_alpha_refinement_of_an_augmented_agent_is_exact_and_batch_independent():
+    # n > KRONECKER_MAX_N: Bartels-Stewart agent by agent
+    design = synthesize_collaborative(nonuniform_rank_system(1), d=0.2, precompensator="auto")
+    solver = design.p_alpha_solver()
+    assert design.model.n > 5
+    alphas = np.linspace(1.0, 1.3, 5)
+    start = np.repeat(solver.cold(1.0)[None], alphas.size, axis=0)
+    batch = solver.refine(alphas, start)
+    single = np.concatenate([solver.refine(alphas[i:i + 1], start[i:i + 1])
+                             for i in range(alphas.size)])
+    assert np.array_equal(batch, single)
+    for a, P in zip(alphas, batch, strict=True):
+        assert np.max(np.abs(P - solver.cold(a))) < 1e-9 * np.max(np.abs(P))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])  # m = 2 unstable A, m = 3 neutral, m = 2 stable
+def test_bank_agents_reach_delta_with_the_precompensator(seed):
+    """N = 3 on a directed graph, chirp disturbance, 3 s (bank.py; the whole bank and the
+    conjecture are in scripts/bench_precompensator)."""
+    record = run_bank_agent(seed)
+    assert record["designed"] and record["failure"] is None, record
+    assert record["coherent"], record
+    assert record["max_zeta_tail"] <= record["delta"]
