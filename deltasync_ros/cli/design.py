@@ -93,7 +93,7 @@ def _refusal_table(scenario) -> list:
 
 
 def _precompensator_lines(design) -> list:
-    pre = design.precompensator
+    pre = getattr(design, "precompensator", None)  # collaborative only
     if pre is None:
         return []
     why = ("constructed, because the agent is not uniform rank" if pre.source == "auto"

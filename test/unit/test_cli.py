@@ -81,10 +81,14 @@ def test_violated_assumption_exits_2_naming_it(tmp_path):
     path = tmp_path / "nmp.yaml"
     path.write_text(yaml.safe_dump(scenario))
     proc = deltasync("design", str(path))
-    assert proc.returncode == 2 and proc.stdout == ""
+    # every check first (stdout), then the one-line refusal on stderr
+    assert proc.returncode == 2
+    table = [line for line in proc.stdout.splitlines() if line.startswith(("  ✓", "  ✗"))]
+    assert len(table) == 6 and "  ✗ Assumption 1.5  minimum-phase" in table
     assert proc.stderr.strip() == (
         "deltasync design: error: Assumption 1.5 (minimum-phase) fails: invariant zero at +0.5"
     )
+    assert deltasync("design", str(path), "--json").stdout == ""
 
 
 def test_simulate_json_summary_and_plot(tmp_path, summary_keys):
