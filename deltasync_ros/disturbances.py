@@ -7,6 +7,7 @@ simulator (``sample_all``) and each agent (``sample``) evaluate with bit-identic
 from __future__ import annotations
 
 import csv
+import io
 import math
 import numbers
 from collections.abc import Mapping
@@ -15,6 +16,15 @@ from pathlib import Path
 import numpy as np
 
 from deltasync_ros.errors import DisturbanceError
+from deltasync_ros.inputs import (
+    MAX_MAGNITUDE,
+    MAX_SEED,
+    MAX_TABLE_BYTES,
+    decode_text,
+    read_input_file,
+    shown,
+    shown_path,
+)
 
 KINDS = ("chirp", "sawtooth", "zero", "constant", "sinusoid", "random", "table")
 RANDOM_TERMS = 32  # sinusoids per component of the "random" disturbance
@@ -337,9 +347,18 @@ def _number(spec: Mapping, key: str, default=_MISSING, minimum=None, positive=Fa
     if value is _MISSING:
         raise DisturbanceError(f"disturbance.{key}: missing; expected a finite number")
     is_real = isinstance(value, numbers.Real) and not isinstance(value, bool)
-    if not (is_real and math.isfinite(value)):
-        raise DisturbanceError(f"disturbance.{key}: expected a finite number, got {value!r}")
+    try:
+        finite = is_real and math.isfinite(value)
+    except OverflowError:  # an integer beyond float range
+        finite = False
+    if not finite:
+        raise DisturbanceError(f"disturbance.{key}: expected a finite number, got {shown(value)}")
     value = float(value)
+    if abs(value) > MAX_MAGNITUDE:
+        raise DisturbanceError(
+            f"disturbance.{key}: expected a number in [-{MAX_MAGNITUDE:g}, {MAX_MAGNITUDE:g}], "
+            f"got {value!r}"
+        )
     if positive and value <= 0.0:
         raise DisturbanceError(f"disturbance.{key}: expected a number > 0, got {value!r}")
     if minimum is not None and value < minimum:
@@ -372,18 +391,32 @@ def _positive_int(value, name: str) -> int:
 
 
 def _read_table(path: Path, n_agents: int, q: int) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Parse and validate a disturbance table (header ``t,agent,w1[,w2,...]``)."""
-    if not path.is_file():
-        raise DisturbanceError(f"disturbance.file: no such file {path}")
+    """Parse and validate a disturbance table (header ``t,agent,w1[,w2,...]``).
+
+    The file must be a regular UTF-8 file of at most MAX_TABLE_BYTES; every value finite and
+    |value| <= MAX_MAGNITUDE.
+    """
+    if not path.exists():
+        raise DisturbanceError(f"disturbance.file: no such file {shown_path(path)}")
+    where = f"disturbance.file: {shown_path(path)}"
+    data = read_input_file(path, "disturbance table", MAX_TABLE_BYTES, error=DisturbanceError)
+    text = decode_text(data, where, "disturbance table", error=DisturbanceError)
+    try:
+        return _parse_table(text, where, n_agents, q)
+    except csv.Error as exc:
+        raise DisturbanceError(f"{where}: not a CSV table: {exc}") from None
+
+
+def _parse_table(text: str, where: str, n_agents: int, q: int) -> dict:
     expected = ["t", "agent"] + [f"w{c}" for c in range(1, q + 1)]
-    where = f"disturbance.file: {path}"
-    with path.open(newline="") as handle:
+    with io.StringIO(text, newline="") as handle:
         reader = csv.reader(handle)
         header = next(reader, None)
         header = [name.strip() for name in header] if header is not None else None
         if header != expected:
             raise DisturbanceError(
-                f"{where}: header {','.join(header or [])!r}; expected {','.join(expected)!r}"
+                f"{where}: header {shown(','.join(header or []))}; expected "
+                f"{','.join(expected)!r}"
             )
         rows: dict[int, list[tuple[float, list[float]]]] = {}
         for line, record in enumerate(reader, start=2):
@@ -397,16 +430,21 @@ def _read_table(path: Path, n_agents: int, q: int) -> dict[int, tuple[np.ndarray
                 numbers_ = [float(record[0])] + [float(field) for field in record[2:]]
             except ValueError:
                 raise DisturbanceError(
-                    f"{where} line {line}: {record!r} has a non-numeric t or w value"
+                    f"{where} line {line}: {shown(record)} has a non-numeric t or w value"
                 ) from None
             if not all(math.isfinite(x) for x in numbers_):
-                raise DisturbanceError(f"{where} line {line}: non-finite value in {record!r}")
+                raise DisturbanceError(
+                    f"{where} line {line}: non-finite value in {shown(record)}")
+            if not all(abs(x) <= MAX_MAGNITUDE for x in numbers_):
+                raise DisturbanceError(
+                    f"{where} line {line}: a value above {MAX_MAGNITUDE:g} in magnitude in "
+                    f"{shown(record)}")
             agent_field = record[1].strip()
             try:
                 agent = int(agent_field) if agent_field else 0
             except ValueError:
                 raise DisturbanceError(
-                    f"{where} line {line}: agent {agent_field!r}; expected an integer in "
+                    f"{where} line {line}: agent {shown(agent_field)}; expected an integer in "
                     f"0..{n_agents} (0 or empty = all agents)"
                 ) from None
             if not 0 <= agent <= n_agents:
@@ -479,7 +517,8 @@ def build_disturbance(
         ``disturbance.<key>``).
     """
     if not isinstance(spec, Mapping):
-        raise DisturbanceError(f"disturbance: expected a mapping with a 'kind' key, got {spec!r}")
+        raise DisturbanceError(
+            f"disturbance: expected a mapping with a 'kind' key, got {shown(spec)}")
     n_agents = _positive_int(n_agents, "n_agents")
     q = _positive_int(q, "q")
     kind = spec.get("kind", _MISSING)
@@ -504,9 +543,11 @@ def build_disturbance(
         )
     if kind == "random":
         seed = spec.get("seed", _MISSING)
-        if isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0:
-            shown = "missing" if seed is _MISSING else f"got {seed!r}"
-            raise DisturbanceError(f"disturbance.seed: expected an integer >= 0, {shown}")
+        if (isinstance(seed, bool) or not isinstance(seed, numbers.Integral) or seed < 0
+                or seed > MAX_SEED):
+            found = "missing" if seed is _MISSING else f"got {shown(seed)}"
+            raise DisturbanceError(
+                f"disturbance.seed: expected an integer in 0..{MAX_SEED}, {found}")
         return RandomDisturbance(
             n_agents,
             q,
@@ -517,12 +558,12 @@ def build_disturbance(
     if kind == "table":
         file = spec.get("file", _MISSING)
         if not isinstance(file, (str, Path)) or not str(file):
-            shown = "missing" if file is _MISSING else f"got {file!r}"
-            raise DisturbanceError(f"disturbance.file: expected a CSV file path, {shown}")
+            found = "missing" if file is _MISSING else f"got {shown(file)}"
+            raise DisturbanceError(f"disturbance.file: expected a CSV file path, {found}")
         path = Path(file)
         if not path.is_absolute() and base_dir is not None:
             path = Path(base_dir) / path
         return TableDisturbance(n_agents, q, path, _read_table(path, n_agents, q))
     raise DisturbanceError(
-        f"disturbance.kind: unknown kind {kind!r}; expected one of {', '.join(KINDS)}"
+        f"disturbance.kind: unknown kind {shown(kind)}; expected one of {', '.join(KINDS)}"
     )

@@ -14,9 +14,21 @@ from types import MappingProxyType
 from typing import Any
 
 import numpy as np
-import yaml
 
+from deltasync_ros import inputs
 from deltasync_ros.errors import DisturbanceError, GraphError, ModelError, ScenarioError
+from deltasync_ros.inputs import (
+    MAX_AGENTS,
+    MAX_EDGES,
+    MAX_MAGNITUDE,
+    MAX_MODEL_ORDER,
+    MAX_RK4_STEPS,
+    MAX_SEED,
+    MAX_STEPS,
+    MAX_SUBSTEPS,
+    finite_number,
+    shown,
+)
 
 PROTOCOL_KINDS = ("noncollaborative", "collaborative")
 TOP_LEVEL_KEYS = ("name", "description", "model", "protocol", "graph", "disturbance", "simulation")
@@ -58,11 +70,14 @@ def _describe(value: Any) -> str:
         return "null"
     if isinstance(value, bool):
         return f"boolean {value}"
+    if isinstance(value, int) and abs(value) > 10**40:
+        return f"int {shown(value)}"
     if isinstance(value, (int, float)):
         return f"{type(value).__name__} {value!r}"
     if isinstance(value, str):
         text = value if len(value) <= 30 else value[:27] + "..."
         return f"string {text!r}"
+
     if isinstance(value, list):
         return f"a list of {len(value)}"
     if isinstance(value, dict):
@@ -74,10 +89,18 @@ def _fail(path: str, expected: str, found: Any) -> ScenarioError:
     return ScenarioError(f"{path}: expected {expected}, found {_describe(found)}")
 
 
+def _key(key) -> str:
+    """A key as written when it is a short plain word, else its bounded repr."""
+    text = str(key)
+    return text if len(text) <= 40 and text.isprintable() and "." not in text else shown(text)
+
+
 def _check_keys(section: dict, allowed: tuple[str, ...], path: str) -> None:
     for key in section:
         if key not in allowed:
-            raise ScenarioError(f"{path}.{key}: unknown key; expected one of {', '.join(allowed)}")
+            raise ScenarioError(
+                f"{path}.{_key(key)}: unknown key; expected one of {', '.join(allowed)}"
+            )
 
 
 def _mapping(value: Any, path: str) -> dict:
@@ -89,24 +112,35 @@ def _mapping(value: Any, path: str) -> dict:
     return value
 
 
-def _number(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False) -> float:
+def _number(value: Any, path: str, *, positive: bool = False, nonnegative: bool = False,
+            high: float | None = None) -> float:
+    """A finite number in a stated range: |x| <= MAX_MAGNITUDE (or ``high``); ``positive``
+    means x >= MIN_POSITIVE, ``nonnegative`` x >= 0."""
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise _fail(path, "a number", value)
-    number = float(value)
+    try:
+        number = float(value)
+    except OverflowError:  # an integer beyond float range
+        number = math.inf
     if not math.isfinite(number):
         raise _fail(path, "a finite number", value)
     if positive and number <= 0:
         raise _fail(path, "a number > 0", value)
     if nonnegative and number < 0:
         raise _fail(path, "a number >= 0", value)
-    return number
+    low = 0.0 if nonnegative else None
+    return finite_number(number, path, low=low, high=high, positive=positive,
+                         error=ScenarioError)
 
 
-def _integer(value: Any, path: str, *, minimum: int | None = None) -> int:
+def _integer(value: Any, path: str, *, minimum: int | None = None,
+             maximum: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise _fail(path, "an integer", value)
     if minimum is not None and value < minimum:
         raise _fail(path, f"an integer >= {minimum}", value)
+    if maximum is not None and value > maximum:
+        raise _fail(path, f"an integer <= {maximum}", value)
     return int(value)
 
 
@@ -146,8 +180,15 @@ def matrix(
         for c, entry in enumerate(row):
             if isinstance(entry, bool) or not isinstance(entry, (int, float)):
                 raise _fail(f"{path}[{r}][{c}]", "a number", entry)
-            if not math.isfinite(float(entry)):
+            try:
+                magnitude = abs(float(entry))
+            except OverflowError:
+                magnitude = math.inf
+            if not math.isfinite(magnitude):
                 raise _fail(f"{path}[{r}][{c}]", "a finite number", entry)
+            if magnitude > MAX_MAGNITUDE:
+                raise _fail(f"{path}[{r}][{c}]", f"a number in [-{MAX_MAGNITUDE:g}, "
+                                                 f"{MAX_MAGNITUDE:g}]", entry)
     array = np.array(value, dtype=np.float64)
     rows, cols = shape
     if (rows is not None and array.shape[0] != rows) or (
@@ -191,6 +232,35 @@ class SimulationSpec:
     def steps(self) -> int:
         """Number of communication steps of the scenario's own horizon (``horizon_steps``)."""
         return horizon_steps(self.t_final, self.dt)
+
+
+def whole_steps(t_final: float, dt: float, what: str, substeps: int = 1) -> int:
+    """The number of communication steps t_final / dt, refused unless whole and in the limits.
+
+    Shared by ``simulation.t_final`` and the ``--t-final`` option, so that both follow one
+    rule: dt must divide t_final (to 1e-9 relative), at most MAX_STEPS steps and at most
+    MAX_RK4_STEPS RK4 sub-steps in all.
+    """
+    steps = t_final / dt
+    if not math.isfinite(steps) or steps > MAX_STEPS * (1 + 1e-9):
+        raise ScenarioError(
+            f"{what}: {t_final:g} s is {steps:.3g} steps of dt={dt:g}; the limit is "
+            f"{MAX_STEPS} steps"
+        )
+    if steps < 1 - 1e-9:
+        raise ScenarioError(f"{what}: expected at least one step of dt={dt:g}, found {t_final:g}")
+    if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
+        raise ScenarioError(
+            f"{what}: expected a whole number of steps of dt={dt:g}, found {t_final:g} "
+            f"(t_final/dt = {steps:.6g})"
+        )
+    steps = int(round(steps))
+    if steps * substeps > MAX_RK4_STEPS:
+        raise ScenarioError(
+            f"{what}: {steps} steps of {substeps} substeps is {steps * substeps:.3g} RK4 steps; "
+            f"the limit is {MAX_RK4_STEPS:.3g}"
+        )
+    return steps
 
 
 @dataclass(frozen=True)
@@ -238,6 +308,16 @@ def _parse_model(section: Any):
     for key in MODEL_KEYS:
         if key not in section:
             raise ScenarioError(f"model.{key}: missing; expected a list of rows")
+    for key in MODEL_KEYS:  # sizes first: nothing of an absurd size is converted
+        value = section[key]
+        if isinstance(value, list) and (
+            len(value) > MAX_MODEL_ORDER
+            or any(isinstance(row, list) and len(row) > MAX_MODEL_ORDER for row in value)
+        ):
+            raise ScenarioError(
+                f"model.{key}: more than {MAX_MODEL_ORDER} rows or columns; the limit on the "
+                f"model's order and dimensions is {MAX_MODEL_ORDER}"
+            )
     A = matrix(section["A"], "model.A")
     n = A.shape[0]
     if A.shape != (n, n):
@@ -256,7 +336,7 @@ def _parse_protocol(section: Any, model) -> ProtocolSpec:
     if "kind" not in section:
         raise ScenarioError(f"protocol.kind: missing; expected one of {', '.join(PROTOCOL_KINDS)}")
     kind = section["kind"]
-    if kind not in PROTOCOL_KINDS:
+    if not isinstance(kind, str) or kind not in PROTOCOL_KINDS:
         raise _fail("protocol.kind", f"one of {', '.join(PROTOCOL_KINDS)}", kind)
     _check_keys(section, PROTOCOL_KEYS[kind], "protocol")
     has_d, has_delta = "d" in section, "delta" in section
@@ -290,14 +370,15 @@ def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:
 
     section = _mapping(section, "graph")
     kind = section.get("kind")
-    if kind not in GRAPH_KEYS:
+    if not isinstance(kind, str) or kind not in GRAPH_KEYS:
         raise _fail("graph.kind", f"one of {', '.join(GRAPH_KEYS)}", kind)
     _check_keys(section, GRAPH_KEYS[kind], "graph")
     if "n" not in section:
         raise ScenarioError("graph.n: missing; expected the number of agents")
-    _integer(section["n"], "graph.n", minimum=1)
+    n = _integer(section["n"], "graph.n", minimum=1)
     if "directed" in section:
         _boolean(section["directed"], "graph.directed")
+    _check_graph_size(section, kind, n)
     try:
         graph = build_graph(dict(section))
     except GraphError as exc:
@@ -308,12 +389,47 @@ def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:
     return MappingProxyType(dict(section)), graph.number_of_nodes()
 
 
+def graph_bytes(nodes: int, edges: int) -> int:
+    """Rough memory of a networkx DiGraph plus its wiring (measured: ~500 B/node, ~400 B/edge)."""
+    return 600 * nodes + 450 * edges
+
+
+def _size_text(nbytes: float) -> str:
+    for unit, scale in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6)):
+        if nbytes >= scale:
+            return f"{nbytes / scale:.3g} {unit}"
+    return f"{nbytes / 1e3:.3g} kB"
+
+
+def _check_graph_size(section: dict, kind: str, n: int) -> None:
+    """Refuse, before anything is built, a graph above MAX_AGENTS nodes or MAX_EDGES edges."""
+    both_ways = 1 if section.get("directed", True) is True else 2
+    if kind == "circulant":
+        offsets = section.get("offsets", (1, 2))
+        edges = n * (len(offsets) if isinstance(offsets, list) else 2) * both_ways
+    elif kind == "edges":
+        listed = section.get("edges")
+        edges = (len(listed) if isinstance(listed, list) else 0) * both_ways
+    else:
+        edges = 2 * n
+    if n > MAX_AGENTS:
+        raise ScenarioError(
+            f"graph.n: {n} agents is above the limit of {MAX_AGENTS} (the graph alone would "
+            f"need ~{_size_text(graph_bytes(n, edges))})"
+        )
+    if edges > MAX_EDGES:
+        raise ScenarioError(
+            f"graph: {edges} edges is above the limit of {MAX_EDGES} (the graph alone would "
+            f"need ~{_size_text(graph_bytes(n, edges))})"
+        )
+
+
 def _parse_disturbance(section: Any, n_agents: int, q: int, base_dir: str | None):
     from deltasync_ros.disturbances import build_disturbance
 
     section = _mapping(section, "disturbance")
     kind = section.get("kind")
-    if kind not in DISTURBANCE_KEYS:
+    if not isinstance(kind, str) or kind not in DISTURBANCE_KEYS:
         raise _fail("disturbance.kind", f"one of {', '.join(DISTURBANCE_KEYS)}", kind)
     _check_keys(section, DISTURBANCE_KEYS[kind], "disturbance")
     try:
@@ -345,9 +461,12 @@ def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
             f"simulation.dt: expected a divisor of t_final={t_final}, found {dt} "
             f"(t_final/dt = {steps:.6g})"
         )
-    seed = _integer(values["seed"], "simulation.seed", minimum=0)
-    substeps = _integer(values["substeps"], "simulation.substeps", minimum=1)
-    bound = _number(values["divergence_bound"], "simulation.divergence_bound", positive=True)
+    seed = _integer(values["seed"], "simulation.seed", minimum=0, maximum=MAX_SEED)
+    substeps = _integer(values["substeps"], "simulation.substeps", minimum=1,
+                        maximum=MAX_SUBSTEPS)
+    whole_steps(t_final, dt, "simulation.t_final", substeps)
+    bound = _number(values["divergence_bound"], "simulation.divergence_bound", positive=True,
+                    high=1e300)
     x0 = None
     if "x0" in section:
         x0 = matrix(section["x0"], "simulation.x0", (n_agents, n))
@@ -406,13 +525,7 @@ def load_scenario(path: str | os.PathLike) -> Scenario:
         One line: the file or key path, what was expected and what was found.
     """
     path = os.fspath(path)
-    try:
-        with open(path, encoding="utf-8") as handle:
-            text = handle.read()
-    except FileNotFoundError:
-        raise ScenarioError(f"{path}: no such scenario file") from None
-    except (IsADirectoryError, PermissionError, UnicodeDecodeError) as exc:
-        raise ScenarioError(f"{path}: cannot read the scenario ({type(exc).__name__})") from None
+    text = inputs.read_text_file(path, "scenario", inputs.MAX_SCENARIO_BYTES, error=ScenarioError)
     return loads_scenario(
         text,
         name=os.path.splitext(os.path.basename(path))[0],
@@ -425,16 +538,11 @@ def loads_scenario(
     text: str, *, name: str = "scenario", source: str | None = None, base_dir: str | None = None
 ) -> Scenario:
     """Validate a scenario given as YAML text (as stored in a bag's attachment)."""
-    try:
-        data = yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark else ""
-        problem = getattr(exc, "problem", None) or "syntax error"
-        raise ScenarioError(f"{source or name}: not valid YAML{where}: {problem}") from None
+    where = inputs.shown_path(source or name)
+    data = inputs.load_yaml(text, where, error=ScenarioError)
     if data is None:
         raise ScenarioError(
-            f"{source or name}: empty scenario; expected a mapping with sections "
+            f"{where}: empty scenario; expected a mapping with sections "
             f"{', '.join(REQUIRED_SECTIONS)}"
         )
     return parse_scenario(data, name=name, source=source, text=text, base_dir=base_dir)

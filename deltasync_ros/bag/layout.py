@@ -103,6 +103,7 @@ class Bag:
     # latched /deltasync/scenario and /deltasync/design messages and the start/stop events,
     # when a tool dropped the metadata and attachments)
     identity_source: str = "metadata"
+    bad_attachments: tuple = ()  # names of the attachments whose CRC fails
 
     @property
     def n_agents(self) -> int:
@@ -139,7 +140,8 @@ class Bag:
 
     @property
     def scenario_text(self) -> str:
-        return self.attachments.get(SCENARIO_ATTACHMENT, b"").decode("utf-8")
+        # U+FFFD for a byte that is not UTF-8 (a damaged attachment is refused by its CRC)
+        return self.attachments.get(SCENARIO_ATTACHMENT, b"").decode("utf-8", "replace")
 
     def arrays(self) -> dict:
         """Plot arrays over the complete prefix: t (K+1,), zeta_norm/rho/alpha/... (K+1, N)."""

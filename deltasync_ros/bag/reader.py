@@ -9,10 +9,12 @@ from __future__ import annotations
 import json
 import os
 import struct
+import zlib
 from io import BytesIO
 
 import numpy as np
 
+from deltasync_ros.bag import integrity
 from deltasync_ros.bag import records as R
 from deltasync_ros.bag.layout import (
     COLLABORATIVE_ONLY,
@@ -56,10 +58,26 @@ def _stream_reader_class():
         SKIP = (R.MESSAGE_INDEX, R.CHUNK_INDEX, R.ATTACHMENT_INDEX, R.METADATA_INDEX,
                 R.SUMMARY_OFFSET)
 
+        data_crc_ok = None  # DataEnd's CRC of the data section: True, False, None (absent)
+
         def _read_record(self, opcode, length):
             if opcode in self.SKIP:
                 self._stream.read(length)
                 return None
+            if opcode == R.ATTACHMENT:  # mcap does not check the CRC of an attachment
+                from mcap.data_stream import ReadDataStream
+                from mcap.records import Attachment
+
+                raw = self._stream.read(length)
+                record = Attachment.read(ReadDataStream(BytesIO(raw)))
+                record.crc_ok = integrity.attachment_crc_ok(raw)
+                return record
+            if opcode == R.DATA_END:
+                before = self._input.crc_before(9)  # the data section ends before DataEnd
+                record = super()._read_record(opcode, length)
+                if record.data_section_crc != 0:
+                    self.data_crc_ok = record.data_section_crc == before
+                return record
             return super()._read_record(opcode, length)
 
     return _SalvageReader
@@ -132,13 +150,17 @@ class _Collector:
         self.problems = []
         self.dt = None
         self.n_agents = 0
+        self.planned_steps = 0
         self.expected_labels = {}
+        self.widths = {}  # signal -> component counts seen
+        self.max_step = -1  # the largest step any sample is stamped with
 
     def set_layout(self, metadata: dict) -> None:
         try:
             n_agents = int(metadata["N"])
             protocol = metadata["protocol"]
             self.dt = float(metadata["dt"])
+            self.planned_steps = int(metadata["steps"])
         except (KeyError, ValueError):
             return  # read_bag refuses such metadata
         signals = [s for s in SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
@@ -179,7 +201,9 @@ class _Collector:
 
     def steps_of(self, ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ns = np.asarray(ns, np.int64)
-        k = np.rint(ns / (self.dt * 1e9)).astype(np.int64)
+        # clipped: a stamp far beyond the horizon must not overflow the step index
+        k = np.clip(np.rint(ns / (self.dt * 1e9)), -1, 4 * self.planned_steps + 4)
+        k = k.astype(np.int64)
         exact = np.rint((k * self.dt) * 1e9).astype(np.int64) == ns
         return k, exact
 
@@ -312,6 +336,8 @@ class _Collector:
             pieces = self.pieces[name]
             scalar = name in SAMPLE_SCALARS
             widths = {w for *_, w in pieces}
+            if not scalar:
+                self.widths[name] = widths
             if len(widths) > 1:
                 self.problem(f"{name}: messages with {sorted(widths)} components")
             if name not in self.labels and self.expected_labels.get(name):
@@ -329,6 +355,16 @@ class _Collector:
             else:
                 k = agents = np.empty(0, np.int64)
                 values = np.empty((0,) if scalar else (0, width))
+            if len(k):
+                self.max_step = max(self.max_step, int(k.max()))
+            # bound what is allocated by the horizon and by what the file holds: a forged stamp
+            # or step count must not size an array (a complete bag has N messages per step)
+            limit = min(self.planned_steps, 2 * len(k) // max(n_agents, 1) + 16)
+            beyond = k > limit
+            if beyond.any():
+                self.problem(f"{name}: {int(beyond.sum())} sample(s) stamped beyond step {limit} "
+                             f"(the bag plans {self.planned_steps} steps, {len(k)} messages)")
+                k, agents, values = k[~beyond], agents[~beyond], values[~beyond]
             negative = k < 0
             if negative.any():
                 self.problem(f"{name}: {int(negative.sum())} message(s) stamped before t = 0")
@@ -368,6 +404,10 @@ class _Collector:
 
 def _parse_metadata(collector: _Collector, name: str, data: dict, out: dict) -> None:
     if name == METADATA_NAME and METADATA_NAME not in out:
+        try:  # bounded before anything is sized from it
+            integrity.validate_metadata(data)
+        except InputError as exc:
+            raise _not_ours(collector.path, str(exc)) from None
         out[METADATA_NAME] = dict(data)
         collector.set_layout(data)
     elif name == SUMMARY_METADATA_NAME:
@@ -417,16 +457,23 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
         raise InputError(f"{path}: not an MCAP file"
                          + (" (empty)" if not magic else " (no MCAP magic)"))
     collector = _Collector(path)
-    records_meta, attachments = {}, {}
+    records_meta, attachments, bad_attachments = {}, {}, set()
     finished, cut_reason, header = False, None, None
     source = "metadata"
     pending = []  # top-level messages: (cid, log_ns, payload)
     hint = {}
+    chunks = 0
+    resumed = False
+    last_good = len(R.MAGIC)
     handle = open(path, "rb")
+    size = os.fstat(handle.fileno()).st_size
+    stream = integrity.CrcStream(handle)
+    reader = _stream_reader_class()(stream, emit_chunks=True, record_size_limit=None)
+    reader._input = stream
     try:
-        reader = _stream_reader_class()(handle, emit_chunks=True, record_size_limit=None)
         try:
             for record in reader.records:
+                last_good = stream.count  # the end of the last record read whole
                 if isinstance(record, Header):
                     header = record
                 elif isinstance(record, Schema):
@@ -436,7 +483,11 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
                 elif isinstance(record, Metadata):
                     _parse_metadata(collector, record.name, record.metadata, records_meta)
                 elif isinstance(record, Attachment):
-                    attachments.setdefault(record.name, record.data)
+                    if getattr(record, "crc_ok", True):
+                        attachments.setdefault(record.name, record.data)
+                    else:
+                        bad_attachments.add(record.name)
+                        attachments.setdefault(record.name, record.data)
                 elif isinstance(record, Chunk):
                     if METADATA_NAME not in records_meta:
                         if not _recover_identity(path, collector, records_meta, attachments):
@@ -445,14 +496,17 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
                         source = "topics"
                     if stop_after_attachments:
                         break
-                    stream, size = get_chunk_data_stream(record, validate_crc=True)
-                    buf = stream.read(size) if size else b""
-                    if len(buf) != record.uncompressed_size:
-                        raise ValueError("chunk size mismatch")
-                    runs, others = _walk(buf, hint)
-                    for op, content in others:
-                        _inner_record(collector, op, content, records_meta, pending)
-                    collector.add_messages(buf, runs, events_only=not decode)
+                    chunks += 1
+                    try:  # a damaged chunk is reported and skipped; the scan goes on
+                        _read_chunk(record, collector, records_meta, pending, hint, decode,
+                                    get_chunk_data_stream)
+                    except InputError:
+                        raise
+                    except Exception as exc:
+                        collector.problem(
+                            f"chunk {chunks} (t = {record.message_start_time / 1e9:g} .. "
+                            f"{record.message_end_time / 1e9:g} s) is damaged "
+                            f"({_short(exc)}); its messages are dropped")
                 elif isinstance(record, Message):
                     pending.append((record.channel_id, record.log_time, record.data))
                 elif isinstance(record, (DataEnd, Footer)):
@@ -462,11 +516,22 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
         except Exception as exc:  # a cut or damaged file: keep what was read so far
             if not finished:
                 cut_reason = _cut_reason(exc)
+        if cut_reason is not None and METADATA_NAME in records_meta \
+                and not stop_after_attachments:
+            # damaged in the middle of a finished file: its CRC-checked summary section still
+            # says where every later chunk is
+            resumed = _resume_from_summary(handle, size, last_good, collector, records_meta,
+                                           pending, hint, decode, get_chunk_data_stream)
+            if resumed:
+                finished, cut_reason = True, None
+        if finished and stream.count < size and cut_reason is None and not resumed:
+            collector.problem(f"{size - stream.count} byte(s) after the MCAP footer")
     finally:
         handle.close()
     if METADATA_NAME not in records_meta and cut_reason is None and \
             _recover_identity(path, collector, records_meta, attachments):
         source = "topics"  # an unchunked file that lost its metadata
+    data_crc_ok = getattr(reader, "data_crc_ok", None)
     if METADATA_NAME not in records_meta:
         if header is not None and header.profile != R.PROFILE:
             raise _not_ours(path, f"MCAP profile {header.profile!r}, not 'ros2'")
@@ -510,9 +575,21 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
     bag = Bag(path=path, metadata=metadata, attachments=attachments, signals=signals,
               events=collector.events, topics=topics, finished=finished, cut_reason=cut_reason,
               complete_step=complete_step, problems=collector.problems, stored=stored,
-              topic_types=topic_types, identity_source=source)
-    if decode and not stop_after_attachments:
+              topic_types=topic_types, identity_source=source,
+              bad_attachments=tuple(sorted(bad_attachments)))
+    good = {name: data for name, data in attachments.items() if name not in bad_attachments}
+    decoded = decode and not stop_after_attachments
+    for text in integrity.cross_check(
+            metadata, good, bad_attachments, stored if decoded else None,
+            {cid: topic for cid, (topic, _) in collector.channels.items()} if decoded else {},
+            collector.widths, collector.max_step):
+        if text not in bag.problems:
+            bag.problems.append(text)
+    if decoded:
         _check_against_summary(bag)
+    if data_crc_ok is False:  # last: the specific findings above say more
+        bag.problems.append("the data section fails the CRC in DataEnd (the file was changed "
+                            "after it was written)")
     return bag
 
 
@@ -544,11 +621,95 @@ def _recover_identity(path: str, collector, records_meta: dict, attachments: dic
     if not isinstance(run, dict) or SCENARIO_ATTACHMENT not in found:
         return False
     metadata = {str(k): str(v) for k, v in run.items()}
+    try:  # the start event is no more trusted than the metadata it stands for
+        integrity.validate_metadata(metadata)
+    except InputError as exc:
+        raise _not_ours(path, str(exc)) from None
     records_meta[METADATA_NAME] = metadata
     collector.set_layout(metadata)
     for name, data in found.items():
         attachments.setdefault(name, data)
     return True
+
+
+def _resume_from_summary(handle, size, failed_at, collector, records_meta, pending, hint, decode,
+                         get_chunk_data_stream) -> bool:
+    """Read the chunks after a damaged record through the summary's chunk indexes.
+
+    Only when the file ends in a footer whose summary CRC holds; returns whether it did.
+    """
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk, ChunkIndex, Metadata, MetadataIndex
+
+    if size < 8 + 29 + 8:
+        return False
+    handle.seek(size - 8 - 29)
+    tail = handle.read(29 + 8)
+    if tail[-8:] != R.MAGIC or tail[0] != R.FOOTER:
+        return False
+    summary_start, offsets_start, crc = struct.unpack_from("<QQI", tail, 9)
+    footer_at = size - 8 - 29
+    if not failed_at < summary_start <= footer_at:
+        return False
+    handle.seek(summary_start)
+    body = handle.read(footer_at - summary_start)
+    if crc != 0 and crc != zlib.crc32(body + tail[:9 + 16]):
+        return False
+    index, meta_index, pos = [], [], 0
+    while pos + 9 <= len(body):
+        op = body[pos]
+        (length,) = struct.unpack_from("<Q", body, pos + 1)
+        content = ReadDataStream(BytesIO(body[pos + 9: pos + 9 + length]))
+        if op == R.CHUNK_INDEX:
+            index.append(ChunkIndex.read(content))
+        elif op == R.METADATA_INDEX:
+            meta_index.append(MetadataIndex.read(content))
+        pos += 9 + length
+    later = [c for c in index if c.chunk_start_offset >= failed_at]
+    collector.problem(f"the record at byte {failed_at} is damaged; the scan resumed at the "
+                      f"next of the {len(index)} chunks the summary indexes")
+    for number, entry in enumerate(later, start=len(index) - len(later) + 1):
+        handle.seek(entry.chunk_start_offset + 9)
+        raw = handle.read(entry.chunk_length - 9)
+        try:
+            chunk = Chunk.read(ReadDataStream(BytesIO(raw)))
+            _read_chunk(chunk, collector, records_meta, pending, hint, decode,
+                        get_chunk_data_stream)
+        except InputError:
+            raise
+        except Exception as exc:
+            collector.problem(f"chunk {number} (t = {entry.message_start_time / 1e9:g} .. "
+                              f"{entry.message_end_time / 1e9:g} s) is damaged ({_short(exc)}); "
+                              f"its messages are dropped")
+    for entry in meta_index:
+        if entry.offset >= failed_at and entry.name == SUMMARY_METADATA_NAME:
+            handle.seek(entry.offset + 9)
+            try:
+                record = Metadata.read(ReadDataStream(BytesIO(handle.read(entry.length - 9))))
+            except Exception:
+                continue
+            _parse_metadata(collector, record.name, record.metadata, records_meta)
+    return True
+
+
+def _read_chunk(record, collector, records_meta, pending, hint, decode,
+                get_chunk_data_stream) -> None:
+    """Decode one chunk (its CRC checked) into the collector."""
+    stream, size = get_chunk_data_stream(record, validate_crc=True)
+    buf = stream.read(size) if size else b""
+    if len(buf) != record.uncompressed_size:
+        raise ValueError("chunk size mismatch")
+    runs, others = _walk(buf, hint)
+    for op, content in others:
+        _inner_record(collector, op, content, records_meta, pending)
+    collector.add_messages(buf, runs, events_only=not decode)
+
+
+def _short(exc: Exception) -> str:
+    from deltasync_ros.inputs import one_line
+
+    name = type(exc).__name__
+    return "CRC mismatch" if "CRC" in name else one_line(f"{name}: {exc}", 120)
 
 
 def _cut_reason(exc: Exception) -> str:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 
-from deltasync_ros.bag.layout import Bag
+from deltasync_ros.bag.layout import SCENARIO_ATTACHMENT, Bag
 from deltasync_ros.bag.reader import read_bag
 from deltasync_ros.errors import InputError, RunFailed
 
@@ -97,6 +97,9 @@ def load_stored_scenario(path):
     from deltasync_ros.scenario import loads_scenario
 
     bag = read_bag(path, decode=False, stop_after_attachments=True)
+    if SCENARIO_ATTACHMENT in bag.bad_attachments:
+        raise InputError(f"{bag.path}: the bag's scenario attachment fails its CRC (it is "
+                         f"damaged); refusing to run it")
     text = bag.scenario_text
     if not text.strip():
         raise InputError(f"{bag.path}: the bag stores no scenario text")

@@ -170,10 +170,13 @@ class BagWriter:
     def _write(self, data) -> None:
         self._fh.write(data)
         self._pos += len(data)
+        if self._data_crc is not None:  # the data section's CRC, written in DataEnd
+            self._data_crc = zlib.crc32(data, self._data_crc)
 
     def _open(self, metadata: dict, attachments) -> None:
         layout = self.layout
         self._pos = 0
+        self._data_crc = 0
         self._write(R.MAGIC)
         self._write(R.record(R.HEADER, R.string(R.PROFILE)
                                + R.string(f"deltasync_ros/{__version__}")))
@@ -502,7 +505,8 @@ class BagWriter:
         })
         # what rosbag2's MCAP storage writes when a recording closes (update_metadata)
         self._add_metadata(ROSBAG2_METADATA_NAME, {"ROS_DISTRO": ROS_DISTRO})
-        self._write(R.record(R.DATA_END, struct.pack("<I", 0)))
+        data_crc, self._data_crc = self._data_crc, None  # the summary section is not covered
+        self._write(R.record(R.DATA_END, struct.pack("<I", data_crc)))
         summary_start = self._pos
         groups = []
         body = bytearray()

@@ -2,13 +2,18 @@
 
 from __future__ import annotations
 
+import errno
+import math
 import os
 import signal
+import stat
 import sys
+import tempfile
 import threading
 
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import InputError, RunFailed
 from deltasync_ros.files import dumps_json
+from deltasync_ros.inputs import shown_path
 
 
 def warn(verb: str, message: str) -> None:
@@ -24,11 +29,22 @@ def load_scenario_or_bag(path: str):
     import dataclasses
 
     from deltasync_ros.bag import load_stored_scenario, read_bag
+    from deltasync_ros.scenario import whole_steps
 
     scenario = load_stored_scenario(path)
     horizon = read_bag(path, decode=False, stop_after_attachments=True).metadata.get("t_final")
     if horizon:
-        sim = dataclasses.replace(scenario.simulation, t_final=float(horizon))
+        try:
+            horizon = float(horizon)
+        except ValueError:
+            raise InputError(f"{shown_path(path)}: the bag's t_final {horizon[:40]!r} is not a "
+                             f"number") from None
+        sim = scenario.simulation
+        if not (math.isfinite(horizon) and horizon > 0):
+            raise InputError(f"{shown_path(path)}: the bag's t_final {horizon!r} is not a "
+                             f"positive number")
+        whole_steps(horizon, sim.dt, f"{shown_path(path)}: the bag's t_final", sim.substeps)
+        sim = dataclasses.replace(sim, t_final=horizon)
         scenario = dataclasses.replace(scenario, simulation=sim)
     return scenario
 
@@ -52,17 +68,100 @@ def dump_json(obj) -> str:
     return dumps_json(obj, indent=2)
 
 
+def _os_reason(exc: OSError) -> str:
+    return os.strerror(exc.errno) if exc.errno else type(exc).__name__
+
+
+def probe_folder(folder: str, what: str) -> None:
+    """Refuse a folder we cannot create files in (read-only mount, immutable, /proc, /sys).
+
+    Permissions alone do not say it (root ignores them; a read-only mount is not in the mode
+    bits): a temporary file is created and removed.
+    """
+    try:
+        handle, probe = tempfile.mkstemp(prefix=".deltasync-probe-", dir=folder)
+    except OSError as exc:
+        raise InputError(f"{what}: cannot create files in {shown_path(folder)}: "
+                         f"{_os_reason(exc)}") from None
+    os.close(handle)
+    try:
+        os.unlink(probe)
+    except OSError:
+        pass
+
+
 def check_output_path(path: str | None, option: str, suffixes: tuple[str, ...]) -> None:
-    """Refuse, before any work, an output path whose folder does not exist or wrong suffix."""
+    """Refuse, before any work, an output path that cannot be written.
+
+    The folder must exist and take new files, the name must end in one of ``suffixes``, and an
+    existing target must be a regular file (not a folder, a device or a FIFO). Outputs are
+    written under a temporary name and renamed at the end, so the folder is what counts.
+    """
     if path is None:
         return
-    folder = os.path.dirname(os.path.abspath(path))
-    if not os.path.isdir(folder):
-        raise InputError(f"{option} {path}: folder {folder} does not exist")
-    if not path.lower().endswith(suffixes):
-        raise InputError(
-            f"{option} {path}: expected a file name ending in {' or '.join(suffixes)}"
-        )
+    what = f"{option} {shown_path(path)}"
+    try:
+        folder = os.path.dirname(os.path.abspath(path))
+        if not path.lower().endswith(suffixes):
+            raise InputError(f"{what}: expected a file name ending in {' or '.join(suffixes)}")
+        if not os.path.isdir(folder):
+            raise InputError(f"{what}: folder {shown_path(folder)} does not exist")
+        try:
+            info = os.stat(path)
+        except FileNotFoundError:
+            info = None
+        if info is not None and not stat.S_ISREG(info.st_mode):
+            kind = "a folder" if stat.S_ISDIR(info.st_mode) else "not a regular file"
+            raise InputError(f"{what}: exists and is {kind}")
+    except OSError as exc:  # ENAMETOOLONG, ENOTDIR, ELOOP, ...
+        raise InputError(f"{what}: {_os_reason(exc)}") from None
+    probe_folder(folder, what)
+
+
+class StagedOutput:
+    """An output file written under a visible temporary name beside its target.
+
+    ``RUN.mcap`` is written as ``RUN.partial-XXXX.mcap`` and renamed into place by
+    ``commit``: an existing file is never truncated by a run that then fails, and a run that
+    is killed leaves its partial bag under that name (``deltasync inspect`` salvages it).
+    """
+
+    def __init__(self, path: str):
+        self.path = os.path.abspath(path)
+        folder, base = os.path.split(self.path)
+        stem, suffix = os.path.splitext(base)
+        self.existed = os.path.exists(self.path)
+        try:
+            handle, self.tmp = tempfile.mkstemp(prefix=f"{stem}.partial-", suffix=suffix,
+                                                dir=folder)
+        except OSError as exc:
+            raise InputError(f"{shown_path(path)}: cannot create files in "
+                             f"{shown_path(folder)}: {_os_reason(exc)}") from None
+        os.close(handle)
+        self.shown = shown_path(path)
+
+    def commit(self) -> None:
+        """Move the finished file into place (with the umask's permissions)."""
+        mask = os.umask(0o022)
+        os.umask(mask)
+        os.chmod(self.tmp, 0o666 & ~mask)
+        os.replace(self.tmp, self.path)
+
+    def discard(self) -> None:
+        try:
+            os.unlink(self.tmp)
+        except FileNotFoundError:
+            pass
+
+    def write_failed(self, exc: OSError) -> RunFailed:
+        """The one-line failure of a write that did not complete (a full disk, a lost mount)."""
+        left = (f"; the partial bag is {shown_path(self.tmp)}"
+                if os.path.exists(self.tmp) and os.path.getsize(self.tmp) > 0 else "")
+        if not left:
+            self.discard()
+        kept = f"; {self.shown} was not changed" if self.existed else ""
+        reason = "no space left on device" if exc.errno == errno.ENOSPC else _os_reason(exc)
+        return RunFailed(f"cannot write {self.shown}: {reason}{left}{kept}")
 
 
 def progress_for(verb: str, steps: int, dt: float, quiet: bool, **options):

@@ -49,6 +49,9 @@ def check_csv_dir(path: str | None) -> None:
         raise InputError(f"--csv {path}: folder {parent} does not exist")
     if os.path.isdir(path) and not os.access(path, os.W_OK):
         raise InputError(f"--csv {path}: folder is not writable")
+    from deltasync_ros.cli.common import probe_folder
+
+    probe_folder(path if os.path.isdir(path) else parent, f"--csv {path}")
 
 
 def _fmt(value) -> str:
@@ -166,17 +169,28 @@ def run(args) -> int:
                         f"{bag.complete_step} (t = {bag.complete_t:g} s of "
                         f"{bag.planned_steps * bag.dt:g} s)")
     if bag.complete_step < 0:
-        raise RunFailed(f"{args.bag}: no step with every agent's signals was recovered")
+        why = f" ({bag.problems[0]})" if bag.problems else ""
+        raise RunFailed(f"{args.bag}: no step with every agent's signals was recovered{why}")
     summary = rebuild_summary(bag)
+    print(dump_json(summary) if args.json else human(bag, summary))
+    sys.stdout.flush()
     if args.csv:
         write_csv(args.csv, bag)
     if args.plot:
         from deltasync_ros.bag import stored_graph
 
-        write_plot(args, bag.arrays(), summary, bag.metadata.get("scenario", "run"),
-                   stored_graph(bag))
-    print(dump_json(summary) if args.json else human(bag, summary))
-    sys.stdout.flush()
+        try:
+            write_plot(args, bag.arrays(), summary, bag.metadata.get("scenario", "run"),
+                       stored_graph(bag))
+        except OSError:
+            raise
+        except Exception as exc:  # a recording that failed: its own line is what matters
+            if not (bag.problems or bag.status == "failed"):
+                raise
+            from deltasync_ros.inputs import one_line
+
+            warn("inspect", f"--plot: no figure of this recording "
+                            f"({type(exc).__name__}: {one_line(exc, 100)})")
     if bag.problems:
         more = f" (and {len(bag.problems) - 1} more)" if len(bag.problems) > 1 else ""
         raise RunFailed(f"{args.bag}: inconsistent recording: {bag.problems[0]}{more}")

@@ -17,7 +17,7 @@ from deltasync_ros.cli.common import (
     progress_for,
     write_plot,
 )
-from deltasync_ros.cli.simulate import human_summary
+from deltasync_ros.cli.simulate import check_t_final, human_summary
 from deltasync_ros.errors import InputError, RunFailed, RunInterrupted
 
 
@@ -88,6 +88,7 @@ def run(args) -> int:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
     scenario, design = load_and_design(args.scenario, "launch")
+    check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
 
     scratch = None

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import math
 import sys
 
 from deltasync_ros.cli.common import (
+    StagedOutput,
     StopFlag,
     add_plot_arguments,
     check_output_path,
@@ -13,9 +15,10 @@ from deltasync_ros.cli.common import (
     load_and_design,
     progress_for,
     verdict_lines,
+    warn,
     write_plot,
 )
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import InputError, RunFailed
 
 
 def add_parser(verbs) -> None:
@@ -63,12 +66,94 @@ def human_summary(summary: dict, name: str) -> str:
     return "\n".join(lines)
 
 
+def check_t_final(t_final: float | None, scenario) -> None:
+    """``--t-final`` follows the rule of ``simulation.t_final``: a whole number of steps of
+    dt, within the step limits."""
+    from deltasync_ros.inputs import finite_number
+    from deltasync_ros.scenario import whole_steps
+
+    if t_final is None:
+        return
+    if not (math.isfinite(t_final) and t_final > 0):
+        raise InputError(f"--t-final: expected a finite number > 0, found {t_final}")
+    finite_number(t_final, "--t-final", positive=True)
+    sim = scenario.simulation
+    whole_steps(t_final, sim.dt, "--t-final", sim.substeps)
+
+
+def place_bag(staged: StagedOutput, status: str, verb: str = "simulate") -> None:
+    """A finished bag replaces the target unless the run did not succeed and a file was there."""
+    import os
+
+    if not os.path.exists(staged.tmp):
+        return
+    if os.path.getsize(staged.tmp) == 0:  # the run ended before its bag was begun
+        staged.discard()
+        return
+    if status == "ok" or not staged.existed:
+        staged.commit()
+    else:
+        warn(verb, f"the run {status}: {staged.shown} was kept; the bag of this run is "
+                   f"{staged.tmp}")
+
+
+def _run_lockstep(args, scenario, design, progress):
+    """The lock-step run; with --out its bag is written under a temporary name and moved into
+    place at the end (a run that fails or is interrupted keeps an existing bag)."""
+    import numpy as np
+
+    from deltasync_ros.run.lockstep import run_lockstep
+
+    def go(sink):
+        # a diverging state is detected and reported by the engine: numpy's warnings would
+        # only repeat it, on several lines
+        with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            return run_lockstep(scenario, design, t_final=args.t_final, progress=progress,
+                                sink=sink, interrupt=stop, keep_trajectory=bool(args.plot))
+
+    if not args.out:
+        return go(None)
+    from deltasync_ros.bag import BagWriter
+
+    staged = StagedOutput(args.out)
+    result = None
+    try:
+        sink = BagWriter.for_run(staged.tmp, scenario, design, engine="lockstep",
+                                 t_final=args.t_final, handle_signals=True)
+        try:
+            result = go(sink)
+        finally:
+            sink.close_with(result)
+    except InputError:
+        staged.discard()  # bad input found during the run: nothing is left behind
+        raise
+    except OSError as exc:
+        raise staged.write_failed(exc) from None
+    except KeyboardInterrupt:
+        place_bag(staged, "interrupted")
+        raise
+    except BaseException:
+        place_bag(staged, "failed")
+        raise
+    if result.failure is None:
+        place_bag(staged, "ok")
+    else:
+        place_bag(staged, "interrupted" if isinstance(result.failure, KeyboardInterrupt)
+                  else "failed")
+    return result
+
+
 def run(args) -> int:
+    import numpy as np
+
     check_plot_arguments(args)
     check_output_path(args.out, "--out", (".mcap",))
-    if args.t_final is not None and not args.t_final > 0:
-        raise InputError(f"--t-final: expected a number > 0, found {args.t_final}")
+    if args.t_final is not None and not (math.isfinite(args.t_final) and args.t_final > 0):
+        raise InputError(f"--t-final: expected a finite number > 0, found {args.t_final}")
+    if args.out and args.engine == "continuous":
+        raise InputError("--out: bags are written by the lockstep engine only")
     scenario, design = load_and_design(args.scenario, "simulate")
+    check_t_final(args.t_final, scenario)
     from deltasync_ros.scenario import horizon_steps
 
     sim = scenario.simulation
@@ -78,36 +163,18 @@ def run(args) -> int:
     if args.engine == "continuous":
         from deltasync_ros.run.continuous import run_continuous
 
-        if args.out:
-            raise InputError("--out: bags are written by the lockstep engine only")
-        with StopFlag() as stop:  # Ctrl-C: end after the current solver step, summarize
+        with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+            # Ctrl-C: end after the current solver step, summarize
             result = run_continuous(scenario, design, t_final=args.t_final, progress=progress,
                                     interrupt=stop)
-    else:
-        from deltasync_ros.run.lockstep import run_lockstep
-
-        sink = None
-        if args.out:
-            from deltasync_ros.bag import BagWriter
-
-            sink = BagWriter.for_run(args.out, scenario, design, engine="lockstep",
-                                     t_final=args.t_final, handle_signals=True)
-        try:
-            with StopFlag() as stop:  # Ctrl-C: stop at a step boundary, summarize, exit 130
-                result = run_lockstep(scenario, design, t_final=args.t_final,
-                                      progress=progress, sink=sink, interrupt=stop)
-        finally:
-            if sink is not None:
-                sink.close_with(locals().get("result"))
+    else:  # Ctrl-C: stop at a step boundary, summarize, exit 130
+        result = _run_lockstep(args, scenario, design, progress)
     interrupted = isinstance(result.failure, KeyboardInterrupt)
     progress.close("interrupted" if interrupted else None)
     summary = result.summary
     from deltasync_ros.graphs import graph_summary
 
     graph_info = graph_summary(scenario.build_graph())
-    if args.plot and result.trajectory is not None:
-        write_plot(args, result.trajectory.arrays(), summary, scenario.name,
-                   scenario.build_graph())
     if args.json:
         print(dump_json(dict(summary, engine=args.engine, graph=graph_info)))
     else:
@@ -117,6 +184,20 @@ def run(args) -> int:
         print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
               f"basic bi-components: {len(comps)}")
     sys.stdout.flush()
+    if args.plot and result.trajectory is not None:  # after the summary: it is never lost
+        try:
+            write_plot(args, result.trajectory.arrays(), summary, scenario.name,
+                       scenario.build_graph())
+        except OSError as exc:
+            raise RunFailed(f"--plot {args.plot}: cannot write the figure: "
+                            f"{exc.strerror or exc}") from None
+        except Exception as exc:  # the run's own failure is the line that matters
+            if result.failure is None:
+                raise
+            from deltasync_ros.inputs import one_line
+
+            warn("simulate", f"--plot: no figure of this failed run "
+                             f"({type(exc).__name__}: {one_line(exc, 100)})")
     if result.failure is not None:
         raise result.failure
     return 0

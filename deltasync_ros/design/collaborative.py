@@ -30,6 +30,11 @@ ETA_MARGIN = 1.0
 # mode of A + eps I reaching the imaginary axis), and at most EPSILON_MAX.
 EPSILON_FRACTION = 0.5
 EPSILON_MAX = 0.1
+# Numeric guards: the eigenvalues of Q must lie in [Q_EIG_MIN, Q_EIG_MAX] (a Q of 1e-300 I
+# "solves" anything to an absolute tolerance), and (are0) residuals are judged relative to the
+# size of its terms, ARE0_RTOL.
+Q_EIG_MIN, Q_EIG_MAX = 1e-12, 1e12
+ARE0_RTOL = 1e-9
 
 
 @dataclass(frozen=True, eq=False)
@@ -153,7 +158,39 @@ def are0_solution(A: np.ndarray, C: np.ndarray, eta: float) -> np.ndarray:
     X = sla.solve_continuous_lyapunov(-M.T, -C.T @ C)  # (-M)^T X + X (-M) = -C^T C
     X = 0.5 * (X + X.T)
     Q = np.linalg.inv(X)
-    return 0.5 * (Q + Q.T)
+    Q = 0.5 * (Q + Q.T)
+    # numeric guard: a large eta makes X nearly singular; refuse a Q that does not solve (are0)
+    _check_q_range(Q, "protocol.eta", f"the Q of (are0) at eta={eta:g}")
+    relative = are0_relative_residual(A, C, Q, eta)
+    if not relative <= 1e-6:
+        raise DesignError(
+            f"protocol.eta: (are0) cannot be solved accurately at eta={eta:g} (relative "
+            f"residual {relative:.3g}); expected a smaller eta"
+        )
+    return Q
+
+
+def _check_q_range(Q: np.ndarray, key: str, what: str) -> None:
+    """Numeric guard: the eigenvalues of Q within [Q_EIG_MIN, Q_EIG_MAX]."""
+    eigs = np.linalg.eigvalsh(0.5 * (Q + Q.T))
+    if not (eigs[0] >= Q_EIG_MIN and eigs[-1] <= Q_EIG_MAX):
+        raise DesignError(
+            f"{key}: expected {what} to have eigenvalues in [{Q_EIG_MIN:g}, {Q_EIG_MAX:g}], "
+            f"found [{eigs[0]:.3g}, {eigs[-1]:.3g}]"
+        )
+
+
+def are0_scale(A, C, Q, eta) -> float:
+    """The size of the terms of (are0) at Q, that its residual is judged against."""
+    QCt = Q @ C.T
+    return float(2 * np.linalg.norm(A @ Q, 2) + np.linalg.norm(QCt @ QCt.T, 2)
+                 + abs(eta) * np.linalg.norm(Q, 2))
+
+
+def are0_relative_residual(A, C, Q, eta) -> float:
+    """max |(are0) at Q| relative to the size of its terms."""
+    scale = are0_scale(A, C, Q, eta)
+    return float(np.max(np.abs(are0_residual(A, C, Q, eta)))) / scale if scale > 0 else np.inf
 
 
 def are0_residual(A, C, Q, eta) -> np.ndarray:
@@ -250,6 +287,9 @@ def synthesize_collaborative(
             raise DesignError(
                 "protocol.Q: expected a positive definite matrix, found one that is not"
             )
+        _check_q_range(Q, "protocol.Q", "Q")
+        # numeric guard: both tests below are relative to the size of the terms of (are0)
+        tol = ARE0_RTOL * are0_scale(A, C, Q, eta)
         res = are0_residual(A, C, Q, eta)
         top = float(np.linalg.eigvalsh(0.5 * (res + res.T))[-1])
         if top > tol:

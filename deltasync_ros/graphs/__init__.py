@@ -13,14 +13,19 @@ import networkx as nx
 
 from deltasync_ros.errors import GraphError
 from deltasync_ros.graphs.analysis import (
+    DENSE_LIMIT,
+    SVD_LIMIT,
     LaplacianBlocks,
     adjacency_matrix,
+    adjacency_sparse,
     basic_bicomponents,
     graph_summary,
     has_directed_spanning_tree,
+    in_neighbour_rows,
     in_neighbours,
     laplacian_block_structure,
     laplacian_matrix,
+    laplacian_sparse,
     weakly_connected_groups,
     zero_eigenvalue_multiplicity,
 )
@@ -32,10 +37,13 @@ from deltasync_ros.graphs.vicsek import vicsek_graph
 GRAPH_KINDS = ("vicsek", "circulant", "disconnected", "edges")
 
 __all__ = [
+    "DENSE_LIMIT",
+    "SVD_LIMIT",
     "DEFAULT_OFFSETS",
     "GRAPH_KINDS",
     "LaplacianBlocks",
     "adjacency_matrix",
+    "adjacency_sparse",
     "basic_bicomponents",
     "build_graph",
     "circulant_graph",
@@ -43,9 +51,11 @@ __all__ = [
     "graph_from_edges",
     "graph_summary",
     "has_directed_spanning_tree",
+    "in_neighbour_rows",
     "in_neighbours",
     "laplacian_block_structure",
     "laplacian_matrix",
+    "laplacian_sparse",
     "vicsek_graph",
     "weakly_connected_groups",
     "zero_eigenvalue_multiplicity",

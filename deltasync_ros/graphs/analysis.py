@@ -3,6 +3,10 @@
 Row i of the adjacency matrix lists the in-neighbours of agent i, so the Laplacian
 L = diag(A 1) - A gives zeta_i = sum_j a_ij (y_i - y_j). Also: basic bi-components, the
 directed spanning tree test, and the block decomposition (Lstruc) of the paper.
+
+Everything that scales with N is sparse (scipy.sparse, networkx): a graph of 10^5 agents is
+summarized in seconds. Dense N x N matrices are built only on request and only up to
+DENSE_LIMIT nodes.
 """
 
 from __future__ import annotations
@@ -12,11 +16,17 @@ from typing import NamedTuple
 
 import networkx as nx
 import numpy as np
+import scipy.sparse as sp
 
 from deltasync_ros.errors import GraphError
 
 # Singular values of L below ZERO_TOLERANCE * max(1, sigma_max) count as zero.
 ZERO_TOLERANCE = 1e-9
+# Dense N x N matrices (adjacency_matrix, laplacian_matrix) are refused above this N.
+DENSE_LIMIT = 5000
+# graph_summary's zero-eigenvalue multiplicity is a dense SVD up to this N; above it, it is
+# the number of basic bi-components, which equals it for every Laplacian (Lstruc).
+SVD_LIMIT = 2000
 
 
 def _as_digraph(graph: nx.Graph) -> nx.DiGraph:
@@ -41,6 +51,45 @@ def _check_labels(graph: nx.Graph) -> int:
     return n
 
 
+def _edges(graph: nx.Graph, n: int):
+    """(targets, sources, weights) of every edge, 0-based, after checking each edge."""
+    edges = list(_as_digraph(graph).edges(data="weight", default=1.0))
+    targets = np.empty(len(edges), dtype=np.int64)
+    sources = np.empty(len(edges), dtype=np.int64)
+    weights = np.empty(len(edges), dtype=np.float64)
+    for e, (source, target, weight) in enumerate(edges):
+        if source == target:
+            raise GraphError(f"graph: self-loop at node {source}; expected none")
+        weight = float(weight)
+        if not math.isfinite(weight) or weight <= 0.0:
+            raise GraphError(
+                f"graph: edge {source} -> {target} has weight {weight!r}; expected finite > 0"
+            )
+        targets[e], sources[e], weights[e] = target - 1, source - 1, weight
+    return targets, sources, weights
+
+
+def adjacency_sparse(graph: nx.Graph) -> sp.csr_array:
+    """The adjacency matrix of :func:`adjacency_matrix` as a scipy.sparse CSR array."""
+    n = _check_labels(graph)
+    targets, sources, weights = _edges(graph, n)
+    return sp.csr_array((weights, (targets, sources)), shape=(n, n))
+
+
+def laplacian_sparse(graph: nx.Graph) -> sp.csr_array:
+    """The Laplacian of :func:`laplacian_matrix` as a scipy.sparse CSR array."""
+    adjacency = adjacency_sparse(graph)
+    return (sp.diags_array(np.asarray(adjacency.sum(axis=1)).ravel()) - adjacency).tocsr()
+
+
+def _refuse_dense(n: int, what: str) -> None:
+    if n > DENSE_LIMIT:
+        raise GraphError(
+            f"graph: a dense {what} of {n} x {n} would take {8 * n * n / 1e9:.3g} GB; dense "
+            f"matrices are limited to N <= {DENSE_LIMIT} (use the sparse form)"
+        )
+
+
 def adjacency_matrix(graph: nx.Graph) -> np.ndarray:
     """Weighted adjacency matrix in the paper's convention.
 
@@ -59,19 +108,14 @@ def adjacency_matrix(graph: nx.Graph) -> np.ndarray:
     Raises
     ------
     GraphError
-        For labels other than 1..N, a self-loop, or a weight that is not finite and positive.
+        For labels other than 1..N, a self-loop, a weight that is not finite and positive, or
+        N above DENSE_LIMIT.
     """
     n = _check_labels(graph)
+    _refuse_dense(n, "adjacency matrix")
+    targets, sources, weights = _edges(graph, n)
     adjacency = np.zeros((n, n), dtype=np.float64)
-    for source, target, weight in _as_digraph(graph).edges(data="weight", default=1.0):
-        if source == target:
-            raise GraphError(f"graph: self-loop at node {source}; expected none")
-        weight = float(weight)
-        if not math.isfinite(weight) or weight <= 0.0:
-            raise GraphError(
-                f"graph: edge {source} -> {target} has weight {weight!r}; expected finite > 0"
-            )
-        adjacency[target - 1, source - 1] = weight
+    adjacency[targets, sources] = weights
     return adjacency
 
 
@@ -117,6 +161,17 @@ def in_neighbours(graph: nx.Graph, agent: int) -> list[tuple[int, float]]:
         (int(source), float(digraph.edges[source, agent].get("weight", 1.0)))
         for source in digraph.predecessors(agent)
     )
+
+
+def in_neighbour_rows(graph: nx.Graph) -> list[list[tuple[int, float]]]:
+    """``in_neighbours`` of agents 1..N in one pass (O(N + edges), not O(N^2))."""
+    n = _check_labels(graph)
+    digraph = _as_digraph(graph)
+    return [
+        sorted((int(source), float(data.get("weight", 1.0)))
+               for source, data in digraph.pred[agent].items())
+        for agent in range(1, n + 1)
+    ]
 
 
 def basic_bicomponents(graph: nx.Graph) -> list[list[int]]:
@@ -234,6 +289,9 @@ def zero_eigenvalue_multiplicity(laplacian: np.ndarray) -> int:
     bi-components). The SVD is used because repeated nonzero eigenvalues of directed
     Laplacians (Jordan blocks) make eigenvalues inaccurate, singular values are not.
     """
+    if sp.issparse(laplacian):
+        _refuse_dense(laplacian.shape[0], "Laplacian SVD")
+        laplacian = laplacian.toarray()
     singular_values = np.linalg.svd(np.asarray(laplacian, dtype=np.float64), compute_uv=False)
     threshold = ZERO_TOLERANCE * max(1.0, float(singular_values.max(initial=0.0)))
     return int(np.count_nonzero(singular_values <= threshold))
@@ -248,16 +306,26 @@ def graph_summary(graph: nx.Graph) -> dict:
         ``N`` (int), ``edges`` (number of directed edges), ``directed`` (bool: the adjacency
         matrix is not symmetric), ``has_directed_spanning_tree`` (bool),
         ``basic_bicomponents`` (list of lists of int) and ``zero_eigenvalue_multiplicity``
-        (int, numerically from the Laplacian; equals the number of basic bi-components).
+        (int; equals the number of basic bi-components), with ``zero_eigenvalue_method``:
+        ``"svd"`` (numerically from the Laplacian, N <= SVD_LIMIT) or ``"structure"`` (the
+        count of basic bi-components, larger N).
     """
-    adjacency = adjacency_matrix(graph)
-    laplacian = np.diag(adjacency.sum(axis=1)) - adjacency
+    adjacency = adjacency_sparse(graph)
     basic = basic_bicomponents(graph)
+    n = int(adjacency.shape[0])
+    asymmetric = (adjacency - adjacency.T).count_nonzero() > 0
+    if n <= SVD_LIMIT:
+        dense = adjacency.toarray()
+        multiplicity = zero_eigenvalue_multiplicity(np.diag(dense.sum(axis=1)) - dense)
+        method = "svd"
+    else:
+        multiplicity, method = len(basic), "structure"
     return {
-        "N": int(adjacency.shape[0]),
-        "edges": int(np.count_nonzero(adjacency)),
-        "directed": not bool(np.array_equal(adjacency, adjacency.T)),
+        "N": n,
+        "edges": int(adjacency.count_nonzero()),
+        "directed": bool(asymmetric),
         "has_directed_spanning_tree": len(basic) == 1,
         "basic_bicomponents": basic,
-        "zero_eigenvalue_multiplicity": zero_eigenvalue_multiplicity(laplacian),
+        "zero_eigenvalue_multiplicity": multiplicity,
+        "zero_eigenvalue_method": method,
     }

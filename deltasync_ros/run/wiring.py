@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deltasync_ros.graphs import in_neighbours
+from deltasync_ros.graphs import in_neighbour_rows
 from deltasync_ros.kernel import in_degree, neighbour_slots, weighted_sum
 
 
@@ -27,8 +27,7 @@ class Wiring:
 
     @classmethod
     def from_graph(cls, graph) -> Wiring:
-        n_agents = graph.number_of_nodes()
-        rows = tuple(tuple(in_neighbours(graph, i)) for i in range(1, n_agents + 1))
+        rows = tuple(tuple(row) for row in in_neighbour_rows(graph))
         index, weights, mask = neighbour_slots(rows)
         return cls(index, weights, mask, in_degree(weights, mask), rows)
 

@@ -18,6 +18,14 @@ from deltasync_ros.bag import read_bag
 SCENARIO_STEM = "noncollab_vicsek_n5"
 
 
+
+def _bag_size(bag_path) -> int:
+    """Bytes written so far: the bag is RUN.partial-XXXX.mcap until the run ends."""
+    for path in [bag_path, *bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}")]:
+        if path.exists():
+            return path.stat().st_size
+    return 0
+
 def _children(pid: int) -> list:
     """Direct children of pid (from /proc/<pid>/task/*/children)."""
     found = []
@@ -68,7 +76,7 @@ def _wait_running(bag_path, proc, size: int = 150_000, timeout: float = 60.0) ->
     """Until the bag has grown (the run is stepping)."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
-        if bag_path.exists() and bag_path.stat().st_size > size:
+        if _bag_size(bag_path) > size:
             return
         time.sleep(0.02)
     raise AssertionError(f"the run did not get going: {proc.poll()}")

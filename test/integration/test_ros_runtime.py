@@ -73,6 +73,14 @@ class Recorder:
         return np.stack([sample[name] for sample in source])
 
 
+
+def _bag_size(bag_path) -> int:
+    """Bytes written so far: the bag is RUN.partial-XXXX.mcap until the run ends."""
+    for path in [bag_path, *bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}")]:
+        if path.exists():
+            return path.stat().st_size
+    return 0
+
 def reference(path: str, t_final: float):
     scenario, design = load_and_design(path, "test")
     recorder = Recorder()
@@ -220,7 +228,7 @@ def test_sigint_interrupts_and_finalizes_the_bag(ros_runner, paper, tmp_path):
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.5)
-        if bag_path.exists() and bag_path.stat().st_size > 100_000:  # running for a while
+        if _bag_size(bag_path) > 100_000:  # running for a while
             break
     assert proc.poll() is None, proc.communicate()
     proc.send_signal(signal.SIGINT)

@@ -412,11 +412,18 @@ def test_sigkill_and_sigterm_of_simulate(tmp_path):
                                  SCENARIOS["noncollaborative"], "--t-final", "1000", "--out",
                                  out], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                 cwd=ROOT)
+        # the bag is written as run_<how>.partial-XXXX.mcap and renamed when the run ends
         deadline = time.monotonic() + 30
-        while time.monotonic() < deadline and (not out.exists() or out.stat().st_size < 60_000):
+        partial = []
+        while time.monotonic() < deadline and (
+                not partial or partial[0].stat().st_size < 60_000):
+            partial = sorted(tmp_path.glob(f"run_{how.name}.partial-*.mcap"))
             time.sleep(0.05)
         proc.send_signal(how)
         _, err = proc.communicate(timeout=30)
+        if how == signal.SIGKILL:  # killed: the partial bag stays under its temporary name
+            assert not out.exists()
+            out = partial[0]
         bag = B.read_bag(out)
         assert bag.consistent and bag.complete_step > 0, bag.problems
         if how == signal.SIGKILL:

@@ -254,6 +254,7 @@ def test_summary_of_directed_vicsek():
         "has_directed_spanning_tree": True,
         "basic_bicomponents": [[1]],
         "zero_eigenvalue_multiplicity": 1,
+        "zero_eigenvalue_method": "svd",
     }
 
 
@@ -326,3 +327,28 @@ def test_analysis_rejects_bad_labels_and_agents():
         adjacency_matrix(graph)
     with pytest.raises(GraphError, match=r"agent: 9 is not an agent id"):
         in_neighbours(vicsek_graph(5), 9)
+
+
+# ----------------------------------------------------------------------------- sparse analysis
+@pytest.mark.parametrize("name", sorted(GRAPHS))
+def test_sparse_forms_equal_the_dense_ones(name):
+    from deltasync_ros.graphs import adjacency_sparse, in_neighbour_rows, laplacian_sparse
+
+    graph = GRAPHS[name]()
+    assert np.array_equal(adjacency_sparse(graph).toarray(), adjacency_matrix(graph))
+    assert np.array_equal(laplacian_sparse(graph).toarray(), laplacian_matrix(graph))
+    rows = in_neighbour_rows(graph)
+    assert rows == [in_neighbours(graph, i) for i in range(1, graph.number_of_nodes() + 1)]
+
+
+def test_large_graphs_are_summarized_without_dense_matrices():
+    from deltasync_ros.graphs import DENSE_LIMIT, SVD_LIMIT
+
+    graph = circulant_graph(SVD_LIMIT + 1, offsets=[1])
+    summary = graph_summary(graph)
+    assert summary["zero_eigenvalue_method"] == "structure"
+    assert summary["zero_eigenvalue_multiplicity"] == 1 and summary["edges"] == SVD_LIMIT + 1
+    big = graph_from_edges(DENSE_LIMIT + 1, [[1, 2], [3, 4]])
+    assert graph_summary(big)["zero_eigenvalue_multiplicity"] == DENSE_LIMIT + 1 - 2
+    with pytest.raises(GraphError, match=r"dense adjacency matrix of 5001 x 5001"):
+        adjacency_matrix(big)
