@@ -1,8 +1,9 @@
 """The command line's contract with hostile input, as a checkable property (for the fuzzer).
 
-Exit code 0, 1 or 2 (130 for a signal); for 1 and 2 exactly one stderr line besides
-"warning:" lines; every stderr line ours ("deltasync VERB: ..."), short, never a traceback; no
-output file after exit 2; bounded time and memory. ``run_cli`` calls the CLI in-process.
+Exit code 0, 1 or 2 (130 for a signal); for 1 and 2 exactly one error line, and it comes last
+(the others are warnings and progress); every stderr line ours ("deltasync VERB: ..."), short,
+never a traceback; no output file after exit 2; bounded time and memory. ``run_cli`` calls
+the CLI in-process.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import resource
 import struct
 import time
@@ -20,6 +22,7 @@ from deltasync_ros.cli.main import main
 TIME_LIMIT_S = 60.0  # one CLI call, in-process, on a loaded 2-core machine
 MEMORY_LIMIT_BYTES = 3 << 30  # peak resident size of the test process
 MAX_LINE = 1000
+ERROR_LINE = re.compile(r"^deltasync( [a-z]+)?: (error|run failed|internal error|interrupted)")
 
 
 @dataclass
@@ -35,7 +38,8 @@ class Outcome:
 
     @property
     def errors(self) -> list:
-        return [line for line in self.lines if ": warning: " not in line]
+        """The error lines (warnings and progress lines are the others)."""
+        return [line for line in self.lines if ERROR_LINE.match(line)]
 
 
 def run_cli(argv) -> Outcome:
@@ -66,6 +70,7 @@ def check_contract(outcome: Outcome, *, outputs=(), existed=(), allowed=(0, 1, 2
         assert len(line) <= MAX_LINE, f"a line of {len(line)} characters"
     if outcome.code in (1, 2):
         assert len(outcome.errors) == 1, f"expected one error line: {text[:1000]!r}"
+        assert outcome.lines[-1] == outcome.errors[0], "the error line comes last"
     if outcome.code == 0:
         assert not outcome.errors, text[:1000]
     if outcome.code == 2:
