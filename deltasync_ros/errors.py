@@ -11,6 +11,18 @@ EXIT_FAILED = 1  # the run failed (a valid bag of what happened is left)
 EXIT_INPUT = 2  # bad input: usage, a scenario, a violated assumption
 EXIT_INTERRUPTED = 130  # SIGINT / SIGTERM
 
+MAX_MESSAGE_CHARS = 400  # an error line is cut here
+
+
+def one_line(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
+    """A message on one line: control characters escaped, cut at ``limit`` characters."""
+    text = str(text)
+    if not text.isprintable():
+        text = "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
+    if len(text) > limit:
+        text = text[: limit - 3] + "..."
+    return text
+
 
 class InputError(ValueError):
     """Bad input: a scenario, a matrix, a parameter or a violated assumption (exit code 2)."""

@@ -22,7 +22,7 @@ from yaml.events import AliasEvent, MappingStartEvent, SequenceStartEvent
 from yaml.nodes import MappingNode, SequenceNode
 from yaml.resolver import Resolver
 
-from deltasync_ros.errors import InputError
+from deltasync_ros.errors import InputError, one_line
 
 # -- stated limits ---------------------------------------------------------------------------
 MAX_SCENARIO_BYTES = 8 << 20  # a scenario file (an x0 for 100 000 agents is ~4 MB)
@@ -40,7 +40,6 @@ MAX_RK4_STEPS = 100_000_000  # steps * substeps
 MAX_MAGNITUDE = 1e12  # any number of a scenario: |x| <= 1e12
 MIN_POSITIVE = 1e-12  # a quantity that must be > 0 (d, delta, dt, eta, ...): x >= 1e-12
 MAX_SEED = 2**64 - 1
-MAX_MESSAGE_CHARS = 400  # an error line is cut here
 
 _REPR = reprlib.Repr()
 _REPR.maxstring = 40
@@ -64,16 +63,6 @@ def shown_path(path) -> str:
     if len(text) <= 200 and text.isprintable():
         return text
     return _REPR.repr(text) if len(text) > 200 else repr(text)
-
-
-def one_line(text: str, limit: int = MAX_MESSAGE_CHARS) -> str:
-    """A message on one line: control characters escaped, cut at ``limit`` characters."""
-    text = str(text)
-    if not text.isprintable():
-        text = "".join(ch if ch.isprintable() else repr(ch)[1:-1] for ch in text)
-    if len(text) > limit:
-        text = text[: limit - 3] + "..."
-    return text
 
 
 # -- numbers ----------------------------------------------------------------------------------

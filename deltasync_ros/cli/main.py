@@ -23,6 +23,7 @@ from deltasync_ros.errors import (
     EXIT_INTERRUPTED,
     EXIT_OK,
     RunInterrupted,
+    one_line,
 )
 
 DEBUG_VARIABLE = "DELTASYNC_DEBUG"
@@ -32,8 +33,6 @@ class _Parser(argparse.ArgumentParser):
     """argparse with one-line usage errors (exit 2): the verb, the problem, where to look."""
 
     def error(self, message: str):
-        from deltasync_ros.inputs import one_line
-
         self.exit(EXIT_INPUT, f"{self.prog}: error: {one_line(message)} "
                               f"(see {self.prog} --help)\n")
 
@@ -61,8 +60,6 @@ def _one_line_warnings(verb: str):
     """Any Python warning that still reaches the user is one line naming its category."""
     import warnings
 
-    from deltasync_ros.inputs import one_line
-
     def show(message, category, filename, lineno, file=None, line=None):
         print(f"deltasync {verb}: warning: {category.__name__}: {one_line(message, 200)}",
               file=sys.stderr)
@@ -71,8 +68,6 @@ def _one_line_warnings(verb: str):
 
 
 def _say(verb: str, kind: str, exc) -> None:
-    from deltasync_ros.inputs import one_line
-
     print(f"deltasync {verb}: {kind}{one_line(exc)}", file=sys.stderr)
 
 
@@ -101,8 +96,6 @@ def main(argv=None) -> int:
         if argv is None and threading.current_thread() is threading.main_thread():
             for signum in (signal.SIGINT, signal.SIGTERM):  # one interrupt ends it: no second
                 signal.signal(signum, signal.SIG_IGN)
-        from deltasync_ros.inputs import one_line
-
         detail = one_line(exc) if isinstance(exc, RunInterrupted) else ""  # where it stopped
         print(f"deltasync {verb}: interrupted" + (f" {detail}" if detail else ""),
               file=sys.stderr)
@@ -127,8 +120,6 @@ def main(argv=None) -> int:
     except Exception as exc:
         if debug:
             raise
-        from deltasync_ros.inputs import one_line
-
         _say(verb, "internal error: ", f"{type(exc).__name__}: {one_line(exc, 200)}; please "
                                        f"report it (set {DEBUG_VARIABLE}=1 for the traceback)")
         return EXIT_FAILED

@@ -46,7 +46,9 @@ def test_ctrl_c_prints_the_summary_of_what_completed_and_exits_130(tmp_path):
                             stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 180
     # the identity (605 channels) is ~0.3 MB; then a chunk per 0.5 s of sim time: wait for two
-    while not bag.exists() or bag.stat().st_size < 3_000_000:
+    # the bag is written as cut.partial-XXXX.mcap and renamed when the run ends
+    while max([p.stat().st_size for p in tmp_path.glob("cut.partial-*.mcap")] or [0]) \
+            < 3_000_000:
         assert time.monotonic() < deadline and proc.poll() is None
         time.sleep(0.2)
     proc.send_signal(signal.SIGINT)

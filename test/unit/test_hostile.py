@@ -295,7 +295,7 @@ def test_signals_give_one_line_and_exit_130(tmp_path, signum, delay):
     if proc.returncode == -signum or "init_import_site" in err:
         return  # the interpreter's own start-up, before any of our code ran: not ours to catch
     assert "Traceback" not in err, err
-    assert err.strip().splitlines()[-1].endswith("interrupted"), err
+    assert "interrupted" in err.strip().splitlines()[-1], err
     # 130, as main returns. Once, in a loaded full-suite run, a SIGTERMed child that had printed
     # "interrupted" was reported killed by SIGINT instead; that is tolerated, not a traceback.
     assert proc.returncode in (130, -signal.SIGINT), err
