@@ -34,12 +34,14 @@ def rebuild_summary(bag: Bag) -> dict:
                              d=float(meta["d"]), delta=float(meta["delta"]))
     zeta_norm = bag.signals["zeta_norm"].values
     czeta = bag.signals.get("czeta_tilde_norm")
+    rho, alpha = bag.signals["rho"].values, bag.signals.get("alpha")
     for k in range(K + 1):
-        tel = {"zeta_norm": zeta_norm[k]}
+        tel = {"zeta_norm": zeta_norm[k], "rho": rho[k]}  # the gains give gains_settled
         if czeta is not None:
             tel["czeta_tilde_norm"] = czeta.values[k]
+        if alpha is not None:
+            tel["alpha"] = alpha.values[k]
         acc.update(k, tel)
-    alpha = bag.signals.get("alpha")
     summary = acc.summary(rho_final=bag.signals["rho"].values[K],
                           alpha_final=None if alpha is None else alpha.values[K],
                           t_final=t_final, wall_s=0.0)

@@ -108,6 +108,9 @@ def human(bag, summary: dict) -> str:
            if summary.get("max_czeta_tilde_tail") is not None else ""),
         _gains_line("rho", summary["rho_final"]),
     ]
+    if summary.get("gains_settled") is False:
+        lines.append(f"  gains still adapting at the end (a gain moved "
+                     f"{100 * summary['gains_tail_change']:.3g} % over the last 20 %)")
     if summary.get("alpha_final") is not None:
         lines.append(_gains_line("alpha", summary["alpha_final"]))
     if summary.get("wall_s") is not None:

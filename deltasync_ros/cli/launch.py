@@ -17,7 +17,7 @@ from deltasync_ros.cli.common import (
     progress_for,
     write_plot,
 )
-from deltasync_ros.cli.simulate import human_summary
+from deltasync_ros.cli.simulate import check_dt, human_summary
 from deltasync_ros.errors import InputError, RunFailed, RunInterrupted
 
 
@@ -29,6 +29,10 @@ def add_parser(verbs) -> None:
     parser.add_argument("--out", metavar="RUN.mcap", default=None, help="write an MCAP bag")
     add_plot_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    parser.add_argument("--check-dt", action="store_true",
+                        help="afterwards, rerun at dt/2 in the lock-step reference engine and "
+                             "report whether the verdict and every final gain (within 1 %%) "
+                             "are unchanged")
     parser.add_argument("--quiet", action="store_true",
                         help="no progress on stderr (the run identity, warnings and errors "
                              "still go there)")
@@ -117,6 +121,10 @@ def run(args) -> int:
         progress.close("interrupted" if interrupted else None)
         for line in result.log_tail:
             print(f"deltasync launch: {line}", file=sys.stderr)
+        if result.summary is not None and args.check_dt and not interrupted:
+            failure = None if result.status == "ok" else (result.reason or "the run failed")
+            result.summary["dt_check"] = check_dt(scenario, design, result.summary,
+                                                  args.t_final, failure)
         if result.summary is not None:
             _report(args, scenario, result)
             if args.plot:

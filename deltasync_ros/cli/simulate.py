@@ -26,6 +26,13 @@ def add_parser(verbs) -> None:
     parser.add_argument("--engine", choices=("lockstep", "continuous"), default="lockstep",
                         help="lockstep (default; what the ROS runtime runs) or continuous "
                              "(solve_ivp accuracy reference)")
+    parser.add_argument("--method", choices=("auto", "DOP853", "RK45", "Radau"), default="auto",
+                        help="continuous engine: DOP853 or RK45 (explicit), Radau (implicit, "
+                             "sparse Jacobian) or auto (default: explicit until stiff, then "
+                             "Radau)")
+    parser.add_argument("--check-dt", action="store_true",
+                        help="rerun at dt/2 in the lock-step engine and report whether the "
+                             "verdict and every final gain (within 1 %%) are unchanged")
     parser.add_argument("--out", metavar="RUN.mcap", default=None, help="write an MCAP bag")
     add_plot_arguments(parser)
     parser.add_argument("--json", action="store_true", help="print the run summary as JSON")
@@ -55,12 +62,55 @@ def human_summary(summary: dict, name: str) -> str:
         czeta = summary["max_czeta_tilde_tail"]
         lines.append(f"  max ||C zeta~_i|| over the last 20 %: {_fmt(czeta)}")
     lines.extend(verdict_lines(summary))
+    if summary.get("gains_settled") is False:
+        lines.append(f"  gains still adapting at the end (a gain moved "
+                     f"{100 * summary['gains_tail_change']:.3g} % over the last 20 %)")
     lines.append(f"  rho_final in {_span(summary['rho_final'])}")
     if summary.get("alpha_final") is not None:
         lines.append(f"  alpha_final in {_span(summary['alpha_final'])}")
     rate = summary.get("steps_per_s")
     lines.append(f"  wall {summary['wall_s']:.3f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))
+    if summary.get("dt_check") is not None:
+        lines.append(dt_check_line(summary["dt_check"]))
     return "\n".join(lines)
+
+
+DT_HINT = ("halve simulation.dt again, or compare with --engine continuous (the "
+           "continuous-time reference)")
+
+
+def dt_check_line(check: dict) -> str:
+    """One line: is the verdict the same at dt/2 (``--check-dt``)?"""
+    change = check["max_gain_change"]
+    moved = "n/a" if change is None else f"{100 * change:.3g} %"
+    if check["converged"]:
+        return (f"  dt check: dt-converged (at dt/2 = {check['dt']:g} s the verdict is unchanged "
+                f"and the final gains moved by at most {moved})")
+    if check["failure"] is not None:
+        why = f"the run at dt/2 = {check['dt']:g} s failed: {check['failure']}"
+    elif not check["verdict_unchanged"]:
+        verdict = "REACHED" if check["coherent"] else "NOT reached"
+        why = f"at dt/2 = {check['dt']:g} s the verdict is {verdict}, final gains moved {moved}"
+    else:
+        why = (f"at dt/2 = {check['dt']:g} s the final gains moved by up to {moved} "
+               f"(tolerance {100 * check['tolerance']:g} %)")
+    return f"  dt check: not dt-converged: {why}; {DT_HINT}"
+
+
+def check_dt(scenario, design, summary: dict, t_final, failure) -> dict:
+    """Rerun at dt/2 in the lock-step engine and compare (the ``dt_check`` summary object)."""
+    import dataclasses
+
+    from deltasync_ros.run.lockstep import run_lockstep
+    from deltasync_ros.run.summary import compare_dt
+
+    sim = scenario.simulation
+    half = dataclasses.replace(sim, dt=sim.dt / 2)
+    rerun = run_lockstep(dataclasses.replace(scenario, simulation=half), design,
+                         t_final=summary["t_final"] if t_final is None else t_final,
+                         keep_trajectory=False)
+    return compare_dt(summary, rerun.summary, dt_half=half.dt, failure=failure,
+                      half_failure=rerun.failure)
 
 
 def run(args) -> int:
@@ -68,6 +118,10 @@ def run(args) -> int:
     check_output_path(args.out, "--out", (".mcap",))
     if args.t_final is not None and not args.t_final > 0:
         raise InputError(f"--t-final: expected a number > 0, found {args.t_final}")
+    if args.engine == "continuous" and args.check_dt:
+        raise InputError("--check-dt: the continuous engine has no communication step to check")
+    if args.engine != "continuous" and args.method != "auto":
+        raise InputError("--method: only the continuous engine has an integrator to choose")
     scenario, design = load_and_design(args.scenario, "simulate")
     from deltasync_ros.scenario import horizon_steps
 
@@ -82,7 +136,7 @@ def run(args) -> int:
             raise InputError("--out: bags are written by the lockstep engine only")
         with StopFlag() as stop:  # Ctrl-C: end after the current solver step, summarize
             result = run_continuous(scenario, design, t_final=args.t_final, progress=progress,
-                                    interrupt=stop)
+                                    interrupt=stop, method=args.method)
     else:
         from deltasync_ros.run.lockstep import run_lockstep
 
@@ -102,6 +156,8 @@ def run(args) -> int:
     interrupted = isinstance(result.failure, KeyboardInterrupt)
     progress.close("interrupted" if interrupted else None)
     summary = result.summary
+    if args.check_dt and not interrupted:
+        summary["dt_check"] = check_dt(scenario, design, summary, args.t_final, result.failure)
     from deltasync_ros.graphs import graph_summary
 
     graph_info = graph_summary(scenario.build_graph())

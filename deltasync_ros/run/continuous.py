@@ -1,22 +1,510 @@
-"""The continuous-time engine: scipy.integrate.solve_ivp on the fully coupled network.
+"""The continuous-time engine: the fully coupled network as one ODE, the accuracy reference.
 
-This is the accuracy reference for the lock-step scheme. It integrates the paper's protocols
-exactly as written (neighbour signals are live, not held, and P_alpha follows alpha(t)) with
-the kernel's own right-hand side, at tight tolerances, and samples the solution on the t_k grid.
+It integrates the paper's protocols exactly as written: neighbour signals are live (not held),
+and P_alpha follows alpha(t). The right-hand side is the kernel's own field (the same code as
+the lock-step engine), and the solution is sampled on the t_k grid through the integrator's
+dense output.
+
+Three things make it usable at N = 1000 (README, Engines):
+
+- **Switching is located, not stepped over.** The adaptation laws switch: rho_i' is
+  |B~^T P xi_hat_i|^2 only while xi_hat_i^T P xi_hat_i >= d (protocol), and likewise rho_i' and
+  alpha_i' of (protocol2.2)-(protocol2.3). Every switch is a jump in a derivative, which an
+  error-controlled integrator can only cross with a cascade of rejected, tiny steps, and with
+  N agents switching independently the whole network pays that N times. Here each agent's
+  *mode* (which branch of its laws is active) is frozen over a step, so the field is smooth.
+  After every step the modes are re-evaluated; where one changed, the crossing time is located
+  on the dense output (brentq), the step is cut there, that agent switches, and the integrator
+  restarts from the crossing (a one-step method restarts at no cost).
+- **P_alpha is a table, not a CARE per call.** P_alpha of (are) depends on the scalar alpha
+  only (A, B, C and eps are the same for every agent), so ``PAlphaTable`` interpolates it in
+  u = log alpha by cubic Hermite polynomials through exact nodes, with the exact derivative
+  dP/dalpha from the derivative of (are). Nodes are refined until the interpolant matches the
+  exact P_alpha to 1e-10 (relative) at every interval's midpoint.
+- **Stiff when it must be.** Large rho_i make the closed loop stiff. ``method="auto"`` starts
+  with DOP853 and switches to the implicit Radau IIA method (scipy, with the graph-structured
+  Jacobian sparsity) once the explicit step is limited by stability: every few hundred steps
+  it estimates the Jacobian's spectral radius r by power iteration (finite differences of the
+  field) and switches for good when h r exceeds DOP853's stability bound. Gains never
+  decrease, so neither does the stiffness.
 """
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
-from scipy.integrate import solve_ivp
+import scipy.linalg as sla
+import scipy.sparse as sparse
+from scipy.integrate import DOP853, RK45, Radau
+from scipy.optimize import brentq
 
 from deltasync_ros.errors import DivergenceError, RunInterrupted
-from deltasync_ros.kernel import AgentState, step_time
+from deltasync_ros.kernel import AgentState, step_time, weighted_sum
+from deltasync_ros.linalg import colsum
 from deltasync_ros.run.lockstep import RunResult, RunSetup, Trajectory
 
 RTOL, ATOL = 1e-10, 1e-12
+METHODS = ("auto", "DOP853", "RK45", "Radau")
+TABLE_RTOL = 1e-10  # PAlphaTable: Hermite interpolant vs exact P_alpha at interval midpoints
+STIFF_CHECK_EVERY = 200  # DOP853 steps between two spectral-radius estimates (method auto)
+STABILITY = {"DOP853": 6.0, "RK45": 3.3}  # stability intervals on the negative real axis
+SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 steps ended in a switch
+_SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
+
+
+class PAlphaTable:
+    """P_alpha of (are) as a function of alpha > 0, by cubic Hermite interpolation in log alpha.
+
+    At each node u_k = log alpha_k the table holds P and dP/du = alpha dP/dalpha. Differentiating
+    (are), A_eps^T P + P A_eps - alpha P B B^T P + C^T C = 0, in alpha gives
+    F^T P' + P' F = P B B^T P with F = A_eps - alpha B B^T P Hurwitz, one Lyapunov solve per node.
+    The interpolant is C^1 in alpha (an implicit integrator needs a smooth field), and every
+    interval is split until its midpoint value is within ``rtol`` of the exact P_alpha.
+
+    Parameters
+    ----------
+    solver : PAlphaSolver
+        The design's P_alpha solver (scipy's CARE for each node).
+    alpha0 : float
+        The first node.
+    """
+
+    def __init__(self, solver, alpha0: float, rtol: float = TABLE_RTOL, step: float = 0.02):
+        self.solver, self.rtol, self.step = solver, rtol, step
+        u0 = math.log(alpha0 if alpha0 > 0 else 1.0)
+        P, D = self._exact(u0)
+        self.u = np.array([u0])
+        self.P = P[None]
+        self.D = D[None]
+        self.exact_solves = 1
+
+    def _exact(self, u: float, below=None):
+        """P_alpha and dP/du at u: Newton-Kleinman from the P_alpha' of a node below (alpha' <=
+        alpha, so stabilizing, as in the kernel), else scipy's CARE."""
+        alpha = math.exp(u)
+        if below is None:
+            P = self.solver.cold(alpha)
+        else:
+            P = self.solver.refine(np.array([alpha]), below[None])[0]
+        F = self.solver.A_eps - alpha * self.solver.BBt @ P
+        X = sla.solve_continuous_lyapunov(F.T, P @ self.solver.BBt @ P)
+        return P, alpha * 0.5 * (X + X.T)
+
+    @staticmethod
+    def _hermite(s, width, P0, D0, P1, D1):
+        s2, s3 = s * s, s * s * s
+        h00, h10 = 2 * s3 - 3 * s2 + 1, s3 - 2 * s2 + s
+        h01, h11 = -2 * s3 + 3 * s2, s3 - s2
+        return h00 * P0 + (h10 * width) * D0 + h01 * P1 + (h11 * width) * D1
+
+    def _interval(self, ua: float, Pa, Da, ub: float, Pb, Db, depth: int = 0) -> list:
+        """Nodes strictly after ua up to ub, splitting [ua, ub] until the midpoint is exact."""
+        um = 0.5 * (ua + ub)
+        Pm, Dm = self._exact(um, Pa)
+        self.exact_solves += 1
+        guess = self._hermite(0.5, ub - ua, Pa, Da, Pb, Db)
+        if np.max(np.abs(guess - Pm)) <= self.rtol * np.max(np.abs(Pm)) or depth > 30:
+            return [(ub, Pb, Db)]
+        return (self._interval(ua, Pa, Da, um, Pm, Dm, depth + 1)
+                + self._interval(um, Pm, Dm, ub, Pb, Db, depth + 1))
+
+    def _extend(self, lo: float, hi: float) -> None:
+        u, P, D = list(self.u), list(self.P), list(self.D)
+        while u[-1] < hi:
+            ub = u[-1] + self.step
+            Pb, Db = self._exact(ub, P[-1])
+            self.exact_solves += 1
+            for node in self._interval(u[-1], P[-1], D[-1], ub, Pb, Db):
+                u.append(node[0])
+                P.append(node[1])
+                D.append(node[2])
+        while u[0] > lo:
+            ua = u[0] - self.step
+            Pa, Da = self._exact(ua)
+            self.exact_solves += 1
+            nodes = [(ua, Pa, Da)] + self._interval(ua, Pa, Da, u[0], P[0], D[0])[:-1]
+            u[:0] = [n[0] for n in nodes]
+            P[:0] = [n[1] for n in nodes]
+            D[:0] = [n[2] for n in nodes]
+        self.u, self.P, self.D = np.array(u), np.array(P), np.array(D)
+
+    def __call__(self, alpha: np.ndarray) -> np.ndarray:
+        """P_alpha for every alpha (k,) > 0, shape (k, n, n)."""
+        u = np.log(np.asarray(alpha, float))
+        lo, hi = float(np.min(u)), float(np.max(u))
+        if lo < self.u[0] or hi > self.u[-1]:
+            self._extend(lo, hi)
+        if self.u.size == 1:
+            return np.repeat(self.P, u.size, axis=0)
+        k = np.clip(np.searchsorted(self.u, u) - 1, 0, self.u.size - 2)
+        width = (self.u[k + 1] - self.u[k])[:, None, None]
+        s = ((u - self.u[k]) / width[:, 0, 0])[:, None, None]
+        return self._hermite(s, width, self.P[k], self.D[k], self.P[k + 1], self.D[k + 1])
+
+
+class _DenseMap:
+    """A ``LinearMap`` as one BLAS product: the continuous engine needs no batch-exactness,
+    and at N = 100 this makes the field ~3x cheaper."""
+
+    def __init__(self, linear_map):
+        self.M = np.zeros(linear_map.shape)
+        for j, column in linear_map.columns:
+            self.M[:, j] = column[:, 0]
+
+    def __call__(self, v):
+        return self.M @ v
+
+
+def blas_kernel(kernel):
+    """A copy of ``kernel`` whose linear maps are BLAS products (same field up to rounding)."""
+    import copy
+
+    from deltasync_ros.linalg import LinearMap
+
+    fast = copy.copy(kernel)
+    for name, value in vars(kernel).items():
+        if isinstance(value, LinearMap):
+            setattr(fast, name, _DenseMap(value))
+    return fast
+
+
+class NetworkField:
+    """The coupled network's right-hand side, with every agent's switching mode frozen.
+
+    ``modes`` holds, per switching law, each agent's active branch: the number of the law's
+    thresholds at or below its switching value (noncollaborative: rho_i' is on while
+    xi_hat_i^T P xi_hat_i >= d; collaborative: rho_i' is on while ||e~_i||^2 >= d, and
+    alpha_i' is 0, ||C zeta~_i||^2 or 1 below min(d, 1), below 1, and from 1 on). With the
+    modes that the state itself implies, ``rates`` is exactly the kernel's field.
+    """
+
+    def __init__(self, kernel, wiring, disturbance, shape: tuple, p_alpha: str = "table",
+                 state0=None, blas: bool = False):
+        self.exact_kernel = kernel
+        if blas:
+            kernel = blas_kernel(kernel)
+        self.kernel, self.wiring, self.disturbance = kernel, wiring, disturbance
+        self.blas = blas
+        rows = [i for i, row in enumerate(wiring.rows) for _ in row]
+        cols = [j - 1 for row in wiring.rows for j, _ in row]
+        data = [a for row in wiring.rows for _, a in row]
+        self.adjacency = sparse.csr_matrix((data, (rows, cols)), shape=(shape[1], shape[1]))
+        self.degree = np.asarray(wiring.degree, float)
+        self.shape = shape
+        self.n_agents = shape[1]
+        self.collaborative = kernel.kind == "collaborative"
+        d = kernel.d
+        self.thresholds = (
+            {"rho": (d,), "alpha": (min(d, 1.0), 1.0)} if self.collaborative else {"rho": (d,)}
+        )
+        self.table = None
+        if self.collaborative and p_alpha == "table":
+            self.table = PAlphaTable(kernel.solver, kernel.design.alpha0)
+        self._last = state0  # p_alpha "exact": the last state, whose P_alpha warm-starts
+        self.evaluations = 0
+
+    def state(self, Z: np.ndarray) -> AgentState:
+        if not self.collaborative:
+            return AgentState(Z)
+        if self.table is None:  # Newton-Kleinman to 1e-13 at alpha(t), from the last P_alpha
+            self._last = self.kernel.with_gain_at(AgentState(Z, self._last.extra),
+                                                  Z[self.kernel.alpha_row])
+            return self._last
+        alpha = Z[self.kernel.alpha_row]
+        positive = alpha > 0
+        K = np.zeros((self.n_agents, self.kernel.m, self.kernel.n))
+        if np.any(positive):
+            P = self.table(alpha[positive])
+            K[positive] = alpha[positive][:, None, None] * np.einsum("mn,knj->kmj",
+                                                                     self.kernel.Bt, P)
+        return AgentState(Z, {"K": np.ascontiguousarray(np.transpose(K, (1, 2, 0)))})
+
+    def _sums(self, outputs: dict) -> dict:
+        if not self.blas:
+            return self.wiring.sums(outputs)
+        return {name: self.adjacency @ v for name, v in outputs.items()}
+
+    def _field(self, Z):
+        state = self.state(Z)
+        sums = self._sums(self.kernel.outputs(state))
+        field = self.kernel._field(state, self.degree, sums)
+        return state, field, field.signals(Z)
+
+    def _switching(self, signals) -> dict:
+        """The value each switching law compares with its thresholds, per agent (k,)."""
+        if not self.collaborative:
+            return {"rho": signals[1]}
+        L, p = signals[0], self.kernel.p
+        e_tilde, c_zeta_tilde = L[2 * p :], L[p : 2 * p]
+        return {"rho": colsum(e_tilde * e_tilde), "alpha": colsum(c_zeta_tilde * c_zeta_tilde)}
+
+    def switching(self, Z: np.ndarray) -> dict:
+        return self._switching(self._field(Z)[2])
+
+    def switching_of(self, Z: np.ndarray, agents) -> dict:
+        """``switching(Z)`` for some agents only, from their own and their in-neighbours'
+        states (the cost of locating a switch does not grow with N)."""
+        idx = np.asarray(agents, dtype=np.int64)
+        wiring, kernel = self.wiring, self.kernel
+        index = wiring.index[idx]
+        extra = {}
+        if self.collaborative:  # the switching values do not involve the gain
+            extra = {"K": np.zeros((kernel.m, kernel.n, idx.size))}
+        sources = kernel.outputs(AgentState(Z[:, index.ravel()]))
+        sums = {name: weighted_sum(wiring.weights[idx], v.reshape(index.shape + (-1,)),
+                                   wiring.mask[idx])
+                for name, v in sources.items()}
+        field = kernel._field(AgentState(Z[:, idx], extra), self.degree[idx], sums)
+        return self._switching(field.signals(Z[:, idx]))
+
+    def natural_modes(self, Z: np.ndarray) -> dict:
+        return self.modes_of(self.switching(Z))
+
+    def modes_of(self, values: dict) -> dict:
+        return {
+            law: sum((values[law] >= th).astype(np.int64) for th in ths)
+            for law, ths in self.thresholds.items()
+        }
+
+    def rates(self, t: float, Z: np.ndarray, modes: dict | None) -> np.ndarray:
+        """dZ/dt with the given modes (None: the modes the state implies, the kernel's field)."""
+        self.evaluations += 1
+        _, field, signals = self._field(Z)
+        w = np.ascontiguousarray(np.asarray(self.disturbance.sample_all(t), float).T)
+        rates = field.rates(Z, w, signals)
+        kernel = self.kernel
+        if modes is None:
+            return rates
+        if not self.collaborative:
+            g = signals[0][kernel.rows["g"]]
+            rates[kernel.rho_row] = np.where(modes["rho"] > 0, colsum(g * g), 0.0)
+            return rates
+        values = self._switching(signals)
+        rates[kernel.rho_row] = np.where(modes["rho"] > 0, values["rho"], 0.0)
+        a = modes["alpha"]
+        rates[kernel.alpha_row] = np.where(a == 2, 1.0, np.where(a == 1, values["alpha"], 0.0))
+        return rates
+
+    def sparsity(self) -> sparse.csc_matrix:
+        """Jacobian pattern of the raveled component-major state (index c N + i): agent i's
+        rows depend on all of its own state and on the exchanged states of its in-neighbours."""
+        dim, N = self.shape
+        exchanged = range(self.kernel.n) if not self.collaborative else range(2 * self.kernel.n)
+        rows, cols = [], []
+        for i, row in enumerate(self.wiring.rows):
+            own = [c * N + i for c in range(dim)]
+            inputs = own + [c * N + (j - 1) for j, _ in row for c in exchanged]
+            for r in own:
+                rows.extend([r] * len(inputs))
+                cols.extend(inputs)
+        data = np.ones(len(rows))
+        return sparse.csc_matrix((data, (rows, cols)), shape=(dim * N, dim * N))
+
+
+class SparseJacobian:
+    """Grouped finite differences of the field on the graph-structured pattern.
+
+    Columns that share no row are perturbed together (Curtis-Powell-Reid): the own-state
+    components that no neighbour reads (xi_hat_1, rho, alpha) of all agents at once, and each
+    exchanged component of a colour class of agents, no two of which feed a common agent.
+    That is dim_private + dim_exchanged * colours right-hand sides per Jacobian (20 for the
+    N = 1000 directed circulant with offsets 1, 2: 4 colours).
+    """
+
+    def __init__(self, field):
+        self.field = field
+        dim, N = field.shape
+        exchanged = list(range(field.kernel.n if not field.collaborative else 2 * field.kernel.n))
+        private = [c for c in range(dim) if c not in exchanged]
+        readers = [{j} for j in range(N)]  # readers[j]: agents whose rows read agent j's output
+        for i, row in enumerate(field.wiring.rows):
+            for j, _ in row:
+                readers[j - 1].add(i)
+        colour = np.full(N, -1)
+        for j in range(N):  # greedy: j and j' conflict when some agent reads both
+            taken = {colour[m] for i in readers[j] for m in self._inputs(field, i)
+                     if colour[m] >= 0}
+            colour[j] = next(c for c in range(N + 1) if c not in taken)
+        self.groups = [[c * N + j for j in range(N)] for c in private]
+        for c in exchanged:
+            for value in range(int(colour.max()) + 1):
+                self.groups.append([c * N + j for j in np.flatnonzero(colour == value)])
+        self.pattern = field.sparsity().tocsc()
+        self.evaluations = 0
+
+    @staticmethod
+    def _inputs(field, i):
+        return [i] + [j - 1 for j, _ in field.wiring.rows[i]]
+
+    def __call__(self, fun, t, y, f0=None):
+        f0 = fun(t, y) if f0 is None else f0
+        pattern = self.pattern
+        data = np.zeros(pattern.nnz)
+        for group in self.groups:
+            group = np.asarray(group)
+            h = 1.4901161193847656e-08 * np.maximum(1.0, np.abs(y[group]))
+            bumped = y.copy()
+            bumped[group] += h
+            h = bumped[group] - y[group]  # the step actually taken
+            df = fun(t, bumped) - f0
+            self.evaluations += 1
+            for col, step in zip(group, h, strict=True):
+                lo, hi = pattern.indptr[col], pattern.indptr[col + 1]
+                data[lo:hi] = df[pattern.indices[lo:hi]] / step
+        return sparse.csc_matrix((data, pattern.indices, pattern.indptr), shape=pattern.shape)
+
+
+def _spectral_radius(fun, t, y, f0, iterations: int = 12) -> float:
+    """|lambda|max of the Jacobian at y, by power iteration on finite-difference products."""
+    rng = np.random.default_rng(0)
+    v = rng.standard_normal(y.size)
+    v /= np.linalg.norm(v)
+    scale = 1e-7 * max(1.0, float(np.linalg.norm(y)))
+    radius = 0.0
+    for _ in range(iterations):
+        Jv = (fun(t, y + scale * v) - f0) / scale
+        radius = float(np.linalg.norm(Jv))
+        if not radius > 0 or not math.isfinite(radius):
+            return 0.0
+        v = Jv / radius
+    return radius
+
+
+class _Lazy:
+    """A step's dense output, built only if a sample falls inside the step."""
+
+    def __init__(self, solver):
+        self.solver, self.dense = solver, None
+
+    def __call__(self, t):
+        if self.dense is None:
+            self.dense = self.solver.dense_output()
+        return self.dense(t)
+
+
+class _Integrator:
+    """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
+
+    def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True):
+        self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
+        self.locate = locate
+        self.modes = field.natural_modes(y0.reshape(field.shape)) if locate else None
+        self.method = "DOP853" if method == "auto" else method
+        self.auto = method == "auto"
+        self.cuts = []  # the last SWITCH_WINDOW steps: did each end at a switch?
+        self.method_steps = {}
+        self.switches = 0
+        self.steps = 0
+        self.rejected_switch_checks = 0
+        self.switched_at = None
+        self._jacobian = None
+        self._last_jac = None
+        self._reuse = False
+        self.jacobians = 0
+        self._since_check = 0
+        self._start(t0, y0, None)
+
+    def fun(self, t, y):
+        return self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
+
+    def _jac(self, t, y):
+        """Radau's Jacobian: after a restart at a mode switch the last one is reused (one
+        agent's branch changed; Radau re-evaluates it anyway if its Newton iteration stalls)."""
+        if self._reuse and self._last_jac is not None:
+            self._reuse = False
+            return self._last_jac
+        self._last_jac = self._jacobian(self.fun, t, y)
+        self.jacobians += 1
+        return self._last_jac
+
+    def _start(self, t0, y0, first_step, reuse_jacobian=False):
+        options = {}
+        if self.method == "Radau":
+            if self._jacobian is None:
+                self._jacobian = SparseJacobian(self.field)
+            self._reuse = reuse_jacobian
+            options["jac"] = self._jac
+        if first_step is not None:
+            first_step = min(first_step, self.horizon - t0)
+        self.solver = _SOLVERS[self.method](
+            self.fun, t0, y0, self.horizon, rtol=self.rtol, atol=self.atol,
+            first_step=first_step, **options,
+        )
+
+    def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
+        """The first time in (t_old, t_new] at which agent's law leaves mode ``old``."""
+        thresholds = self.field.thresholds[law]
+        theta = thresholds[old] if new > old else thresholds[old - 1]
+        shape = self.field.shape
+
+        def gap(t):
+            Z = dense(t).reshape(shape)
+            return float(self.field.switching_of(Z, [agent])[law][0] - theta)
+
+        g_old, g_new = gap(t_old), gap(t_new)
+        if g_old == 0.0 or g_new == 0.0 or (g_old > 0) == (g_new > 0):
+            return t_new  # grazing or exactly on a threshold: switch at the end of the step
+        return brentq(gap, t_old, t_new, xtol=1e-14 * max(1.0, abs(t_new)), rtol=1e-15)
+
+    def step(self):
+        """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
+        solver = self.solver
+        message = solver.step()
+        if solver.status == "failed":
+            return solver.t, solver.y, None, message
+        self.steps += 1
+        self.method_steps[self.method] = self.method_steps.get(self.method, 0) + 1
+        t_old, t_new, y_new = solver.t_old, solver.t, solver.y
+        if not self.locate:
+            self._maybe_go_stiff(t_new, y_new)
+            return t_new, y_new, _Lazy(solver), None
+        shape = self.field.shape
+        natural = self.field.natural_modes(y_new.reshape(shape))
+        changed = [(law, int(i)) for law in natural
+                   for i in np.flatnonzero(natural[law] != self.modes[law])]
+        self.cuts = (self.cuts + [bool(changed)])[-SWITCH_WINDOW:]
+        if not changed:
+            dense = _Lazy(solver)
+            self._maybe_go_stiff(t_new, y_new)
+            return t_new, y_new, dense, None
+        if self.auto and self.method != "Radau" and len(self.cuts) == SWITCH_WINDOW:
+            # switches, not accuracy, set the step: the cheaper stages of RK45 (order 5, free
+            # dense output) beat DOP853's (order 8, 12 stages + 3 for its dense output)
+            self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
+        dense = solver.dense_output()
+        first = None
+        for law, i in changed:
+            old, new = int(self.modes[law][i]), int(natural[law][i])
+            t_cross = self._crossing(dense, t_old, t_new, i, law, old, new)
+            if first is None or t_cross < first[0]:
+                first = (t_cross, law, i, old + (1 if new > old else -1))
+        t_cross, law, i, mode = first
+        if t_cross <= t_old:
+            t_cross = t_new
+        y_cross = y_new if t_cross == t_new else dense(t_cross)
+        self.modes = {name: value.copy() for name, value in self.modes.items()}
+        self.modes[law][i] = mode
+        self.switches += 1
+        if t_cross < self.horizon:
+            self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
+        return t_cross, y_cross, dense, None
+
+    def _maybe_go_stiff(self, t, y):
+        if not self.auto or self.method == "Radau":
+            return
+        self._since_check += 1
+        if self._since_check < STIFF_CHECK_EVERY:
+            return
+        self._since_check = 0
+        h = self.solver.step_size
+        radius = _spectral_radius(self.fun, t, y, self.fun(t, y))
+        if h * radius > 0.5 * STABILITY[self.method]:
+            self.method = "Radau"
+            self.switched_at = t
+            if t < self.horizon:
+                self._start(t, y, h)
 
 
 def run_continuous(
@@ -26,93 +514,118 @@ def run_continuous(
     t_final: float | None = None,
     rtol: float = RTOL,
     atol: float = ATOL,
+    method: str = "auto",
+    switching: str = "located",
+    p_alpha: str = "table",
+    blas: bool = True,
     keep_trajectory=True,
     progress=None,
+    on_time=None,
     interrupt=None,
 ) -> RunResult:
-    """Integrate the coupled closed loop with solve_ivp (DOP853) and summarize on the t_k grid.
+    """Integrate the coupled closed loop and summarize it on the t_k grid.
 
-    Parameters are those of ``run_lockstep``; ``rtol``/``atol`` are solve_ivp's tolerances.
-    Once ``interrupt`` is set, a terminal event ends the integration after the current step,
-    and the samples reached are summarized (``failure``: RunInterrupted).
+    Parameters are those of ``run_lockstep``, plus:
+
+    rtol, atol : float
+        The integrator's tolerances.
+    method : "auto", "DOP853", "RK45" or "Radau"
+        auto (default): DOP853, or RK45 while switches set the step, until the step is
+        limited by stability, then Radau.
+    switching : "located" or "stepped"
+        located (default): modes frozen over a step, every switch located (module docstring);
+        stepped: the kernel's field as is, switches left to the step-size control.
+    p_alpha : "table" or "exact"
+        table (default): ``PAlphaTable``; exact: Newton-Kleinman at alpha(t) in every call.
+    blas : bool
+        True (default): the kernel's linear maps as BLAS products and the neighbour sums as a
+        sparse product (``blas_kernel``): the same field up to rounding, ~3x cheaper.
+        ``method="DOP853", switching="stepped", p_alpha="exact", blas=False`` is the
+        engine's first version, which ``scripts/bench_continuous`` compares against.
+    on_time : callable, optional
+        ``on_time(t, horizon, wall_seconds)`` after every integrator step (the sim time
+        reached), for progress displays.
+    interrupt : object with ``is_set()``, optional
+        Once set, the integration ends after the current step, and the samples reached are
+        summarized (``failure``: RunInterrupted).
     """
+    if method not in METHODS:
+        raise ValueError(f"method: expected one of {', '.join(METHODS)}, found {method!r}")
     run = RunSetup.build(scenario, design, t_final)
     sim, dt, steps, horizon = run.sim, run.dt, run.steps, run.horizon
-    wiring, disturbance, kernel, state0 = run.wiring, run.disturbance, run.kernel, run.state0
+    kernel, state0 = run.kernel, run.state0
     shape = state0.Z.shape
-    collaborative = design.kind == "collaborative"
-    cache = {"state": state0}
+    if switching not in ("located", "stepped") or p_alpha not in ("table", "exact"):
+        raise ValueError(f"switching/p_alpha: unknown {switching!r}/{p_alpha!r}")
+    field = NetworkField(kernel, run.wiring, run.disturbance, shape, p_alpha, state0,
+                         blas=blas)
     start = time.perf_counter()
-
-    def live(vector) -> AgentState:
-        state = AgentState(vector.reshape(shape), cache["state"].extra)
-        if collaborative:  # K at alpha(t) itself, warm-started from the last P_alpha
-            state = kernel.with_gain_at(state, state.Z[kernel.alpha_row])
-            cache["state"] = state
-        return state
-
-    def rhs(t, vector):
-        state = live(vector)
-        sums = wiring.sums(kernel.outputs(state))
-        rates = kernel.derivatives(state, wiring.degree, sums, disturbance.sample_all(t))
-        if progress is not None:
-            progress(min(int(t / dt), steps), steps, time.perf_counter() - start)
-        return rates.ravel()
-
-    noticed = {}
-
-    def interrupted(t, _vector):  # > 0 until the flag is seen, then a root at that t
-        if interrupt is None or not interrupt.is_set():
-            return 1.0
-        noticed.setdefault("t", t)
-        return noticed["t"] - t - 1e-12
-
-    interrupted.terminal, interrupted.direction = True, -1
-    t_eval = np.array([step_time(k, dt) for k in range(steps + 1)])
-    t_eval[-1] = min(t_eval[-1], horizon)
-    solution = solve_ivp(
-        rhs,
-        (0.0, horizon),
-        state0.Z.ravel().copy(),
-        method="DOP853",
-        t_eval=t_eval,
-        rtol=rtol,
-        atol=atol,
-        max_step=max(dt, 1e-3),
-        events=None if interrupt is None else interrupted,
-    )
     acc = run.accumulator
     trajectory = Trajectory() if keep_trajectory else None
+    grid = np.array([step_time(k, dt) for k in range(steps + 1)])
+    grid[-1] = min(grid[-1], horizon)
     failure = None
     last = state0
-    for k in range(solution.y.shape[1]):
-        state = AgentState(solution.y[:, k].reshape(shape), state0.extra)
+
+    def sample(k, Z) -> bool:
+        nonlocal failure, last
+        state = field.state(Z)
         bad = kernel.divergence(state, sim.divergence_bound)
         if bad is not None:
-            failure = DivergenceError(
-                bad[0] + 1, float(solution.t[k]), bad[1], "the continuous engine diverged too"
-            )
-            break
+            failure = DivergenceError(bad[0] + 1, float(grid[k]), bad[1],
+                                      "the continuous engine diverged too")
+            return False
         outputs = kernel.outputs(state)
-        telemetry = kernel.telemetry(state, wiring.degree, wiring.sums(outputs))
+        telemetry = kernel.telemetry(state, run.wiring.degree, run.wiring.sums(outputs))
         acc.update(k, telemetry)
         if trajectory is not None:
-            trajectory.add(float(solution.t[k]), outputs, telemetry)
-        last = state
-    if failure is None and solution.status == 1:  # the interrupt event ended it
-        failure = RunInterrupted(f"at t = {float(solution.t[-1]) if solution.t.size else 0.0:.6g}"
-                                 f" s reached (of {horizon:g} s)")
-    if failure is None and not solution.success:
-        failure = DivergenceError(
-            0,
-            float(solution.t[-1]) if solution.t.size else 0.0,
-            f"solve_ivp failed ({solution.message})",
-            "try the lockstep engine",
-        )
+            trajectory.add(float(grid[k]), outputs, telemetry)
+        last = AgentState(Z, state0.extra)
+        return True
+
+    y0 = state0.Z.ravel().copy()
+    next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
+    integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
+                             locate=switching == "located")
+    t = 0.0
+    while failure is None and next_k <= steps:
+        t_end, y_end, dense, message = integrator.step()
+        if message is not None:
+            failure = DivergenceError(0, float(t_end), f"the integrator failed ({message})",
+                                      "try the lockstep engine")
+            break
+        while next_k <= steps and (grid[next_k] <= t_end or next_k == steps and
+                                   t_end >= horizon):
+            Z = y_end if grid[next_k] >= t_end else dense(grid[next_k])
+            if not sample(next_k, np.asarray(Z).reshape(shape).copy()):
+                break
+            next_k += 1
+            if progress is not None:
+                progress(next_k - 1, steps, time.perf_counter() - start)
+        if not np.all(np.isfinite(y_end)) or np.max(np.abs(y_end)) > sim.divergence_bound:
+            if failure is None:
+                state = field.state(y_end.reshape(shape))
+                bad = kernel.divergence(state, sim.divergence_bound) or (0, "state")
+                failure = DivergenceError(bad[0] + 1, float(t_end), bad[1],
+                                          "the continuous engine diverged too")
+            break
+        t = t_end
+        if on_time is not None:
+            on_time(t, horizon, time.perf_counter() - start)
+        if interrupt is not None and interrupt.is_set() and next_k <= steps:
+            failure = RunInterrupted(f"at t = {t:.6g} s reached (of {horizon:g} s)")
+            break
     wall = time.perf_counter() - start
-    summary = acc.summary(
-        rho_final=kernel.rho(last), alpha_final=kernel.alpha(last), t_final=horizon, wall_s=wall
-    )
+    summary = acc.summary(rho_final=kernel.rho(last),
+                          alpha_final=kernel.alpha(last), t_final=horizon, wall_s=wall)
     summary["engine"] = "continuous"
-    summary["rhs_evaluations"] = int(solution.nfev)
+    summary["method"] = integrator.method
+    summary["method_steps"] = dict(integrator.method_steps)
+    summary["stiff_from"] = integrator.switched_at
+    summary["rhs_evaluations"] = int(field.evaluations)
+    summary["integrator_steps"] = int(integrator.steps)
+    summary["mode_switches"] = int(integrator.switches)
+    summary["jacobians"] = int(integrator.jacobians)
+    if field.table is not None:
+        summary["p_alpha_nodes"] = int(field.table.u.size)
     return RunResult(summary, trajectory, last, failure)

@@ -18,7 +18,9 @@ from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
 from deltasync_ros.scenario import horizon_steps
 
-DIVERGENCE_HINT = "try a smaller simulation.dt or more simulation.substeps"
+DIVERGENCE_HINT = ("the held samples at this dt may be unstable for the gains reached: try a "
+                   "smaller simulation.dt, or --engine continuous for the continuous-time "
+                   "reference")
 
 
 @dataclass

@@ -11,6 +11,7 @@ import math
 import numpy as np
 
 TAIL_FRACTION = 0.2
+GAINS_SETTLED_FRACTION = 0.01  # gains_settled: no gain moved more than 1 % over the tail
 
 
 def tail_start_index(steps: int) -> int:
@@ -31,6 +32,11 @@ class SummaryAccumulator:
     agent stays within delta until the end of the run (null if the last sample violates it, or
     if there was no sample). A run that stopped before the last 20 % of its horizon has no tail:
     the tail maxima are null and the verdict ``coherent`` is false.
+
+    ``gains_settled``: over the tail samples, no adaptive gain g (rho_i, and alpha_i when
+    collaborative) moved by more than GAINS_SETTLED_FRACTION of its final value:
+    max_tail g - min_tail g <= 0.01 |g(t_end)| for every agent and gain (null without a tail).
+    ``gains_tail_change`` is the largest such relative move, (max - min) / |g(t_end)|.
     """
 
     def __init__(
@@ -45,6 +51,7 @@ class SummaryAccumulator:
         self.samples = 0
         self.tail_samples = 0
         self.last_k = -1
+        self.gain_range = {}  # gain name -> (min over the tail, max over the tail, last), (k,)
 
     def update(self, k: int, telemetry: dict) -> None:
         """Add sample k, given the telemetry of all N agents at t_k."""
@@ -59,6 +66,12 @@ class SummaryAccumulator:
         if k >= self.tail_start:
             self.max_zeta_tail = max(self.max_zeta_tail, worst)
             self.tail_samples += 1
+            for name in ("rho", "alpha"):
+                if telemetry.get(name) is None:
+                    continue
+                value = np.asarray(telemetry[name], float)
+                low, high, _ = self.gain_range.get(name, (value, value, value))
+                self.gain_range[name] = (np.minimum(low, value), np.maximum(high, value), value)
         if violated:
             self.last_violation = k
         self.samples += 1
@@ -79,6 +92,7 @@ class SummaryAccumulator:
         if self.protocol == "collaborative":
             tail_ok = tail_ok and self.max_czeta_tail <= self.delta
         steps_done = max(self.last_k, 0)
+        change = self.gains_tail_change() if has_tail else None
         return {
             "N": self.n_agents,
             "protocol": self.protocol,
@@ -97,4 +111,59 @@ class SummaryAccumulator:
             "wall_s": wall_s,
             "steps_per_s": (steps_done / wall_s) if wall_s > 0 else None,
             "coherent": bool(tail_ok and coherent_after is not None),
+            "gains_settled": None if change is None else bool(change <= GAINS_SETTLED_FRACTION),
+            "gains_tail_change": change,
         }
+
+    def gains_tail_change(self) -> float | None:
+        """max over agents and gains of (max_tail g - min_tail g) / |g(t_end)| (0 if g is 0)."""
+        if not self.gain_range:
+            return None
+        worst = 0.0
+        for low, high, last in self.gain_range.values():
+            moved = high - low
+            scale = np.abs(last)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                relative = np.where(moved > 0, moved / np.where(scale > 0, scale, 1.0), 0.0)
+            relative = np.where((moved > 0) & ~(scale > 0), np.inf, relative)
+            worst = max(worst, float(np.max(relative)) if relative.size else 0.0)
+        return worst
+
+
+DT_CHECK_TOLERANCE = 0.01  # --check-dt: every final gain within 1 % at dt / 2
+
+
+def _relative_changes(a, b) -> list:
+    """|a_i - b_i| / max(|a_i|, |b_i|) per agent (0 where both are 0)."""
+    out = []
+    for x, y in zip(a or [], b or [], strict=False):
+        if x is None or y is None:
+            out.append(math.inf)
+            continue
+        scale = max(abs(x), abs(y))
+        out.append(abs(x - y) / scale if scale > 0 else 0.0)
+    return out
+
+
+def compare_dt(summary: dict, half: dict, *, dt_half: float, failure=None,
+               half_failure=None) -> dict:
+    """The ``dt_check`` object: is the run at dt the same as the one at dt / 2?
+
+    dt-converged means: both runs completed, the verdict ``coherent`` is the same, and every
+    rho_final (and alpha_final) of the run at dt is within DT_CHECK_TOLERANCE (relative) of
+    the run at dt / 2.
+    """
+    changes = _relative_changes(summary.get("rho_final"), half.get("rho_final"))
+    changes += _relative_changes(summary.get("alpha_final"), half.get("alpha_final"))
+    worst = max(changes) if changes else 0.0
+    verdict_same = bool(summary.get("coherent")) == bool(half.get("coherent"))
+    completed = failure is None and half_failure is None
+    return {
+        "dt": dt_half,
+        "coherent": bool(half.get("coherent")),
+        "verdict_unchanged": verdict_same,
+        "max_gain_change": worst if math.isfinite(worst) else None,
+        "tolerance": DT_CHECK_TOLERANCE,
+        "failure": None if half_failure is None else str(half_failure),
+        "converged": bool(completed and verdict_same and worst <= DT_CHECK_TOLERANCE),
+    }
