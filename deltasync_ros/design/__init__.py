@@ -11,7 +11,7 @@ from deltasync_ros.design.noncollaborative import (
     NoncollaborativeDesign,
     synthesize_noncollaborative,
 )
-from deltasync_ros.errors import DesignError
+from deltasync_ros.errors import DesignError, InputError
 from deltasync_ros.inputs import one_line
 
 
@@ -53,6 +53,8 @@ def synthesize(model, protocol):
                 f"protocol: the {protocol.kind} synthesis fails numerically for this model and "
                 f"these parameters ({type(exc).__name__}: {one_line(exc, 120)})"
             ) from None
+        except InputError:  # our own refusals (an assumption, an override) stay as they are
+            raise
         except ValueError as exc:  # scipy refuses matrices that became non-finite
             if "inf" not in str(exc) and "NaN" not in str(exc):
                 raise
