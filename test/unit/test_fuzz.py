@@ -25,7 +25,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 _COMMON = dict(deadline=None, suppress_health_check=list(HealthCheck), derandomize=False)
-settings.register_profile("fuzz-ci", max_examples=12, database=None, **_COMMON)
+settings.register_profile("fuzz-ci", max_examples=25, database=None, **_COMMON)
 settings.register_profile("fuzz-long", max_examples=2000, **_COMMON)
 PROFILE = settings.get_profile(os.environ.get("DELTASYNC_FUZZ_PROFILE", "fuzz-ci"))
 if os.environ.get("DELTASYNC_FUZZ_EXAMPLES"):  # e.g. scripts/fuzz with a budget of its own
