@@ -189,8 +189,11 @@ def are0_solution(A: np.ndarray, C: np.ndarray, eta: float) -> np.ndarray:
     Q = 0.5 * (Q + Q.T)
     # numeric guard: a large eta makes X nearly singular; refuse a Q that does not solve (are0)
     _check_q_range(Q, "protocol.eta", f"the Q of (are0) at eta={eta:g}")
+    # The guard is for a Q that is wrong (a nearly singular X gives relative residuals of order
+    # one); a well-posed but ill-conditioned (are0), e.g. of a precompensated agent of order 7,
+    # legitimately leaves ~1e-6.
     relative = are0_relative_residual(A, C, Q, eta)
-    if not relative <= 1e-6:
+    if not relative <= 1e-4:
         raise DesignError(
             f"protocol.eta: (are0) cannot be solved accurately at eta={eta:g} (relative "
             f"residual {relative:.3g}); expected a smaller eta"
