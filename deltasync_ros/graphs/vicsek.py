@@ -1,39 +1,7 @@
 """Vicsek fractal communication graphs (trees), directed away from the centre or undirected.
 
-The paper simulates Vicsek graphs with N = 5, 25 and 121 agents; its figure is lost, so the
-construction used here is spelled out below and in :func:`vicsek_graph`.
-
-Construction
-------------
-Generation 0 is a single node at the origin. Generation g+1 takes 5 copies of generation g: a
-centre copy and 4 outer copies shifted along (+1, 0), (0, +1), (-1, 0), (0, -1) (in this
-order). Each outer copy is attached to the centre copy at its *facing corners*: the node of the
-centre copy that lies furthest towards the outer copy, and the node of the outer copy that lies
-nearest to the centre copy (both are unique arm tips). Two attachment rules exist:
-
-* **edge** (the standard Vicsek tree): the outer copies are shifted by ``2 r + 1`` where ``r``
-  is the radius of generation g (the shift is 3^g, as in the classical Vicsek cross) and ONE
-  edge joins the two facing corners. Generation 1 is the 5-node star (centre + 4 arms at
-  (+-1, 0), (0, +-1)); generation g has 5^g nodes: 5, 25, 125, ...
-* **glued**: the outer copies are shifted by ``2 r`` so that the facing corners land on the
-  same point, and those two nodes are IDENTIFIED (merged) instead of joined. The last step
-  then loses 4 nodes: 5 * 25 - 4 = 121.
-
-The paper's N = 121 is not a power of 5; 121 = 5 * 25 - 4 is exactly the node count of a
-third generation built by gluing the four outer copies of the 25-node tree onto the centre copy.
-We therefore build n = 5^g with g edge steps, and n = 5^g - 4 (g >= 2: 21, 121, 621, ...) with
-g - 1 edge steps followed by one glued step. Both rules keep the graph a tree (the union of
-trees sharing one node, or joined by one edge, is a tree): 121 nodes and 120 undirected edges.
-
-Labels and directions
----------------------
-Nodes are labelled 1..N in breadth-first order from the global centre (the root, label 1),
-visiting neighbours in construction order, so the labelling is deterministic. Every node keeps
-its integer lattice position as the float pair node attribute ``"pos"`` (root at (0, 0)).
-With ``directed=True`` every tree edge is oriented from the BFS parent to the child, i.e. AWAY
-from the root: agent 1 has a directed path to every agent (a directed spanning tree rooted at
-1, each other agent has exactly one in-neighbour, its parent). With ``directed=False`` every
-tree edge is present both ways. All weights are 1.
+n = 5^g by edge steps, and the paper's N = 121 = 5 * 25 - 4 by a final glued step; labels are
+breadth-first from the centre. The construction is spelled out in docs/algorithms.md.
 """
 
 from __future__ import annotations

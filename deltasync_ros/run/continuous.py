@@ -1,32 +1,8 @@
 """The continuous-time engine: the fully coupled network as one ODE, the accuracy reference.
 
-It integrates the paper's protocols exactly as written: neighbour signals are live (not held),
-and P_alpha follows alpha(t). The right-hand side is the kernel's own field (the same code as
-the lock-step engine), and the solution is sampled on the t_k grid through the integrator's
-dense output.
-
-Three things make it usable at N = 1000 (README, Engines):
-
-- **Switching is located, not stepped over.** The adaptation laws switch: rho_i' is
-  |B~^T P xi_hat_i|^2 only while xi_hat_i^T P xi_hat_i >= d (protocol), and likewise rho_i' and
-  alpha_i' of (protocol2.2)-(protocol2.3). Every switch is a jump in a derivative, which an
-  error-controlled integrator can only cross with a cascade of rejected, tiny steps, and with
-  N agents switching independently the whole network pays that N times. Here each agent's
-  *mode* (which branch of its laws is active) is frozen over a step, so the field is smooth.
-  After every step the modes are re-evaluated; where one changed, the crossing time is located
-  on the dense output (brentq), the step is cut there, that agent switches, and the integrator
-  restarts from the crossing (a one-step method restarts at no cost).
-- **P_alpha is a table, not a CARE per call.** P_alpha of (are) depends on the scalar alpha
-  only (A, B, C and eps are the same for every agent), so ``PAlphaTable`` interpolates it in
-  u = log alpha by cubic Hermite polynomials through exact nodes, with the exact derivative
-  dP/dalpha from the derivative of (are). Nodes are refined until the interpolant matches the
-  exact P_alpha to 1e-10 (relative) at every interval's midpoint.
-- **Stiff when it must be.** Large rho_i make the closed loop stiff. ``method="auto"`` starts
-  with DOP853 and switches to the implicit Radau IIA method (scipy, with the graph-structured
-  Jacobian sparsity) once the explicit step is limited by stability: every few hundred steps
-  it estimates the Jacobian's spectral radius r by power iteration (finite differences of the
-  field) and switches for good when h r exceeds DOP853's stability bound. Gains never
-  decrease, so neither does the stiffness.
+Live neighbour signals and P_alpha(t), the kernel's own field, sampled on the t_k grid. Switches
+of the adaptation laws are located, P_alpha is a shared table in log alpha, and the method turns
+implicit (Radau, sparse Jacobian) when stability limits the step: see docs/algorithms.md.
 """
 
 from __future__ import annotations
