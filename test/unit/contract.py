@@ -22,6 +22,15 @@ from deltasync_ros.cli.main import main
 TIME_LIMIT_S = 60.0  # one CLI call, in-process, on a loaded 2-core machine
 MEMORY_LIMIT_BYTES = 3 << 30  # peak resident size of the test process
 MAX_LINE = 1000
+# the paper's two example agents: example 1 (noncollaborative), example 2 (collaborative)
+EXAMPLE1_MODEL = {
+    "A": [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]],
+    "B": [[0], [1], [0], [1]],
+    "C": [[1, 0, 0, 0], [0, 1, 0, 0]],
+    "E": [[0], [1], [0], [1]],
+}
+EXAMPLE2_MODEL = {"A": [[-1, 1, 0], [0, -2, 1], [0, 0, -3]], "B": [[1], [1], [1]],
+                  "C": [[1, 0, 1]], "E": [[1], [0], [1]]}
 ERROR_LINE = re.compile(r"^deltasync( [a-z]+)?: (error|run failed|internal error|interrupted)")
 
 

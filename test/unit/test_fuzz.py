@@ -20,7 +20,15 @@ import shutil
 
 import pytest
 import yaml
-from contract import check_contract, forge_metadata, metadata_entries, records, run_cli
+from contract import (
+    EXAMPLE1_MODEL,
+    EXAMPLE2_MODEL,
+    check_contract,
+    forge_metadata,
+    metadata_entries,
+    records,
+    run_cli,
+)
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -38,24 +46,14 @@ def fuzz_settings(share: float = 1.0):
 
 
 NONCOLLAB = {
-    "model": {
-        "A": [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]],
-        "B": [[0], [1], [0], [1]],
-        "C": [[1, 0, 0, 0], [0, 1, 0, 0]],
-        "E": [[0], [1], [0], [1]],
-    },
+    "model": copy.deepcopy(EXAMPLE1_MODEL),
     "protocol": {"kind": "noncollaborative", "d": 0.5},
     "graph": {"kind": "vicsek", "n": 5, "directed": True},
     "disturbance": {"kind": "chirp"},
     "simulation": {"t_final": 1.0, "dt": 0.01, "seed": 1},
 }
 COLLAB = {
-    "model": {
-        "A": [[-1, 1, 0], [0, -2, 1], [0, 0, -3]],
-        "B": [[1], [1], [1]],
-        "C": [[1, 0, 1]],
-        "E": [[1], [0], [1]],
-    },
+    "model": copy.deepcopy(EXAMPLE2_MODEL),
     "protocol": {"kind": "collaborative", "d": 0.5},
     "graph": {"kind": "circulant", "n": 5, "offsets": [1, 2]},
     "disturbance": {"kind": "sinusoid", "amplitude": 1.0, "frequency": 2.0},

@@ -7,6 +7,7 @@ possible; the signals, devices and FIFOs run in a subprocess.
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import signal
@@ -16,23 +17,17 @@ import time
 
 import pytest
 import yaml
-from contract import check_contract, run_cli
+from contract import EXAMPLE1_MODEL, EXAMPLE2_MODEL, check_contract, run_cli
 
 NONCOLLAB = {
-    "model": {
-        "A": [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]],
-        "B": [[0], [1], [0], [1]],
-        "C": [[1, 0, 0, 0], [0, 1, 0, 0]],
-        "E": [[0], [1], [0], [1]],
-    },
+    "model": copy.deepcopy(EXAMPLE1_MODEL),
     "protocol": {"kind": "noncollaborative", "d": 0.5},
     "graph": {"kind": "vicsek", "n": 5, "directed": True},
     "disturbance": {"kind": "chirp"},
     "simulation": {"t_final": 0.05, "dt": 0.01, "seed": 1},
 }
 COLLAB = {
-    "model": {"A": [[-1, 1, 0], [0, -2, 1], [0, 0, -3]], "B": [[1], [1], [1]],
-              "C": [[1, 0, 1]], "E": [[1], [0], [1]]},
+    "model": copy.deepcopy(EXAMPLE2_MODEL),
     "protocol": {"kind": "collaborative", "d": 0.5},
     "graph": {"kind": "vicsek", "n": 5, "directed": True},
     "disturbance": {"kind": "chirp"},
