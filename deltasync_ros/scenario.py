@@ -31,7 +31,8 @@ from deltasync_ros.inputs import (
 )
 
 PROTOCOL_KINDS = ("noncollaborative", "collaborative")
-TOP_LEVEL_KEYS = ("name", "description", "model", "protocol", "graph", "disturbance", "simulation")
+TOP_LEVEL_KEYS = ("name", "description", "model", "protocol", "graph", "disturbance", "simulation",
+                  "network")
 REQUIRED_SECTIONS = ("model", "protocol", "graph", "disturbance")
 MODEL_KEYS = ("A", "B", "C", "E")
 PROTOCOL_KEYS = {
@@ -279,6 +280,7 @@ class Scenario:
     source: str | None = None
     text: str = field(default="", repr=False)
     base_dir: str | None = None
+    network: Any = None  # deltasync_ros.network.NetworkSpec, or None (an ideal network)
 
     def initial_states(self) -> np.ndarray:
         """x_i(0) for i = 1..N, shape (N, n): the given x0, else N(0, I) from simulation.seed."""
@@ -395,7 +397,7 @@ def _parse_precompensator(value: Any, m: int):
     return (A_p, B_p, C_p)
 
 
-def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:
+def _parse_graph(section: Any) -> tuple[MappingProxyType, int, Any]:
     from deltasync_ros.graphs import build_graph
 
     section = _mapping(section, "graph")
@@ -416,7 +418,7 @@ def _parse_graph(section: Any) -> tuple[MappingProxyType, int]:
         raise ScenarioError(
             message if message.startswith("graph") else f"graph: {message}"
         ) from None
-    return MappingProxyType(dict(section)), graph.number_of_nodes()
+    return MappingProxyType(dict(section)), graph.number_of_nodes(), graph
 
 
 def graph_bytes(nodes: int, edges: int) -> int:
@@ -520,9 +522,15 @@ def parse_scenario(
         raise _fail("description", "a string", data["description"])
     model = _parse_model(data["model"])
     protocol = _parse_protocol(data["protocol"], model)
-    graph, n_agents = _parse_graph(data["graph"])
+    graph, n_agents, built = _parse_graph(data["graph"])
     disturbance = _parse_disturbance(data["disturbance"], n_agents, model.q, base_dir)
     simulation = _parse_simulation(data.get("simulation"), n_agents, model.n)
+    network = None
+    if "network" in data:
+        from deltasync_ros.network import parse_network
+
+        network = parse_network(data["network"] if data["network"] is not None else {},
+                                graph=built, dt=simulation.dt, seed=simulation.seed)
     return Scenario(
         name=name,
         model=model,
@@ -534,6 +542,7 @@ def parse_scenario(
         source=source,
         text=text,
         base_dir=base_dir,
+        network=network,
     )
 
 

@@ -110,6 +110,11 @@ def validate_metadata(metadata: dict) -> None:
             if not 1 <= value <= MAX_MODEL_ORDER:
                 raise InputError(f"the 'deltasync' metadata says {key} = {value}; expected "
                                  f"1..{MAX_MODEL_ORDER}")
+    if "network_slots" in metadata:
+        slots = _number(metadata, "network_slots", int)
+        if not 1 <= slots <= n_agents:
+            raise InputError(f"the 'deltasync' metadata says network_slots = {slots}; expected "
+                             f"1..N = {n_agents}")
     if "substeps" in metadata:
         substeps = _number(metadata, "substeps", int)
         if not 1 <= substeps <= MAX_SUBSTEPS:

@@ -16,14 +16,18 @@ ROSBAG2_METADATA_NAME = "rosbag2"  # {"ROS_DISTRO": ...}, as rosbag2's MCAP plug
 SCENARIO_ATTACHMENT = "scenario.yaml"
 DESIGN_ATTACHMENT = "design.json"
 
-SAMPLE_VECTORS = ("y", "xhat", "zeta", "xp")  # JointState at every t_k
+SAMPLE_VECTORS = ("y", "xhat", "zeta", "xp", "zeta_used", "sample_age", "lost")  # JointState
+# at every t_k
 SAMPLE_SCALARS = ("zeta_norm", "rho", "alpha", "czeta_tilde_norm")  # Float64 at every t_k
 STEP_VECTORS = ("w",)  # JointState once per step k < steps
 COLLABORATIVE_ONLY = ("xhat", "alpha", "czeta_tilde_norm", "xp")
 PRECOMPENSATOR_ONLY = ("xp",)  # the state x_p of Theorem 2a's precompensator, when there is one
+# with a network section (deltasync_ros.network): what each agent used, and the loss pattern
+NETWORK_ONLY = ("zeta_used", "sample_age", "lost")
 SIGNAL_SOURCE = {"y": "outputs", "xhat": "outputs", "zeta": "telemetry", "zeta_norm": "telemetry",
                  "rho": "telemetry", "alpha": "telemetry", "czeta_tilde_norm": "telemetry",
-                 "xp": "telemetry"}
+                 "xp": "telemetry", "zeta_used": "telemetry", "sample_age": "telemetry",
+                 "lost": "telemetry"}
 assert set(SAMPLE_VECTORS + STEP_VECTORS) == set(T.RECORDED_VECTORS)
 assert set(SAMPLE_SCALARS) == set(T.RECORDED_SCALARS)
 
@@ -40,10 +44,11 @@ class BagLayout:
     nodes_per_step: int
     dt: float
     n_p: int = 0  # precompensator states (Theorem 2a); n includes them
+    network_slots: int = 0  # with a network section: the graph's largest in-degree, else 0
 
     @property
     def signals(self) -> tuple:
-        return recorded_signals(self.protocol, self.n_p)
+        return recorded_signals(self.protocol, self.n_p, self.network_slots)
 
     @classmethod
     def for_run(cls, scenario, design) -> BagLayout:
@@ -51,9 +56,15 @@ class BagLayout:
         # design.model: the augmented agent under Theorem 2a's precompensator
         sim, model = scenario.simulation, design.model
         pre = getattr(design, "precompensator", None)  # n_p: the /agent_i/xp topic's width
+        slots = 0
+        if getattr(scenario, "network", None) is not None:
+            from deltasync_ros.network import max_in_degree
+
+            slots = max_in_degree(scenario.build_graph())
         return cls(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
                    n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
-                   dt=float(sim.dt), n_p=0 if pre is None else int(pre.n_p))
+                   dt=float(sim.dt), n_p=0 if pre is None else int(pre.n_p),
+                   network_slots=slots)
 
     def labels(self, signal_name: str) -> list | None:
         if signal_name == "w":
@@ -64,15 +75,22 @@ class BagLayout:
             return T.component_labels("xhat", self.n)
         if signal_name == "xp":
             return T.component_labels("xp", self.n_p)
+        if signal_name == "zeta_used":
+            return T.component_labels("zeta_used", self.p)
+        if signal_name == "sample_age":
+            return T.component_labels("age", self.network_slots)
+        if signal_name == "lost":
+            return T.component_labels("lost", self.network_slots)
         return None
 
 
-def recorded_signals(protocol: str, n_p: int = 0) -> tuple:
+def recorded_signals(protocol: str, n_p: int = 0, network_slots: int = 0) -> tuple:
     """The signals a bag of this protocol records, in topic order."""
     all_signals = SAMPLE_VECTORS + SAMPLE_SCALARS + STEP_VECTORS
     return tuple(s for s in all_signals
                  if (protocol == "collaborative" or s not in COLLABORATIVE_ONLY)
-                 and (n_p > 0 or s not in PRECOMPENSATOR_ONLY))
+                 and (n_p > 0 or s not in PRECOMPENSATOR_ONLY)
+                 and (network_slots > 0 or s not in NETWORK_ONLY))
 
 
 @dataclass

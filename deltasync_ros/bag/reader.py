@@ -38,7 +38,7 @@ from deltasync_ros.wire.cdr import (
 )
 from deltasync_ros.wire.messages import FLOAT64, JOINT_STATE
 
-_EVENTS_MARK = 1000  # chan_signal of the events channel (signals are 0..7)
+_EVENTS_MARK = 1000  # chan_signal of the events channel (signals are 0..10)
 
 
 def _not_ours(path: str, why: str) -> InputError:
@@ -166,14 +166,18 @@ class _Collector:
             n_p = int(metadata.get("n_p", 0))
         except ValueError:
             n_p = 0
-        signals = list(recorded_signals(protocol, n_p))
+        try:
+            slots = int(metadata.get("network_slots", 0))
+        except ValueError:
+            slots = 0
+        signals = list(recorded_signals(protocol, n_p, slots))
         self.signal_names = signals
         self.n_agents = n_agents
         self.expected_labels = {}
         try:
             layout = BagLayout(n_agents, protocol, int(metadata["p"]), int(metadata["n"]),
                                int(metadata["q"]), int(metadata["nodes_per_step"]), self.dt,
-                               n_p)
+                               n_p, slots)
             self.expected_labels = {s: layout.labels(s) for s in signals}
         except (KeyError, ValueError):
             pass

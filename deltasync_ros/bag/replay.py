@@ -50,6 +50,8 @@ def rebuild_summary(bag: Bag) -> dict:
     summary["steps_per_s"] = stored.get("steps_per_s")
     summary["engine"] = meta.get("engine")
     summary["graph"] = _stored_graph_summary(bag)
+    if "lost" in bag.signals:  # a network section: the realized loss pattern
+        summary["network"] = _network_report(bag, K)
     summary["topics"] = dict(bag.topics)
     summary["bag"] = {
         "status": bag.status, "reason": bag.reason, "engine": meta.get("engine"),
@@ -58,6 +60,21 @@ def rebuild_summary(bag: Bag) -> dict:
         "consistent": bag.consistent,
     }
     return summary
+
+
+def _network_report(bag: Bag, K: int) -> dict | None:
+    """The loss pattern of steps 0..K counted and checked against the stored scenario's seed."""
+    from deltasync_ros.network import loss_report
+    from deltasync_ros.scenario import loads_scenario
+
+    try:
+        scenario = loads_scenario(bag.scenario_text)
+    except Exception:
+        return None
+    if scenario.network is None:
+        return None
+    return loss_report(scenario.network, scenario.build_graph(), bag.dt,
+                       bag.signals["lost"].values[: K + 1])
 
 
 def _stored_graph_summary(bag: Bag) -> dict | None:

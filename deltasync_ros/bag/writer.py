@@ -156,6 +156,8 @@ class BagWriter:
             "git_revision": _git_revision(),
             "created_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
+        if layout.network_slots:  # only with a network section: other bags are unchanged
+            metadata["network_slots"] = str(layout.network_slots)
         for key, value in (extra_metadata or {}).items():
             metadata[str(key)] = str(value)
         attachments = [

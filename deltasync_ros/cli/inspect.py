@@ -120,6 +120,15 @@ def human(bag, summary: dict) -> str:
         rate = summary.get("steps_per_s")
         lines.append(f"  wall {summary['wall_s']:.3f} s"
                      + (f" ({rate:.0f} steps/s)" if rate else ""))
+    net = summary.get("network")
+    if net is not None:
+        rate = "" if net["lost_fraction"] is None else f" ({100 * net['lost_fraction']:.3g} %)"
+        check = ("the pattern the scenario's seed gives" if net["pattern_matches_seed"] else
+                 "NOT the pattern the scenario's seed gives")
+        lines.append(f"  network: delay {net['delay']:g} s, loss {net['loss']:g}, period "
+                     f"{'dt' if net['period'] is None else format(net['period'], 'g')}, seed "
+                     f"{net['seed']}; {net['lost']} of {net['samples']} samples lost{rate} on "
+                     f"{net['edges']} edges, {check}")
     lines.append(f"topics ({sum(bag.topics.values())} messages):")
     lines.extend(_topic_lines(bag))
     faults = [e for e in bag.events if e.get("kind") not in ("start", "stop")]
@@ -194,6 +203,10 @@ def run(args) -> int:
 
             warn("inspect", f"--plot: no figure of this recording "
                             f"({type(exc).__name__}: {one_line(exc, 100)})")
+    net = summary.get("network")
+    if net is not None and not net["pattern_matches_seed"]:
+        bag.problems.append("the recorded loss pattern (/agent_<i>/lost) is not the one the "
+                            "stored scenario's network seed gives")
     if bag.problems:
         more = f" (and {len(bag.problems) - 1} more)" if len(bag.problems) > 1 else ""
         raise RunFailed(f"{args.bag}: inconsistent recording: {bag.problems[0]}{more}")

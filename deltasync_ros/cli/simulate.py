@@ -208,6 +208,10 @@ def run(args) -> int:
         raise InputError("--method: only the continuous engine has an integrator to choose")
     scenario, design = load_and_design(args.scenario, "simulate")
     check_t_final(args.t_final, scenario)
+    if args.engine == "continuous" and scenario.network is not None:
+        from deltasync_ros.network import CONTINUOUS_REFUSAL
+
+        raise InputError(CONTINUOUS_REFUSAL)
     from deltasync_ros.scenario import horizon_steps
 
     sim = scenario.simulation

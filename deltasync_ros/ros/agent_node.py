@@ -214,7 +214,21 @@ class AgentHost:
         _, self.weights, self.mask = neighbour_slots(
             [list(zip(n.config.neighbours, n.config.weights, strict=True)) for n in nodes])
         self.degree = in_degree(self.weights, self.mask)
-        self.fields = telemetry_fields(self.kernel)
+        self.network = None  # the network section, applied to what the agents take in
+        if scenario.network is not None:
+            from deltasync_ros.network import NetworkHold, max_in_degree, network_telemetry
+
+            self._network_telemetry = network_telemetry
+
+            slots = max_in_degree(scenario.build_graph())
+            self.network = NetworkHold(
+                scenario.network, self.ids,
+                [list(zip(n.config.neighbours, n.config.weights, strict=True)) for n in nodes],
+                self.kernel.dims, self.dt, self.steps, slots=slots)
+            # the fresh samples go in slot by slot: source row a * width + s
+            self.slot_rows = np.arange(self.weights.size).reshape(self.weights.shape)
+        self.fields = telemetry_fields(self.kernel,
+                                       0 if self.network is None else self.network.slots)
         self.wires = {name: JointStateWire(topics.component_labels(name, self.kernel.dims[name]))
                       for name in self.kernel.exchanged}
         self.telemetry_wire = JointStateWire(
@@ -435,18 +449,21 @@ class AgentHost:
                 return False
         return True
 
-    def _sums(self) -> dict:
+    def _sums(self) -> tuple[dict, dict]:
+        """The neighbour sums of this step's samples, and the samples by slot (count, width,
+        dim) for the network section's hold."""
         count, width = self.weights.shape
-        sums = {}
+        sums, by_slot = {}, {}
         for name in self.kernel.exchanged:
             samples = np.zeros((count, width, self.kernel.dims[name]))
             for a, row in enumerate(self.slots[name]):
                 for s, entry in enumerate(row):
                     samples[a, s] = entry.queue[0]
             sums[name] = weighted_sum(self.weights, samples, self.mask)
+            by_slot[name] = samples.reshape(count * width, -1)
         for entry in self.inputs.values():
             entry.queue.popleft()
-        return sums
+        return sums, by_slot
 
     def run_steps(self) -> None:
         kernel, dt, substeps = self.kernel, self.dt, self.substeps
@@ -459,8 +476,16 @@ class AgentHost:
             # the telemetry of t_k, once every in-neighbour's step-k sample is in
             while not self._inputs_ready():
                 last_heard = self._wait(last_heard)
-            sums = self._sums()
-            telemetry = kernel.telemetry(self.state, self.degree, sums)
+            sums, by_slot = self._sums()
+            degree = self.degree
+            if self.network is None:
+                telemetry = kernel.telemetry(self.state, degree, sums)
+            else:  # every sample came over DDS; the protocol gets what the network delivers
+                used = self.network.step(k, by_slot, self.slot_rows)
+                telemetry = self._network_telemetry(
+                    kernel, self.state, degree, sums,
+                    kernel.telemetry(self.state, used.degree, used.sums), used)
+                sums, degree = used.sums, used.degree
             rows = pack_telemetry(self.fields, telemetry, outputs)
             self.telemetry_pub.publish(
                 self.telemetry_wire.encode(k, stamp_ns(step_time(k, dt)), rows))
@@ -470,7 +495,7 @@ class AgentHost:
             while not w_input.queue:
                 last_heard = self._wait(last_heard)
             w_nodes = w_input.queue.popleft().reshape(self.w_shape)
-            stepped = kernel.step(self.state, self.degree, sums, w_nodes, dt, substeps)
+            stepped = kernel.step(self.state, degree, sums, w_nodes, dt, substeps)
             bad = kernel.divergence(stepped, self.bound)
             if bad is not None:
                 index, detail = bad

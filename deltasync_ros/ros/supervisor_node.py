@@ -70,7 +70,12 @@ class SupervisorNode(Node):
         self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
         self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
-        self.fields = telemetry_fields(self.kernel)
+        slots = 0
+        if self.scenario.network is not None:
+            from deltasync_ros.network import max_in_degree
+
+            slots = max_in_degree(self.scenario.build_graph())
+        self.fields = telemetry_fields(self.kernel, slots)
         self.output_names = tuple(self.kernel.exchanged)
         self.groups = parse_groups(self.groups_text, self.N)
         labels = topics.signal_labels(self.fields)

@@ -527,6 +527,11 @@ def run_continuous(
     """
     if method not in METHODS:
         raise ValueError(f"method: expected one of {', '.join(METHODS)}, found {method!r}")
+    if getattr(scenario, "network", None) is not None:
+        from deltasync_ros.errors import InputError
+        from deltasync_ros.network import CONTINUOUS_REFUSAL
+
+        raise InputError(CONTINUOUS_REFUSAL)
     run = RunSetup.build(scenario, design, t_final)
     sim, dt, steps, horizon = run.sim, run.dt, run.steps, run.horizon
     kernel, state0 = run.kernel, run.state0

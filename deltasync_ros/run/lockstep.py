@@ -14,6 +14,7 @@ import numpy as np
 
 from deltasync_ros.errors import DivergenceError, RunInterrupted
 from deltasync_ros.kernel import make_kernel, step_time, step_times
+from deltasync_ros.network import network_telemetry
 from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
 from deltasync_ros.scenario import horizon_steps
@@ -89,6 +90,7 @@ class RunSetup:
     kernel: object
     state0: object
     accumulator: SummaryAccumulator
+    network: object = None  # deltasync_ros.network.NetworkHold of all N agents, or None
 
     @classmethod
     def build(cls, scenario, design, t_final: float | None) -> RunSetup:
@@ -99,9 +101,11 @@ class RunSetup:
         kernel = make_kernel(design, rho0=scenario.protocol.rho0)
         accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
                                          steps=steps, dt=sim.dt, d=design.d, delta=design.delta)
-        return cls(sim, sim.dt, steps, steps * sim.dt, Wiring.from_graph(scenario.build_graph()),
-                   scenario.build_disturbance(), kernel,
-                   kernel.initial_state(scenario.initial_states()), accumulator)
+        wiring = Wiring.from_graph(scenario.build_graph())
+        network = None if scenario.network is None else wiring.network_hold(
+            scenario.network, kernel.dims, sim.dt, steps)
+        return cls(sim, sim.dt, steps, steps * sim.dt, wiring, scenario.build_disturbance(),
+                   kernel, kernel.initial_state(scenario.initial_states()), accumulator, network)
 
 
 def run_lockstep(
@@ -143,6 +147,7 @@ def run_lockstep(
     sim, dt, substeps, steps, horizon = run.sim, run.dt, run.sim.substeps, run.steps, run.horizon
     wiring, disturbance, kernel, state, acc = (run.wiring, run.disturbance, run.kernel,
                                                run.state0, run.accumulator)
+    network = run.network
     trajectory = Trajectory() if keep_trajectory else None
     ticker = Progress(progress)
     start = time.perf_counter()
@@ -152,15 +157,21 @@ def run_lockstep(
         t = step_time(k, dt)
         outputs = kernel.outputs(state)
         sums = wiring.sums(outputs)
+        degree = wiring.degree
+        if network is not None:  # the protocol gets the held samples (deltasync_ros.network)
+            used = network.step(k, outputs, wiring.index)
+            degree, sums, true_sums = used.degree, used.sums, sums
         if k < steps:
             times = step_times(k, dt, substeps)
             w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
             # telemetry at t_k and the step share their first RK4 stage (same bits as
             # kernel.telemetry followed by kernel.step, which the agent node may call)
-            telemetry, stepped = kernel.advance(state, wiring.degree, sums, w_nodes, dt,
-                                                substeps)
+            telemetry, stepped = kernel.advance(state, degree, sums, w_nodes, dt, substeps)
         else:
-            telemetry = kernel.telemetry(state, wiring.degree, sums)
+            telemetry = kernel.telemetry(state, degree, sums)
+        if network is not None:  # logged and judged: the true zeta_i(t_k), plus what was used
+            telemetry = network_telemetry(kernel, state, wiring.degree, true_sums, telemetry,
+                                          used)
         acc.update(k, telemetry)
         if trajectory is not None:
             trajectory.add(t, outputs, telemetry)

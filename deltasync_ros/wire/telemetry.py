@@ -9,13 +9,18 @@ from __future__ import annotations
 import numpy as np
 
 
-def telemetry_fields(kernel) -> list:
-    """(name, width or None) of the telemetry topic: the kernel telemetry in its order, then the
-    published outputs (y, and x_hat when collaborative). Computed from the kernel itself, so the
-    agents and the supervisor agree by construction."""
+def telemetry_fields(kernel, network_slots: int = 0) -> list:
+    """(name, width or None) of the telemetry topic: the kernel telemetry in its order, then,
+    with a network section (``network_slots`` > 0, the graph's largest in-degree), zeta_used
+    (p), sample_age and lost (one per slot), then the published outputs (y, and x_hat when
+    collaborative). Computed from the kernel itself, so the agents and the supervisor agree by
+    construction."""
     state = kernel.initial_state(np.zeros((1, kernel.n)))
     sums = {name: np.zeros((1, kernel.dims[name])) for name in kernel.exchanged}
     values = dict(kernel.telemetry(state, np.zeros(1), sums))
+    if network_slots:
+        values["zeta_used"] = values["zeta"]
+        values["sample_age"] = values["lost"] = np.zeros((1, int(network_slots)))
     outputs = kernel.outputs(state)
     if set(values) & set(outputs):
         raise ValueError(f"telemetry and outputs share names: {set(values) & set(outputs)}")

@@ -55,7 +55,8 @@ DESIGN_TOPIC = "design"  # the design JSON (design --json)
 
 # Recorded topics (bag), relative names under "/" ---------------------------------------------
 RECORDED_SCALARS = ("rho", "alpha", "zeta_norm", "czeta_tilde_norm")  # std_msgs/msg/Float64
-RECORDED_VECTORS = ("zeta", "y", "w", "xhat", "xp")  # sensor_msgs/msg/JointState
+RECORDED_VECTORS = ("zeta", "y", "w", "xhat", "xp",  # sensor_msgs/msg/JointState
+                    "zeta_used", "sample_age", "lost")  # (these three: network section only)
 
 
 def recorded_topic(agent: int, signal: str) -> str:

@@ -1,0 +1,367 @@
+"""The network model: delay, loss and publishing period of the exchanged samples (no rclpy).
+
+The one home of the semantics of the scenario's ``network:`` section (README, "The network
+model"), used by the reference engine and by the ROS agents' inboxes alike, so that every
+engine and every process layout agrees bit for bit:
+
+- a sample of agent j taken at step m travels on edge j->i and is usable by agent i from the
+  first step whose time is >= t_m + delay_ji (``usable``; with a fixed dt: step m + D_ji);
+- it is lost with probability loss_ji, a pure function of (seed, j, i, m) (``loss_uniform``);
+- agents publish only at the steps of their period (``publishes``);
+- agent i uses the newest usable, non-lost sample of each in-neighbour (``NetworkHold``); an
+  edge with nothing yet contributes nothing to zeta_i, nor to the in-degree.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from deltasync_ros.errors import ScenarioError
+from deltasync_ros.kernel import in_degree, weighted_sum
+
+NETWORK_KEYS = ("delay", "loss", "period", "seed", "edges")
+EDGE_KEYS = ("from", "to", "delay", "loss")
+# delay and period must be whole multiples of simulation.dt to this relative tolerance (the
+# rule of t_final / dt): |x/dt - round(x/dt)| <= STEP_TOLERANCE * max(1, x/dt)
+STEP_TOLERANCE = 1e-9
+NETWORK_SIGNALS = ("zeta_used", "sample_age", "lost")  # telemetry and bag, with a network
+# the continuous engine couples the agents' live signals: it has no samples to delay or lose
+CONTINUOUS_REFUSAL = ("--engine continuous: the scenario has a network section (delay, loss, "
+                      "period act on the exchanged samples of the lock-step engines); run it "
+                      "with --engine lockstep or launch")
+
+
+# -- the loss pattern: a counter-based hash ----------------------------------------------------
+_GAMMA = np.uint64(0x9E3779B97F4A7C15)
+_MUL1 = np.uint64(0xBF58476D1CE4E5B9)
+_MUL2 = np.uint64(0x94D049BB133111EB)
+_S30, _S27, _S31, _S11 = np.uint64(30), np.uint64(27), np.uint64(31), np.uint64(11)
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """splitmix64's output function (Steele, Lea and Flood 2014) on uint64, wrapping."""
+    with np.errstate(over="ignore"):
+        z = (z ^ (z >> _S30)) * _MUL1
+        z = (z ^ (z >> _S27)) * _MUL2
+        return z ^ (z >> _S31)
+
+
+def loss_uniform(seed: int, source, target, step) -> np.ndarray:
+    """u in [0, 1) of the sample of ``source`` taken at ``step`` on edge source->target.
+
+    h = mix(seed + g); then h = mix((h ^ v) + g) for v = source, target, step (1-based agent
+    ids, the 0-based step index; g = 0x9E3779B97F4A7C15, mix = splitmix64's output function),
+    u = (h >> 11) 2^-53. A sample is lost when u < loss. Arrays broadcast; integer arithmetic
+    only, so every engine, process and machine gets the same pattern.
+    """
+    with np.errstate(over="ignore"):
+        h = _mix(np.asarray(np.uint64(int(seed))) + _GAMMA)
+        for value in (source, target, step):
+            h = _mix((h ^ np.asarray(value, dtype=np.int64).astype(np.uint64)) + _GAMMA)
+    return (h >> _S11).astype(np.float64) * (2.0 ** -53)
+
+
+# -- the one rule of when a sample is usable ---------------------------------------------------
+def usable(t_sample: float, t_step: float, delay: float) -> bool:
+    """Whether a sample taken at t_sample is usable at a step at t_step: t_step >= t_sample +
+    delay (to STEP_TOLERANCE of the delay, for step times that are sums of step sizes).
+
+    With a fixed dt this is exactly ``k >= m + D`` (D = delay / dt), which ``NetworkHold``
+    evaluates in integers; this function is the rule for step times that are not k dt."""
+    return t_step - t_sample >= delay * (1.0 - STEP_TOLERANCE)
+
+
+def newest_usable_steps(times, k: int, delays) -> np.ndarray:
+    """Per delay, the newest step m <= k whose sample is usable at step k by ``usable`` (-1:
+    none), for the step times t_0..t_k (``times``, increasing)."""
+    times = np.asarray(times[: k + 1], dtype=np.float64)
+    limits = times[k] - np.asarray(delays, dtype=np.float64) * (1.0 - STEP_TOLERANCE)
+    return np.searchsorted(times, limits, side="right") - 1
+
+
+# -- the scenario section ----------------------------------------------------------------------
+@dataclass(frozen=True)
+class EdgeOverride:
+    """One entry of ``network.edges``: the edge source->target (1-based ids) and what it
+    overrides (None: the section's value)."""
+
+    source: int
+    target: int
+    delay: float | None = None
+    loss: float | None = None
+
+
+@dataclass(frozen=True)
+class NetworkSpec:
+    """The validated ``network`` section; delays and period in seconds."""
+
+    delay: float = 0.0
+    loss: float = 0.0
+    period: float | None = None  # None: every step (dt)
+    seed: int = 0
+    edges: tuple = ()  # EdgeOverride, in file order
+
+    def edge(self, source: int, target: int) -> tuple[float, float]:
+        """(delay, loss) of the edge source->target."""
+        for override in self.edges:
+            if (override.source, override.target) == (source, target):
+                return (self.delay if override.delay is None else override.delay,
+                        self.loss if override.loss is None else override.loss)
+        return self.delay, self.loss
+
+    def to_json(self) -> dict:
+        return {"delay": self.delay, "loss": self.loss, "period": self.period,
+                "seed": self.seed,
+                "edges": [{"from": e.source, "to": e.target, "delay": e.delay, "loss": e.loss}
+                          for e in self.edges]}
+
+
+def whole_multiple(value: float, dt: float, path: str) -> int:
+    """value / dt as an integer, refused unless within STEP_TOLERANCE of one."""
+    ratio = value / dt
+    steps = round(ratio)
+    if not math.isfinite(ratio) or abs(ratio - steps) > STEP_TOLERANCE * max(1.0, ratio):
+        raise ScenarioError(f"{path}: expected a multiple of simulation.dt={dt:g} (to "
+                            f"{STEP_TOLERANCE:g} relative), found {value:g} ({path.split('.')[-1]}"
+                            f"/dt = {ratio:.6g})")
+    return int(steps)
+
+
+def parse_network(section, *, graph, dt: float, seed: int) -> NetworkSpec | None:
+    """Validate the ``network`` section (None when absent). ``graph`` checks the edges."""
+    from deltasync_ros.inputs import MAX_SEED, MAX_STEPS
+    from deltasync_ros.scenario import _check_keys, _fail, _integer, _mapping, _number
+
+    if section is None:
+        return None
+    section = _mapping(section, "network")
+    _check_keys(section, NETWORK_KEYS, "network")
+
+    def delay_of(value, path):
+        delay = _number(value, path, nonnegative=True)
+        if whole_multiple(delay, dt, path) > MAX_STEPS:
+            raise ScenarioError(f"{path}: {delay:g} s is more than {MAX_STEPS} steps of "
+                                f"dt={dt:g}")
+        return delay
+
+    def loss_of(value, path):
+        loss = _number(value, path, nonnegative=True)
+        if loss > 1:
+            raise _fail(path, "a probability in [0, 1]", value)
+        return loss
+
+    delay = delay_of(section.get("delay", 0.0), "network.delay")
+    loss = loss_of(section.get("loss", 0.0), "network.loss")
+    period = None
+    if "period" in section:
+        period = _number(section["period"], "network.period", positive=True)
+        if whole_multiple(period, dt, "network.period") < 1:
+            raise _fail("network.period", f"at least simulation.dt={dt:g}", section["period"])
+        if period / dt > MAX_STEPS:
+            raise ScenarioError(f"network.period: {period:g} s is more than {MAX_STEPS} steps")
+    net_seed = seed
+    if "seed" in section:
+        net_seed = _integer(section["seed"], "network.seed", minimum=0, maximum=MAX_SEED)
+    edges = section.get("edges", [])
+    if not isinstance(edges, list):
+        raise _fail("network.edges", "a list of {from, to, delay, loss} mappings", edges)
+    overrides, seen = [], set()
+    for e, entry in enumerate(edges):
+        path = f"network.edges[{e}]"
+        entry = _mapping(entry, path)
+        _check_keys(entry, EDGE_KEYS, path)
+        for key in ("from", "to"):
+            if key not in entry:
+                raise ScenarioError(f"{path}.{key}: missing; expected an agent id 1..N")
+        n = graph.number_of_nodes()
+        source = _integer(entry["from"], f"{path}.from", minimum=1, maximum=n)
+        target = _integer(entry["to"], f"{path}.to", minimum=1, maximum=n)
+        if not graph.has_edge(source, target):
+            raise ScenarioError(f"{path}: the graph has no edge {source}->{target} (agent "
+                                f"{target} does not listen to agent {source})")
+        if (source, target) in seen:
+            raise ScenarioError(f"{path}: edge {source}->{target} is given twice")
+        seen.add((source, target))
+        if "delay" not in entry and "loss" not in entry:
+            raise ScenarioError(f"{path}: expected delay and/or loss to override, found neither")
+        overrides.append(EdgeOverride(
+            source, target,
+            delay_of(entry["delay"], f"{path}.delay") if "delay" in entry else None,
+            loss_of(entry["loss"], f"{path}.loss") if "loss" in entry else None))
+    return NetworkSpec(delay, loss, period, net_seed, tuple(overrides))
+
+
+# -- the hold: what the receiving agents use ---------------------------------------------------
+@dataclass(frozen=True)
+class UsedSamples:
+    """What a batch of agents uses at step k: the sums and in-degrees for ``kernel.step``, and
+    what is logged (ages in steps, the loss flags of the samples taken at step k)."""
+
+    sums: dict
+    degree: np.ndarray
+    age: np.ndarray  # (agents, slots): k - m of the sample used; -1 none yet; NaN padding
+    lost: np.ndarray  # (agents, slots): 1 lost, 0 delivered, NaN no sample (period, padding)
+
+
+class NetworkHold:
+    """The network as seen by a batch of receiving agents: per slot (in-neighbour j of agent
+    i) a hold of the newest usable, non-lost sample of j.
+
+    Parameters
+    ----------
+    spec : NetworkSpec
+    agents : sequence of int
+        The receiving agents' ids (1-based), one row each.
+    rows : sequence of [(j, a_ij), ...]
+        Each agent's own adjacency row, in-neighbours in increasing id order (the slots).
+    dims : dict
+        Exchanged signal -> its width (y: p, and xhat: n when collaborative).
+    dt : float
+        The step; delay and period are whole multiples of it.
+    steps : int
+        The run's steps (bounds how long a sample is kept).
+    slots : int, optional
+        Pad the slot dimension to this width (the bag's width: the graph's largest in-degree).
+
+    ``step(k, sources, source_of)`` is called once per step k = 0, 1, ... in order with the
+    fresh samples of step k (``sources[name]``: (n_sources, width)) and the slot -> source row
+    map; it returns the ``UsedSamples`` of step k. Only the slot order, the ids and the samples
+    enter, so one agent alone and the same agent in any batch get the same bits.
+    """
+
+    def __init__(self, spec: NetworkSpec, agents, rows, dims: dict, dt: float, steps: int,
+                 slots: int | None = None):
+        from deltasync_ros.kernel import neighbour_slots
+
+        self.spec = spec
+        index, self.weights, self.mask = neighbour_slots(rows)
+        width = self.weights.shape[1] if slots is None else max(int(slots), 1)
+        if width < self.weights.shape[1]:
+            raise ValueError(f"slots={slots}: below the largest in-degree {index.shape[1]}")
+        pad = width - self.weights.shape[1]
+        if pad:
+            index = np.pad(index, ((0, 0), (0, pad)))
+            self.weights = np.pad(self.weights, ((0, 0), (0, pad)))
+            self.mask = np.pad(self.mask, ((0, 0), (0, pad)))
+        count = len(rows)
+        self.source_ids = np.where(self.mask, index + 1, 0)  # 1-based j of each slot
+        self.target_ids = np.repeat(np.asarray(agents, np.int64)[:, None], width, axis=1)
+        self.delay = np.zeros((count, width), np.int64)
+        self.loss = np.zeros((count, width))
+        for a, row in enumerate(rows):
+            for s, (j, _w) in enumerate(row):
+                delay, loss = spec.edge(int(j), int(agents[a]))
+                self.delay[a, s] = whole_multiple(delay, dt, "network.delay")
+                self.loss[a, s] = loss
+        self.period = 1 if spec.period is None else whole_multiple(spec.period, dt,
+                                                                   "network.period")
+        # a sample is kept until it is usable: at most min(D, steps) steps
+        self.keep = int(min(int(self.delay.max(initial=0)), int(steps))) + 1
+        self.dims = dict(dims)
+        self.ring = {name: None for name in dims}
+        self.held = {name: np.zeros((count, width, d)) for name, d in dims.items()}
+        self.held_step = np.full((count, width), -1, np.int64)
+        self.next_k = 0
+
+    @property
+    def slots(self) -> int:
+        return self.weights.shape[1]
+
+    def publishes(self, m) -> np.ndarray:
+        """Whether agents publish the sample of step m (m a multiple of the period in steps)."""
+        return np.asarray(m) % self.period == 0
+
+    def lost(self, m) -> np.ndarray:
+        """(agents, slots) bool: the sample of step m (per slot, an int array or a scalar) is
+        lost on the slot's edge. Padding slots are never lost."""
+        m = np.broadcast_to(np.asarray(m, np.int64), self.source_ids.shape)
+        u = loss_uniform(self.spec.seed, self.source_ids, self.target_ids, np.maximum(m, 0))
+        return self.mask & (u < self.loss)
+
+    def newest_usable(self, k: int) -> np.ndarray:
+        """Per slot, the newest step m whose sample is usable at step k: k - D (fixed dt, the
+        integer form of ``usable``; negative: none yet)."""
+        return k - self.delay
+
+    def step(self, k: int, sources: dict, source_of: np.ndarray) -> UsedSamples:
+        """The samples used at step k, given the fresh samples of step k (see the class)."""
+        if k != self.next_k:
+            raise ValueError(f"network hold: step {k} after step {self.next_k - 1}")
+        self.next_k = k + 1
+        source_of = np.asarray(source_of, np.int64)
+        if source_of.shape[1] < self.slots:  # padding slots (masked) read row 0
+            source_of = np.pad(source_of, ((0, 0), (0, self.slots - source_of.shape[1])))
+        for name, values in sources.items():
+            values = np.asarray(values, np.float64)
+            if self.ring[name] is None:
+                self.ring[name] = np.zeros((self.keep,) + values.shape)
+            self.ring[name][k % self.keep] = values
+        m = self.newest_usable(k)
+        delivered = self.mask & (m >= 0) & self.publishes(m) & ~self.lost(m)
+        if delivered.any():
+            a, s = np.nonzero(delivered)
+            taken = m[a, s]
+            for name in self.held:
+                self.held[name][a, s] = self.ring[name][taken % self.keep, source_of[a, s]]
+            self.held_step[a, s] = taken
+        has = self.held_step >= 0  # implies mask
+        sums = {name: weighted_sum(self.weights, held, has) for name, held in self.held.items()}
+        degree = in_degree(self.weights, has)
+        age = np.where(has, k - self.held_step, -1).astype(np.float64)
+        age[~self.mask] = np.nan
+        lost = self.lost(k).astype(np.float64)
+        lost[~(self.mask & self.publishes(k))] = np.nan
+        return UsedSamples(sums, degree, age, lost)
+
+
+def network_telemetry(kernel, state, degree, true_sums, used_telemetry, used) -> dict:
+    """The telemetry of t_k under a network section: the kernel's telemetry of the true
+    neighbour sums (every agent's current output: what the delta verdict is about), plus
+    ``zeta_used`` (the zeta_i the protocol used), ``sample_age`` and ``lost`` (``UsedSamples``).
+    The agent nodes call it too, so both engines log the same bits."""
+    telemetry = dict(kernel.telemetry(state, degree, true_sums))
+    telemetry["zeta_used"] = used_telemetry["zeta"]
+    telemetry["sample_age"] = used.age
+    telemetry["lost"] = used.lost
+    return telemetry
+
+
+def max_in_degree(graph) -> int:
+    """The graph's largest in-degree, at least 1: the slot width of the network topics."""
+    return max([d for _node, d in graph.in_degree()] + [1])
+
+
+def loss_pattern(spec: NetworkSpec, graph, dt: float, steps: int) -> np.ndarray:
+    """The ``lost`` flags of steps 0..steps for all N agents, (steps + 1, N, slots): what a
+    bag of the run must record (1 lost, 0 delivered, NaN no sample), from the pure function."""
+    from deltasync_ros.graphs import in_neighbour_rows
+
+    rows = [list(row) for row in in_neighbour_rows(graph)]
+    hold = NetworkHold(spec, list(range(1, len(rows) + 1)), rows, {}, dt, steps,
+                       slots=max_in_degree(graph))
+    out = np.empty((steps + 1,) + hold.mask.shape)
+    for k in range(steps + 1):
+        lost = hold.lost(k).astype(np.float64)
+        lost[~(hold.mask & hold.publishes(k))] = np.nan
+        out[k] = lost
+    return out
+
+
+def loss_report(spec: NetworkSpec, graph, dt: float, lost: np.ndarray) -> dict:
+    """The ``network`` object of ``inspect``: the recorded loss pattern (steps 0..K) counted, and
+    checked against the one the scenario's seed gives."""
+    lost = np.asarray(lost, np.float64)
+    expected = loss_pattern(spec, graph, dt, lost.shape[0] - 1)
+    sent = int(np.count_nonzero(~np.isnan(lost)))
+    count = int(np.nansum(lost))
+    same = bool(np.array_equal(np.isnan(lost), np.isnan(expected))
+                and np.array_equal(np.nan_to_num(lost, nan=-1.0),
+                                   np.nan_to_num(expected, nan=-1.0)))
+    return {"delay": spec.delay, "loss": spec.loss, "period": spec.period, "seed": spec.seed,
+            "edge_overrides": len(spec.edges), "edges": int(graph.number_of_edges()),
+            "samples": sent, "lost": count, "lost_fraction": count / sent if sent else None,
+            "pattern_matches_seed": same}
+

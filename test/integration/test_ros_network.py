@@ -1,0 +1,51 @@
+"""The network section over DDS: ``launch`` equals ``simulate`` bit for bit with delay, loss and
+period together (every sample still travels at every step; the agents' inboxes apply the
+network), one agent per process and grouped, for both protocols."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from test_ros_runtime import assert_summary_matches, reference
+
+from deltasync_ros.bag import read_bag, rebuild_summary
+
+NETWORK = ("network: {delay: 0.03, loss: 0.25, period: 0.02, seed: 9, edges: "
+           "[{from: 1, to: 2, delay: 0.05, loss: 0.5}]}\n")
+
+
+@pytest.mark.parametrize("stem, t_final, options", [
+    ("noncollab_vicsek_n5", 0.5, ["--agents-per-process", "1"]),
+    ("collab_vicsek_n5", 0.5, ["--agents-per-process", "1"]),
+    ("noncollab_vicsek_n25", 0.3, ["--agents-per-process", "7"]),
+    ("collab_vicsek_n25", 0.3, ["--agents-per-process", "7"]),
+])
+def test_launch_equals_simulate_under_a_network(ros_runner, paper, tmp_path, stem, t_final,
+                                                options):
+    path = tmp_path / f"{stem}_network.yaml"
+    with open(paper(stem)) as handle:
+        path.write_text(handle.read() + NETWORK)
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--t-final", t_final, "--json", "--out", bag_path,
+                               *options)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    expected, recorder = reference(str(path), t_final)
+    assert_summary_matches(summary, expected.summary)
+    assert summary["ros"]["agents_per_process"] == int(options[1])
+    bag = read_bag(bag_path)
+    assert bag.finished and not bag.problems, bag.problems
+    assert {"zeta_used", "sample_age", "lost"} <= set(bag.signals)
+    steps = expected.summary["steps"]
+    for name, data in bag.signals.items():
+        want = recorder.series(name)
+        rows = steps if name == "w" else steps + 1
+        assert np.array_equal(data.values[:rows], want[:rows], equal_nan=True), name
+    # the network acted: samples were lost and delayed, and what was used is not the truth
+    report = rebuild_summary(bag)["network"]
+    assert report["pattern_matches_seed"] and 0 < report["lost"] < report["samples"]
+    age = bag.signals["sample_age"].values
+    assert np.nanmax(age) >= 5 and np.nanmin(age) == -1
+    assert not np.array_equal(bag.signals["zeta_used"].values, bag.signals["zeta"].values)
