@@ -28,6 +28,8 @@ EDGE_KEYS = ("from", "to", "delay", "loss")
 # rule of t_final / dt): |x/dt - round(x/dt)| <= STEP_TOLERANCE * max(1, x/dt)
 STEP_TOLERANCE = 1e-9
 NETWORK_SIGNALS = ("zeta_used", "sample_age", "lost")  # telemetry and bag, with a network
+MAX_HOLD_BYTES = 2 << 30  # the samples in transit that a run may keep (a delay of D steps
+# keeps the last min(D, steps) + 1 samples of every slot)
 # the continuous engine couples the agents' live signals: it has no samples to delay or lose
 CONTINUOUS_REFUSAL = ("--engine continuous: the scenario has a network section (delay, loss, "
                       "period act on the exchanged samples of the lock-step engines); run it "
@@ -49,6 +51,19 @@ def _mix(z: np.ndarray) -> np.ndarray:
         return z ^ (z >> _S31)
 
 
+def _edge_key(seed: int, source, target) -> np.ndarray:
+    """The step-independent part of ``loss_uniform``: h after seed, source and target."""
+    h = _mix(np.asarray(np.uint64(int(seed))) + _GAMMA)
+    for value in (source, target):
+        h = _mix((h ^ np.asarray(value, dtype=np.int64).astype(np.uint64)) + _GAMMA)
+    return h
+
+
+def _uniform(key: np.ndarray, step) -> np.ndarray:
+    h = _mix((key ^ np.asarray(step, dtype=np.int64).astype(np.uint64)) + _GAMMA)
+    return (h >> _S11).astype(np.float64) * (2.0 ** -53)
+
+
 def loss_uniform(seed: int, source, target, step) -> np.ndarray:
     """u in [0, 1) of the sample of ``source`` taken at ``step`` on edge source->target.
 
@@ -57,11 +72,7 @@ def loss_uniform(seed: int, source, target, step) -> np.ndarray:
     u = (h >> 11) 2^-53. A sample is lost when u < loss. Arrays broadcast; integer arithmetic
     only, so every engine, process and machine gets the same pattern.
     """
-    with np.errstate(over="ignore"):
-        h = _mix(np.asarray(np.uint64(int(seed))) + _GAMMA)
-        for value in (source, target, step):
-            h = _mix((h ^ np.asarray(value, dtype=np.int64).astype(np.uint64)) + _GAMMA)
-    return (h >> _S11).astype(np.float64) * (2.0 ** -53)
+    return _uniform(_edge_key(seed, source, target), step)
 
 
 # -- the one rule of when a sample is usable ---------------------------------------------------
@@ -130,8 +141,20 @@ def whole_multiple(value: float, dt: float, path: str) -> int:
     return int(steps)
 
 
-def parse_network(section, *, graph, dt: float, seed: int) -> NetworkSpec | None:
-    """Validate the ``network`` section (None when absent). ``graph`` checks the edges."""
+def check_hold_size(delay_steps: int, steps: int, slots: int, width: int, path: str) -> None:
+    """Refuse a hold above MAX_HOLD_BYTES: (min(D, steps) + 1) samples of ``width`` floats in
+    each of ``slots`` slots (agents times in-neighbours)."""
+    nbytes = (min(int(delay_steps), int(steps)) + 1) * int(slots) * int(width) * 8
+    if nbytes > MAX_HOLD_BYTES:
+        raise ScenarioError(f"{path}: {delay_steps} steps of delay on {slots} edge slots keep "
+                            f"~{nbytes / 1e9:.3g} GB of samples in transit; the limit is "
+                            f"{MAX_HOLD_BYTES / 1e9:.3g} GB")
+
+
+def parse_network(section, *, graph, dt: float, seed: int, steps: int = 0,
+                  width: int = 1) -> NetworkSpec | None:
+    """Validate the ``network`` section (None when absent). ``graph`` checks the edges; the
+    scenario's ``steps`` and the exchanged ``width`` (floats per sample) bound the hold."""
     from deltasync_ros.inputs import MAX_SEED, MAX_STEPS
     from deltasync_ros.scenario import _check_keys, _fail, _integer, _mapping, _number
 
@@ -191,7 +214,11 @@ def parse_network(section, *, graph, dt: float, seed: int) -> NetworkSpec | None
             source, target,
             delay_of(entry["delay"], f"{path}.delay") if "delay" in entry else None,
             loss_of(entry["loss"], f"{path}.loss") if "loss" in entry else None))
-    return NetworkSpec(delay, loss, period, net_seed, tuple(overrides))
+    spec = NetworkSpec(delay, loss, period, net_seed, tuple(overrides))
+    longest = max([delay] + [e.delay for e in overrides if e.delay is not None])
+    check_hold_size(whole_multiple(longest, dt, "network.delay"), steps,
+                    graph.number_of_nodes() * max_in_degree(graph), width, "network.delay")
+    return spec
 
 
 # -- the hold: what the receiving agents use ---------------------------------------------------
@@ -259,12 +286,19 @@ class NetworkHold:
         self.period = 1 if spec.period is None else whole_multiple(spec.period, dt,
                                                                    "network.period")
         # a sample is kept until it is usable: at most min(D, steps) steps
-        self.keep = int(min(int(self.delay.max(initial=0)), int(steps))) + 1
+        longest = int(self.delay.max(initial=0))
+        check_hold_size(longest, steps, count * width, sum(dims.values()) or 1, "network.delay")
+        self.keep = int(min(longest, int(steps))) + 1
         self.dims = dict(dims)
         self.ring = {name: None for name in dims}
         self.held = {name: np.zeros((count, width, d)) for name, d in dims.items()}
         self.held_step = np.full((count, width), -1, np.int64)
         self.next_k = 0
+        self._key = _edge_key(spec.seed, self.source_ids, self.target_ids)  # per slot
+        # the loss flags of the last ``keep`` steps: drawn once, when the sample is taken
+        self._lost = np.zeros((self.keep, count, width), bool)
+        self._rows = np.arange(count)[:, None]
+        self._cols = np.arange(width)[None, :]
 
     @property
     def slots(self) -> int:
@@ -277,9 +311,7 @@ class NetworkHold:
     def lost(self, m) -> np.ndarray:
         """(agents, slots) bool: the sample of step m (per slot, an int array or a scalar) is
         lost on the slot's edge. Padding slots are never lost."""
-        m = np.broadcast_to(np.asarray(m, np.int64), self.source_ids.shape)
-        u = loss_uniform(self.spec.seed, self.source_ids, self.target_ids, np.maximum(m, 0))
-        return self.mask & (u < self.loss)
+        return self.mask & (_uniform(self._key, np.maximum(m, 0)) < self.loss)
 
     def newest_usable(self, k: int) -> np.ndarray:
         """Per slot, the newest step m whose sample is usable at step k: k - D (fixed dt, the
@@ -299,8 +331,13 @@ class NetworkHold:
             if self.ring[name] is None:
                 self.ring[name] = np.zeros((self.keep,) + values.shape)
             self.ring[name][k % self.keep] = values
+        lost_now = self.lost(k)
+        self._lost[k % self.keep] = lost_now
         m = self.newest_usable(k)
-        delivered = self.mask & (m >= 0) & self.publishes(m) & ~self.lost(m)
+        arrived = self.mask & (m >= 0)
+        m = np.where(arrived, m, 0)
+        delivered = arrived & self.publishes(m) & ~self._lost[m % self.keep, self._rows,
+                                                              self._cols]
         if delivered.any():
             a, s = np.nonzero(delivered)
             taken = m[a, s]
@@ -312,7 +349,7 @@ class NetworkHold:
         degree = in_degree(self.weights, has)
         age = np.where(has, k - self.held_step, -1).astype(np.float64)
         age[~self.mask] = np.nan
-        lost = self.lost(k).astype(np.float64)
+        lost = lost_now.astype(np.float64)
         lost[~(self.mask & self.publishes(k))] = np.nan
         return UsedSamples(sums, degree, age, lost)
 
@@ -351,8 +388,8 @@ def loss_pattern(spec: NetworkSpec, graph, dt: float, steps: int) -> np.ndarray:
 
 
 def loss_report(spec: NetworkSpec, graph, dt: float, lost: np.ndarray) -> dict:
-    """The ``network`` object of ``inspect``: the recorded loss pattern (steps 0..K) counted, and
-    checked against the one the scenario's seed gives."""
+    """What ``inspect`` adds to the summary's ``network`` object: the section's values, and the
+    recorded loss pattern (steps 0..K) counted and checked against the one its seed gives."""
     lost = np.asarray(lost, np.float64)
     expected = loss_pattern(spec, graph, dt, lost.shape[0] - 1)
     sent = int(np.count_nonzero(~np.isnan(lost)))
@@ -360,8 +397,8 @@ def loss_report(spec: NetworkSpec, graph, dt: float, lost: np.ndarray) -> dict:
     same = bool(np.array_equal(np.isnan(lost), np.isnan(expected))
                 and np.array_equal(np.nan_to_num(lost, nan=-1.0),
                                    np.nan_to_num(expected, nan=-1.0)))
-    return {"delay": spec.delay, "loss": spec.loss, "period": spec.period, "seed": spec.seed,
+    return {"samples": sent, "lost": count, "lost_fraction": count / sent if sent else None,
+            "delay": spec.delay, "loss": spec.loss, "period": spec.period, "seed": spec.seed,
             "edge_overrides": len(spec.edges), "edges": int(graph.number_of_edges()),
-            "samples": sent, "lost": count, "lost_fraction": count / sent if sent else None,
             "pattern_matches_seed": same}
 

@@ -530,7 +530,8 @@ def parse_scenario(
         from deltasync_ros.network import parse_network
 
         network = parse_network(data["network"] if data["network"] is not None else {},
-                                graph=built, dt=simulation.dt, seed=simulation.seed)
+                                graph=built, dt=simulation.dt, seed=simulation.seed,
+                                steps=simulation.steps, width=model.p + model.n)
     return Scenario(
         name=name,
         model=model,

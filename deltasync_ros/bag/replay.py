@@ -35,8 +35,12 @@ def rebuild_summary(bag: Bag) -> dict:
     zeta_norm = bag.signals["zeta_norm"].values
     czeta = bag.signals.get("czeta_tilde_norm")
     rho, alpha = bag.signals["rho"].values, bag.signals.get("alpha")
+    network = [bag.signals[n].values for n in ("lost", "sample_age", "zeta_used")] \
+        if "lost" in bag.signals else None
     for k in range(K + 1):
         tel = {"zeta_norm": zeta_norm[k], "rho": rho[k]}  # the gains give gains_settled
+        if network is not None:
+            tel.update(lost=network[0][k], sample_age=network[1][k], zeta_used=network[2][k])
         if czeta is not None:
             tel["czeta_tilde_norm"] = czeta.values[k]
         if alpha is not None:
@@ -50,8 +54,9 @@ def rebuild_summary(bag: Bag) -> dict:
     summary["steps_per_s"] = stored.get("steps_per_s")
     summary["engine"] = meta.get("engine")
     summary["graph"] = _stored_graph_summary(bag)
-    if "lost" in bag.signals:  # a network section: the realized loss pattern
-        summary["network"] = _network_report(bag, K)
+    if "lost" in bag.signals:  # a network section: the realized loss pattern, checked
+        summary["network"] = dict(summary.get("network") or {}, **(_network_report(bag, K)
+                                                                   or {}))
     summary["topics"] = dict(bag.topics)
     summary["bag"] = {
         "status": bag.status, "reason": bag.reason, "engine": meta.get("engine"),

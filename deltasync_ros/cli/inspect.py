@@ -122,13 +122,16 @@ def human(bag, summary: dict) -> str:
                      + (f" ({rate:.0f} steps/s)" if rate else ""))
     net = summary.get("network")
     if net is not None:
-        rate = "" if net["lost_fraction"] is None else f" ({100 * net['lost_fraction']:.3g} %)"
-        check = ("the pattern the scenario's seed gives" if net["pattern_matches_seed"] else
-                 "NOT the pattern the scenario's seed gives")
-        lines.append(f"  network: delay {net['delay']:g} s, loss {net['loss']:g}, period "
-                     f"{'dt' if net['period'] is None else format(net['period'], 'g')}, seed "
-                     f"{net['seed']}; {net['lost']} of {net['samples']} samples lost{rate} on "
-                     f"{net['edges']} edges, {check}")
+        from deltasync_ros.cli.simulate import network_line
+
+        lines.append(network_line(net))
+        if "pattern_matches_seed" in net:
+            check = ("the pattern the scenario's seed gives" if net["pattern_matches_seed"] else
+                     "NOT the pattern the scenario's seed gives")
+            lines.append(f"    delay {net['delay']:g} s, loss {net['loss']:g}, period "
+                         f"{'dt' if net['period'] is None else format(net['period'], 'g')}, "
+                         f"seed {net['seed']}, {net['edges']} edges; recorded loss pattern: "
+                         f"{check}")
     lines.append(f"topics ({sum(bag.topics.values())} messages):")
     lines.extend(_topic_lines(bag))
     faults = [e for e in bag.events if e.get("kind") not in ("start", "stop")]
@@ -204,7 +207,7 @@ def run(args) -> int:
             warn("inspect", f"--plot: no figure of this recording "
                             f"({type(exc).__name__}: {one_line(exc, 100)})")
     net = summary.get("network")
-    if net is not None and not net["pattern_matches_seed"]:
+    if net is not None and net.get("pattern_matches_seed") is False:
         bag.problems.append("the recorded loss pattern (/agent_<i>/lost) is not the one the "
                             "stored scenario's network seed gives")
     if bag.problems:

@@ -53,6 +53,17 @@ def _span(values) -> str:
     return f"[{min(known):.6g}, {max(known):.6g}]" if known else "n/a (no step completed)"
 
 
+def network_line(net: dict) -> str:
+    """The run summary's ``network`` object as one line (a scenario with a network section)."""
+    rate = "" if net.get("lost_fraction") is None else f" ({100 * net['lost_fraction']:.3g} %)"
+    age = net.get("max_sample_age", -1)
+    used = ("no neighbour sample was used" if age is None or age < 0 else
+            f"oldest sample used: {age} steps")
+    tail = net.get("max_zeta_used_tail")
+    seen = "" if tail is None else f"; max ||zeta_used|| over the last 20 %: {tail:.6g}"
+    return f"  network: {net['lost']} of {net['samples']} samples lost{rate}; {used}{seen}"
+
+
 def human_summary(summary: dict, name: str) -> str:
     """The run summary as a few lines of text (robust to runs that stopped early)."""
     lines = [
@@ -71,6 +82,8 @@ def human_summary(summary: dict, name: str) -> str:
     lines.append(f"  rho_final in {_span(summary['rho_final'])}")
     if summary.get("alpha_final") is not None:
         lines.append(f"  alpha_final in {_span(summary['alpha_final'])}")
+    if summary.get("network") is not None:
+        lines.append(network_line(summary["network"]))
     rate = summary.get("steps_per_s")
     lines.append(f"  wall {summary['wall_s']:.3f} s" + (f" ({rate:.0f} steps/s)" if rate else ""))
     if summary.get("dt_check") is not None:

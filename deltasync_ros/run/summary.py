@@ -52,6 +52,7 @@ class SummaryAccumulator:
         self.tail_samples = 0
         self.last_k = -1
         self.gain_range = {}  # gain name -> (min over the tail, max over the tail, last), (k,)
+        self.network = None  # with a network section: [samples, lost, max age, max used tail]
 
     def update(self, k: int, telemetry: dict) -> None:
         """Add sample k, given the telemetry of all N agents at t_k."""
@@ -72,10 +73,34 @@ class SummaryAccumulator:
                 value = np.asarray(telemetry[name], float)
                 low, high, _ = self.gain_range.get(name, (value, value, value))
                 self.gain_range[name] = (np.minimum(low, value), np.maximum(high, value), value)
+        if "lost" in telemetry:  # a network section (deltasync_ros.network)
+            self._network(k, telemetry)
         if violated:
             self.last_violation = k
         self.samples += 1
         self.last_k = k
+
+    def _network(self, k: int, telemetry: dict) -> None:
+        lost = np.asarray(telemetry["lost"], float)
+        age = np.asarray(telemetry["sample_age"], float)
+        net = self.network or [0, 0, -1, 0.0]
+        net[0] += int(np.count_nonzero(lost == lost))  # not NaN: a sample was sent
+        net[1] += int(np.count_nonzero(lost == 1.0))
+        oldest = np.max(age, initial=-1.0, where=age == age)
+        net[2] = max(net[2], int(oldest))
+        if k >= self.tail_start:
+            used = np.asarray(telemetry["zeta_used"], float)
+            net[3] = max(net[3], float(np.max(np.sqrt(np.sum(used * used, axis=1)))))
+        self.network = net
+
+    def network_summary(self, has_tail: bool) -> dict:
+        """The ``network`` object of a run with a network section: samples sent (edge and
+        publishing step), how many were lost, the oldest sample any agent used (steps; -1:
+        none was used) and the largest ||zeta_used|| over the tail (what the agents saw)."""
+        samples, lost, age, used = self.network
+        return {"samples": samples, "lost": lost,
+                "lost_fraction": lost / samples if samples else None,
+                "max_sample_age": age, "max_zeta_used_tail": used if has_tail else None}
 
     def summary(self, *, rho_final, alpha_final, t_final: float, wall_s: float) -> dict:
         """The run summary (the README's keys, plus ``coherent`` and ``samples``)."""
@@ -113,6 +138,7 @@ class SummaryAccumulator:
             "coherent": bool(tail_ok and coherent_after is not None),
             "gains_settled": None if change is None else bool(change <= GAINS_SETTLED_FRACTION),
             "gains_tail_change": change,
+            **({} if self.network is None else {"network": self.network_summary(has_tail)}),
         }
 
     def gains_tail_change(self) -> float | None:

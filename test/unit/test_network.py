@@ -320,3 +320,52 @@ def test_the_bag_records_the_loss_pattern_and_inspect_checks_it(tmp_path):
     flipped[2, 1, 0] = 1 - flipped[2, 1, 0]
     assert not loss_report(scenario.network, scenario.build_graph(), 0.01,
                            flipped)["pattern_matches_seed"]
+
+
+def test_a_hold_beyond_the_memory_limit_is_refused_before_the_run():
+    text = open("config/paper/noncollab_vicsek_n25.yaml").read().replace("t_final: 100.0",
+                                                                         "t_final: 100000.0")
+    with pytest.raises(ScenarioError, match=r"network.delay: 9000000 steps of delay on .* GB"):
+        loads_scenario(text + "network: {delay: 90000}\n")
+    # a delay beyond the horizon keeps no more than the horizon's samples
+    assert loads_scenario(CHAIN + "network: {delay: 1000}\n").network.delay == 1000
+
+
+def _value():
+    from hypothesis import strategies as st
+
+    return st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-5, 10**30),
+                     st.sampled_from([0, 0.01, 0.02, 0.05, 1, 0.5, "0.1", None, True, [0.1]]))
+
+
+def test_any_network_section_loads_or_is_one_line():
+    """Fuzzed sections: a valid one loads and runs its hold; any other is one ScenarioError
+    line naming a network key (never another exception)."""
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    edge = st.dictionaries(st.sampled_from(["from", "to", "delay", "loss", "x"]),
+                           st.one_of(st.integers(0, 3), _value()), max_size=4)
+    section = st.dictionaries(st.sampled_from(["delay", "loss", "period", "seed", "edges"]),
+                              st.one_of(_value(), st.lists(edge, max_size=3)), max_size=5)
+
+    @settings(max_examples=60, deadline=None, database=None)
+    @given(section)
+    def check(data):
+        import yaml
+
+        text = CHAIN + yaml.safe_dump({"network": data})
+        try:
+            scenario = loads_scenario(text)
+        except ScenarioError as exc:
+            message = str(exc)
+            assert "\n" not in message and message.startswith("network"), message
+            return
+        spec = scenario.network
+        assert 0 <= spec.loss <= 1 and spec.delay >= 0
+        hold = NetworkHold(spec, [1, 2], [[], [(1, 1.0)]], {"y": 2}, 0.01, 5)
+        for k in range(6):
+            used = hold.step(k, {"y": np.full((2, 2), float(k))}, np.zeros((2, 1), np.int64))
+            assert np.all((used.age[1] == -1) | (used.age[1] >= hold.delay[1]))
+
+    check()
