@@ -298,6 +298,7 @@ class NetworkHold:
         # the loss flags of the last ``keep`` steps: drawn once, when the sample is taken
         self._lost = np.zeros((self.keep, count, width), bool)
         self._rows = np.arange(count)[:, None]
+        self._examined = np.full((count, width), -1, np.int64)  # newest step looked at
         self._cols = np.arange(width)[None, :]
 
     @property
@@ -315,7 +316,9 @@ class NetworkHold:
 
     def newest_usable(self, k: int) -> np.ndarray:
         """Per slot, the newest step m whose sample is usable at step k: k - D (fixed dt, the
-        integer form of ``usable``; negative: none yet)."""
+        integer form of ``usable``; negative: none yet). The one place where step times enter:
+        for step times that are not k dt it is ``newest_usable_steps(times, k, delays)``, and
+        ``keep`` must then cover the longest delay in steps of the shortest step."""
         return k - self.delay
 
     def step(self, k: int, sources: dict, source_of: np.ndarray) -> UsedSamples:
@@ -333,14 +336,22 @@ class NetworkHold:
             self.ring[name][k % self.keep] = values
         lost_now = self.lost(k)
         self._lost[k % self.keep] = lost_now
-        m = self.newest_usable(k)
-        arrived = self.mask & (m >= 0)
-        m = np.where(arrived, m, 0)
-        delivered = arrived & self.publishes(m) & ~self._lost[m % self.keep, self._rows,
-                                                              self._cols]
+        # the samples that became usable since the last step: m in (examined, newest], the
+        # newest published, non-lost one wins (a fixed dt: exactly one, m = k - D)
+        newest = self.newest_usable(k)
+        span = np.where(self.mask, newest - self._examined, 0)
+        pick = np.full(newest.shape, -1, np.int64)
+        for back in range(int(span.max(initial=0))):
+            m = newest - back
+            open_ = (back < span) & (pick < 0) & (m >= 0)
+            m = np.where(open_, m, 0)
+            ok = open_ & self.publishes(m) & ~self._lost[m % self.keep, self._rows, self._cols]
+            pick = np.where(ok, m, pick)
+        self._examined = np.maximum(self._examined, newest)
+        delivered = pick >= 0
         if delivered.any():
             a, s = np.nonzero(delivered)
-            taken = m[a, s]
+            taken = pick[a, s]
             for name in self.held:
                 self.held[name][a, s] = self.ring[name][taken % self.keep, source_of[a, s]]
             self.held_step[a, s] = taken

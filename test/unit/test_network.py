@@ -369,3 +369,31 @@ def test_any_network_section_loads_or_is_one_line():
             assert np.all((used.age[1] == -1) | (used.age[1] >= hold.delay[1]))
 
     check()
+
+
+def test_the_hold_takes_the_newest_non_lost_of_several_new_samples():
+    """Step times that are not k dt (an adaptive step) can make several samples usable at once:
+    the hold takes the newest published, non-lost one among them. Brute force on an uneven
+    grid through ``newest_usable_steps``, the rule such a clock plugs in."""
+    rng = np.random.default_rng(3)
+    times = np.concatenate([[0.0], np.cumsum(rng.choice([0.01, 0.02, 0.04], size=60))])
+    spec = NetworkSpec(delay=0.0, loss=0.5, seed=21)
+
+    class Uneven(NetworkHold):
+        def newest_usable(self, k):
+            return np.broadcast_to(newest_usable_steps(times, k, [0.1]), self.mask.shape)
+
+    hold = Uneven(spec, [2], [[(1, 1.0)]], {"y": 1}, 0.01, 60)
+    hold.keep = 61  # every sample kept (a clock with a shortest step sizes it)
+    hold._lost = np.zeros((61, 1, 1), bool)
+    gone = loss_uniform(21, 1, 2, np.arange(61)) < 0.5
+    held = -1
+    for k in range(61):
+        used = hold.step(k, {"y": np.array([[float(k)]])}, np.zeros((1, 1), np.int64))
+        newest = int(newest_usable_steps(times, k, [0.1])[0])
+        usable_now = [m for m in range(newest + 1) if not gone[m]]
+        if usable_now:
+            held = max(held, usable_now[-1])
+        assert used.age[0, 0] == (-1 if held < 0 else k - held), k
+        if held >= 0:
+            assert used.sums["y"][0, 0] == float(held)
