@@ -1,6 +1,7 @@
 """The network section over DDS: ``launch`` equals ``simulate`` bit for bit with delay, loss and
 period together (every sample still travels at every step; the agents' inboxes apply the
-network), one agent per process and grouped, for both protocols."""
+network), one agent per process and grouped (7/7/7/4 and 13/12), for both protocols. Every
+layout records the loss pattern of the reference engine, so the pattern is the same in all."""
 
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ NETWORK = ("network: {delay: 0.03, loss: 0.25, period: 0.02, seed: 9, edges: "
     ("noncollab_vicsek_n5", 0.5, ["--agents-per-process", "1"]),
     ("collab_vicsek_n5", 0.5, ["--agents-per-process", "1"]),
     ("noncollab_vicsek_n25", 0.3, ["--agents-per-process", "7"]),
-    ("collab_vicsek_n25", 0.3, ["--agents-per-process", "7"]),
+    ("collab_vicsek_n25", 0.3, ["--agents-per-process", "13"]),
 ])
 def test_launch_equals_simulate_under_a_network(ros_runner, paper, tmp_path, stem, t_final,
                                                 options):
