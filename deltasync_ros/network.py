@@ -115,13 +115,16 @@ class NetworkSpec:
     seed: int = 0
     edges: tuple = ()  # EdgeOverride, in file order
 
+    def __post_init__(self):
+        object.__setattr__(self, "_by_edge", {(e.source, e.target): e for e in self.edges})
+
     def edge(self, source: int, target: int) -> tuple[float, float]:
         """(delay, loss) of the edge source->target."""
-        for override in self.edges:
-            if (override.source, override.target) == (source, target):
-                return (self.delay if override.delay is None else override.delay,
-                        self.loss if override.loss is None else override.loss)
-        return self.delay, self.loss
+        override = self._by_edge.get((source, target))
+        if override is None:
+            return self.delay, self.loss
+        return (self.delay if override.delay is None else override.delay,
+                self.loss if override.loss is None else override.loss)
 
     def to_json(self) -> dict:
         return {"delay": self.delay, "loss": self.loss, "period": self.period,
