@@ -1,7 +1,8 @@
 """Agent node: the shared kernel stepped in lock-step over DDS, for one agent or several.
 
 An agent knows only its id, the scenario's model (it synthesizes the design itself), its own
-adjacency row and its own x_i(0); an ``AgentHost`` steps the agents of one process together.
+adjacency row and its own x_i(0); an ``AgentHost`` steps the agents of one process together
+(one node agent_<i>, or group_<runs> for several agents).
 Parameters, topics and exit codes: docs/architecture.md ("Running the nodes by hand").
 """
 
@@ -38,7 +39,13 @@ from deltasync_ros.kernel import (
 from deltasync_ros.ros.checks import SampleError, check_step_sample
 from deltasync_ros.ros.faults import copies_to_publish, parse_fault
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
-from deltasync_ros.ros.params import ParameterError, check_overrides, declare, node_options
+from deltasync_ros.ros.params import (
+    ParameterError,
+    check_overrides,
+    declare,
+    node_options,
+    parse_groups,
+)
 from deltasync_ros.ros.process import node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
 from deltasync_ros.scenario import horizon_steps
@@ -64,76 +71,164 @@ class AgentConfig:
 
 
 AGENT_PARAMETERS = ("agent_id", "neighbours", "weights", "scenario", "steps", "hello_period",
-                    "idle_timeout", "fault")
+                    "idle_timeout", "fault", "groups")
+_DEFAULTS = {"agent_id": 0, "neighbours": None, "weights": None, "scenario": "", "steps": 0,
+             "hello_period": 0.2, "idle_timeout": 60.0, "fault": ""}
+
+
+def agent_config(values: dict, name: str, expected_id) -> AgentConfig:
+    """Validate one agent's parameters (a dict of the keys of ``_DEFAULTS``, missing ones taking
+    their default); ``expected_id`` is its id from ``--agents`` (None: from agent_id alone)."""
+    values = {**_DEFAULTS, **{k: v for k, v in values.items() if v is not None}}
+    agent_id, neighbours, weights = values["agent_id"], values["neighbours"], values["weights"]
+    scenario, steps, fault = values["scenario"], values["steps"], values["fault"]
+    if expected_id is not None and agent_id in (0, expected_id):
+        agent_id = expected_id
+    if not isinstance(agent_id, int) or isinstance(agent_id, bool) or agent_id < 1:
+        raise ParameterError(f"{name}: agent_id: expected an integer >= 1, found "
+                             f"{agent_id!r}")
+    if expected_id is not None and agent_id != expected_id:
+        raise ParameterError(f"{name}: agent_id {agent_id} contradicts --agents "
+                             f"({expected_id})")
+    neighbours = [] if neighbours is None else list(neighbours)
+    weights = [] if weights is None else list(weights)
+    if not all(isinstance(j, int) and not isinstance(j, bool) for j in neighbours):
+        raise ParameterError(f"{name}: neighbours: expected integers, found {neighbours!r}")
+    if any(j < 1 for j in neighbours) or neighbours != sorted(set(neighbours)):
+        raise ParameterError(f"{name}: neighbours: expected distinct agent ids >= 1 in "
+                             f"increasing order, found {neighbours}")
+    if not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in weights):
+        raise ParameterError(f"{name}: weights: expected numbers, found {weights!r}")
+    weights = [float(a) for a in weights]
+    if len(weights) != len(neighbours):
+        raise ParameterError(f"{name}: weights: expected one per neighbour "
+                             f"({len(neighbours)}), found {len(weights)}")
+    if not all(math.isfinite(a) and a > 0 for a in weights):
+        raise ParameterError(f"{name}: weights: expected finite a_ij > 0, found {weights}")
+    if not isinstance(scenario, str) or not scenario:
+        raise ParameterError(f"{name}: scenario: expected the path of the scenario file")
+    if not os.path.isfile(scenario):
+        raise ParameterError(f"{name}: scenario: no such file {scenario!r}")
+    if not isinstance(steps, int) or isinstance(steps, bool) or steps < 0:
+        raise ParameterError(f"{name}: steps: expected an integer >= 0, found {steps!r}")
+    periods = []
+    for key in ("hello_period", "idle_timeout"):
+        value = values[key]
+        if not (isinstance(value, (int, float)) and not isinstance(value, bool)
+                and math.isfinite(value) and value > 0):
+            raise ParameterError(f"{name}: {key}: expected a number > 0, found {value!r}")
+        periods.append(float(value))
+    if not isinstance(fault, str):
+        raise ParameterError(f"{name}: fault: expected KIND@STEP, found {fault!r}")
+    return AgentConfig(agent_id, tuple(neighbours), tuple(weights), scenario, steps, *periods,
+                       parse_fault(fault, name))
 
 
 class AgentNode(Node):
-    """One agent as a ROS node (agent_<i>): its validated parameters and its y/x_hat writers.
-
-    Its inputs (in-neighbours' y/x_hat, its w, control) and the telemetry/status writers belong
-    to the process and are created on its first node by ``AgentHost``, which also steps it."""
+    """A process hosting one agent: the ROS node agent_<i> with the agent's parameters."""
 
     def __init__(self, agent_id: int | None = None, *, context=None):
         name = "agent" if agent_id is None else f"agent_{int(agent_id)}"
         super().__init__(name, context=context, **node_options())
-        self.config = self._read_parameters(agent_id)
-        self.agent_id = self.config.agent_id
-
-    def _read_parameters(self, expected_id) -> AgentConfig:
         name = self.get_name()
         try:
-            agent_id = declare(self, "agent_id", ParameterType.PARAMETER_INTEGER, 0)
-            neighbours = declare(self, "neighbours", ParameterType.PARAMETER_INTEGER_ARRAY)
-            weights = declare(self, "weights", ParameterType.PARAMETER_DOUBLE_ARRAY)
-            scenario = declare(self, "scenario", ParameterType.PARAMETER_STRING, "")
-            steps = declare(self, "steps", ParameterType.PARAMETER_INTEGER, 0)
-            hello = declare(self, "hello_period", ParameterType.PARAMETER_DOUBLE, 0.2)
-            idle = declare(self, "idle_timeout", ParameterType.PARAMETER_DOUBLE, 60.0)
-            fault = declare(self, "fault", ParameterType.PARAMETER_STRING, "")
+            P = ParameterType
+            values = {
+                "agent_id": declare(self, "agent_id", P.PARAMETER_INTEGER, 0),
+                "neighbours": declare(self, "neighbours", P.PARAMETER_INTEGER_ARRAY),
+                "weights": declare(self, "weights", P.PARAMETER_DOUBLE_ARRAY),
+                "scenario": declare(self, "scenario", P.PARAMETER_STRING, ""),
+                "steps": declare(self, "steps", P.PARAMETER_INTEGER, 0),
+                "hello_period": declare(self, "hello_period", P.PARAMETER_DOUBLE, 0.2),
+                "idle_timeout": declare(self, "idle_timeout", P.PARAMETER_DOUBLE, 60.0),
+                "fault": declare(self, "fault", P.PARAMETER_STRING, ""),
+            }
+            self.groups_text = declare(self, "groups", P.PARAMETER_STRING, "")
         except Exception as exc:  # rclpy's type errors: keep them one line
             raise ParameterError(f"{name}: {exc}") from None
         check_overrides(self, AGENT_PARAMETERS)
-        if expected_id is not None and agent_id in (0, expected_id):
-            agent_id = expected_id
-        if not isinstance(agent_id, int) or agent_id < 1:
-            raise ParameterError(f"{name}: agent_id: expected an integer >= 1, found "
-                                 f"{agent_id!r}")
-        if expected_id is not None and agent_id != expected_id:
-            raise ParameterError(f"{name}: agent_id {agent_id} contradicts --agents "
-                                 f"({expected_id})")
-        neighbours = [] if neighbours is None else list(neighbours)
-        weights = [] if weights is None else list(weights)
-        if not all(isinstance(j, int) and not isinstance(j, bool) for j in neighbours):
-            raise ParameterError(f"{name}: neighbours: expected integers, found {neighbours!r}")
-        if any(j < 1 for j in neighbours) or neighbours != sorted(set(neighbours)):
-            raise ParameterError(f"{name}: neighbours: expected distinct agent ids >= 1 in "
-                                 f"increasing order, found {neighbours}")
-        if not all(isinstance(a, (int, float)) and not isinstance(a, bool) for a in weights):
-            raise ParameterError(f"{name}: weights: expected numbers, found {weights!r}")
-        weights = [float(a) for a in weights]
-        if len(weights) != len(neighbours):
-            raise ParameterError(f"{name}: weights: expected one per neighbour "
-                                 f"({len(neighbours)}), found {len(weights)}")
-        if not all(math.isfinite(a) and a > 0 for a in weights):
-            raise ParameterError(f"{name}: weights: expected finite a_ij > 0, found {weights}")
-        if not scenario:
-            raise ParameterError(f"{name}: scenario: expected the path of the scenario file")
-        if not os.path.isfile(scenario):
-            raise ParameterError(f"{name}: scenario: no such file {scenario!r}")
-        if not isinstance(steps, int) or steps < 0:
-            raise ParameterError(f"{name}: steps: expected an integer >= 0, found {steps!r}")
-        for key, value in (("hello_period", hello), ("idle_timeout", idle)):
-            if not (isinstance(value, float) and math.isfinite(value) and value > 0):
-                raise ParameterError(f"{name}: {key}: expected a number > 0, found {value!r}")
-        return AgentConfig(agent_id, tuple(neighbours), tuple(weights), scenario, steps, hello,
-                           idle, parse_fault(fault, name))
+        self.configs = [agent_config(values, name, agent_id)]
 
-    def check_against(self, n_agents: int) -> None:
-        """Ids against the scenario's N (known once the scenario is loaded)."""
-        ids = (self.agent_id,) + self.config.neighbours
-        if max(ids) > n_agents:
-            raise ParameterError(f"{self.get_name()}: agent id {max(ids)} out of range 1.."
-                                 f"{n_agents} of the scenario")
+
+class HostNode(Node):
+    """A process hosting several agents: one ROS node, group_<runs> (``topics.group_prefix``).
+
+    One node rather than one per agent: every rclpy node is a DDS endpoint (its
+    /parameter_events writer), an entry in every participant's graph and a parse of the whole
+    parameters file, which made start-up grow as N^2 (docs/benchmarks.md). The agents keep
+    their own sections ``<namespace>/agent_<i>`` of the parameters file, read once here and
+    validated as ``AgentNode`` validates them; the node's own parameter is ``groups``."""
+
+    def __init__(self, ids: list, argv: list, *, context=None):
+        super().__init__(topics.group_prefix(ids), context=context, **node_options())
+        try:
+            self.groups_text = declare(self, "groups", ParameterType.PARAMETER_STRING, "")
+        except Exception as exc:
+            raise ParameterError(f"{self.get_name()}: {exc}") from None
+        check_overrides(self, ("groups",))
+        sections = _parameter_sections(argv)
+        namespace = self.get_namespace().rstrip("/")
+        self.configs = []
+        for agent in ids:
+            name = topics.agent_prefix(agent)
+            values = {}
+            for key in ("/**", f"{namespace}/{name}"):
+                values.update(sections.get(key, {}))
+            unknown = sorted(set(values) - set(AGENT_PARAMETERS) - {"use_sim_time"})
+            if unknown:
+                raise ParameterError(f"{name}: unknown parameter {unknown[0]!r}; expected one "
+                                     f"of {', '.join(sorted(AGENT_PARAMETERS))}")
+            values.pop("groups", None)
+            values.pop("use_sim_time", None)
+            self.configs.append(agent_config(values, name, agent))
+
+
+def _parameter_sections(argv: list) -> dict:
+    """{fully qualified node name: {parameter: value}} of every ``--params-file`` of the ROS
+    arguments in argv, files in order (a later one wins), as rcl reads them: ``ros__parameters``
+    under a node name, or nested under its namespace, names always from the root."""
+    import yaml
+
+    paths, in_ros = [], False
+    for at, arg in enumerate(argv):
+        if arg == "--ros-args":
+            in_ros = True
+        elif arg == "--":
+            in_ros = False
+        elif in_ros and arg == "--params-file" and at + 1 < len(argv):
+            paths.append(argv[at + 1])
+    sections = {}
+    loader = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
+
+    def walk(prefix: str, tree) -> None:
+        if not isinstance(tree, dict):
+            return
+        for key, value in tree.items():
+            key = str(key)
+            if key == "ros__parameters" and isinstance(value, dict):
+                sections.setdefault(prefix, {}).update(_flatten(value))
+            else:
+                walk(f"{prefix}/{key.lstrip('/')}", value)
+
+    for path in paths:
+        try:
+            with open(path, encoding="utf-8") as handle:
+                walk("", yaml.load(handle, Loader=loader))
+        except (OSError, yaml.YAMLError) as exc:
+            raise ParameterError(f"--params-file {path}: {exc}") from None
+    return sections
+
+
+def _flatten(tree: dict, prefix: str = "") -> dict:
+    """ROS parameter names of a nested ros__parameters mapping (a.b for {a: {b: ...}})."""
+    flat = {}
+    for key, value in tree.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + "."))
+        else:
+            flat[name] = value
+    return flat
 
 
 class _Input:
@@ -177,42 +272,49 @@ class AgentHost:
     row (neighbours in id order) and publish the telemetry of t_k; once w_i of step k is in,
     ``kernel.step`` to t_k+1. The hosted agents advance together (one kernel call per step).
 
-    Per process, not per agent: one subscription per in-neighbour topic (shared by the hosted
-    agents that listen to it), one w sample and one telemetry sample per step on the batched
-    topics ``topics.group_*`` (the per-agent ones for a single agent), one status writer and
-    one control reader.
+    Per process, not per agent: one y (and x_hat) sample per step on the process's batched
+    topic ``topics.group_output_topic`` (the per-agent one for a single agent), one
+    subscription per other process that hosts an in-neighbour (in-neighbours hosted here are
+    read in memory), one w sample and one telemetry sample per step, one status writer and
+    one control reader. Which process hosts which agent is the ``groups`` parameter (empty:
+    every other agent in a process of its own).
     """
 
-    def __init__(self, nodes: list, context):
+    def __init__(self, node, configs: list, context, groups_text: str = ""):
         from deltasync_ros.design import synthesize
         from deltasync_ros.scenario import load_scenario
 
-        nodes = sorted(nodes, key=lambda node: node.agent_id)
-        self.nodes = nodes
+        configs = sorted(configs, key=lambda config: config.agent_id)
+        self.node = node
+        self.configs = configs
         self.context = context
-        first = nodes[0].config
-        for node in nodes[1:]:
-            if (node.config.scenario, node.config.steps) != (first.scenario, first.steps):
-                raise ParameterError(f"{node.get_name()}: scenario and steps must be those of "
-                                     f"{nodes[0].get_name()} (one process, one run)")
-        self.ids = [node.agent_id for node in nodes]
+        first = configs[0]
+        for config in configs[1:]:
+            if (config.scenario, config.steps) != (first.scenario, first.steps):
+                raise ParameterError(f"agent_{config.agent_id}: scenario and steps must be "
+                                     f"those of agent_{first.agent_id} (one process, one run)")
+        self.ids = [config.agent_id for config in configs]
         if len(set(self.ids)) != len(self.ids):
             raise ParameterError(f"agents {self.ids}: an agent is hosted twice")
         scenario = load_scenario(first.scenario)
+        for config in configs:
+            ids = (config.agent_id,) + config.neighbours
+            if max(ids) > scenario.n_agents:
+                raise ParameterError(f"agent_{config.agent_id}: agent id {max(ids)} out of "
+                                     f"range 1..{scenario.n_agents} of the scenario")
+        self.group_of = self._groups(groups_text, scenario.n_agents)
         design = synthesize(scenario.model, scenario.protocol)
-        for node in nodes:
-            node.check_against(scenario.n_agents)
         sim = scenario.simulation
         self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
         self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
-        self.hello_period = min(n.config.hello_period for n in nodes)
-        self.idle_timeout = max(n.config.idle_timeout for n in nodes)
+        self.hello_period = min(c.hello_period for c in configs)
+        self.idle_timeout = max(c.idle_timeout for c in configs)
         self.kernel = make_kernel(design, rho0=scenario.protocol.rho0)
         # only the hosted agents' rows of x(0) are used
         self.state = self.kernel.initial_state(scenario.initial_states()[np.array(self.ids) - 1])
-        count = len(nodes)
+        count = len(configs)
         _, self.weights, self.mask = neighbour_slots(
-            [list(zip(n.config.neighbours, n.config.weights, strict=True)) for n in nodes])
+            [list(zip(c.neighbours, c.weights, strict=True)) for c in configs])
         self.degree = in_degree(self.weights, self.mask)
         self.network = None  # the network section, applied to what the agents take in
         if scenario.network is not None:
@@ -223,14 +325,15 @@ class AgentHost:
             slots = max_in_degree(scenario.build_graph())
             self.network = NetworkHold(
                 scenario.network, self.ids,
-                [list(zip(n.config.neighbours, n.config.weights, strict=True)) for n in nodes],
+                [list(zip(c.neighbours, c.weights, strict=True)) for c in configs],
                 self.kernel.dims, self.dt, self.steps, slots=slots)
             # the fresh samples go in slot by slot: source row a * width + s
             self.slot_rows = np.arange(self.weights.size).reshape(self.weights.shape)
         self.fields = telemetry_fields(self.kernel,
                                        0 if self.network is None else self.network.slots)
-        self.wires = {name: JointStateWire(topics.component_labels(name, self.kernel.dims[name]))
-                      for name in self.kernel.exchanged}
+        self.wires = {name: JointStateWire(topics.group_labels(
+            self.ids, topics.component_labels(name, self.kernel.dims[name])))
+            for name in self.kernel.exchanged}
         self.telemetry_wire = JointStateWire(
             topics.group_labels(self.ids, topics.signal_labels(self.fields)))
         nodes_per_step = 2 * self.substeps + 1
@@ -244,55 +347,85 @@ class AgentHost:
         self.interrupted = False
         self.control_hello = False
         self._next_stall_report = 0.0
-        self.faults = {n.agent_id: n.config.fault for n in nodes if n.config.fault}
+        self.faults = {c.agent_id: c.fault for c in configs if c.fault}
         self._open_endpoints()
+
+    def _groups(self, text: str, n_agents: int) -> dict:
+        """agent id -> the (sorted tuple of) agents of the process that hosts it."""
+        name = self.node.get_name()
+        own = tuple(self.ids)
+        if not text:
+            group_of = {i: (i,) for i in range(1, n_agents + 1)}
+        else:
+            groups = [tuple(g) for g in parse_groups(text, n_agents, name)]
+            if own not in groups:
+                raise ParameterError(f"{name}: groups: the agents of this process "
+                                     f"({self._id_text()}) are not one of its groups")
+            group_of = {i: g for g in groups for i in g}
+        group_of.update({i: own for i in own})
+        return group_of
 
     # -- endpoints ---------------------------------------------------------------------------
     def _open_endpoints(self) -> None:
         def unused(_msg):  # never called: the Inbox takes the samples
             pass
 
-        topic_of = {"y": topics.output_topic, "xhat": topics.xhat_topic}
+        node = self.node
+        topic_of = {"y": topics.group_output_topic, "xhat": topics.group_xhat_topic}
+        own = tuple(self.ids)
         self.inbox = Inbox(self.context)
-        self.out_pubs = [{name: node.create_publisher(JointState, topic_of[name](node.agent_id),
-                                                      EXCHANGE)
-                          for name in self.kernel.exchanged} for node in self.nodes]
-        lead = self.nodes[0]  # owns the per-process endpoints
-        self.telemetry_pub = lead.create_publisher(
-            JointState, topics.group_telemetry_topic(self.ids), EXCHANGE)
+        self.out_pubs = {name: node.create_publisher(JointState, topic_of[name](own), EXCHANGE)
+                         for name in self.kernel.exchanged}
+        self.telemetry_pub = node.create_publisher(
+            JointState, topics.group_telemetry_topic(own), EXCHANGE)
         # our writers' GIDs, announced in "ready": the supervisor hands every reader the GID of
         # its legitimate writer in "start", and samples of any other writer are dropped
-        self.writers = {}
-        for node, pubs in zip(self.nodes, self.out_pubs, strict=True):
-            for name, pub in pubs.items():
-                self.writers[topic_of[name](node.agent_id)] = own_writer_gid(node, pub)
-        self.writers[topics.group_telemetry_topic(self.ids)] = own_writer_gid(
-            lead, self.telemetry_pub)
+        self.writers = {topic_of[name](own): own_writer_gid(node, pub)
+                        for name, pub in self.out_pubs.items()}
+        self.writers[topics.group_telemetry_topic(own)] = own_writer_gid(node,
+                                                                         self.telemetry_pub)
         self.writers = {label: gid for label, gid in self.writers.items() if gid is not None}
-        self.status_pub = lead.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
-        # one subscription per in-neighbour topic; slots[name][a][s] is the input of slot s
+        self.status_pub = node.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
+        # the rows of the neighbour table of a step: this process's own outputs first, then
+        # one block per remote process that hosts an in-neighbour, in order of first use
+        local_row = {i: a for a, i in enumerate(self.ids)}
+        remote = {}  # group -> index into self.remote_groups
+        self.remote_groups = []
+        for config in self.configs:
+            for j in config.neighbours:
+                group = self.group_of[j]
+                if group != own and group not in remote:
+                    remote[group] = len(self.remote_groups)
+                    self.remote_groups.append(group)
+        base, row_of = len(self.ids), dict(local_row)
+        for group in self.remote_groups:
+            row_of.update({j: base + r for r, j in enumerate(group)})
+            base += len(group)
+        count, width = self.weights.shape
+        self.gather = np.zeros((count, width), dtype=np.int64)
+        for a, config in enumerate(self.configs):
+            for s, j in enumerate(config.neighbours):
+                self.gather[a, s] = row_of[j]
+        self.padded = not bool(self.mask.all())
+        # one subscription per remote process and exchanged signal
         self.inputs = {}
-        self.slots = {name: [] for name in self.kernel.exchanged}
         for name in self.kernel.exchanged:
-            for node in self.nodes:
-                row = []
-                for j in node.config.neighbours:
-                    entry = self.inputs.get((name, j))
-                    if entry is None:
-                        entry = _Input([], topic_of[name](j), self.wires[name])
-                        sub = node.create_subscription(JointState, entry.label, unused,
-                                                       EXCHANGE, raw=True)
-                        self.inbox.add(sub, self._sample_handler(entry), raw=True,
-                                       with_info=True)
-                        self.inputs[(name, j)] = entry
-                    entry.listeners.append(node.agent_id)
-                    row.append(entry)
-                self.slots[name].append(row)
+            dim = self.kernel.dims[name]
+            for group in self.remote_groups:
+                wire = JointStateWire(topics.group_labels(group,
+                                                          topics.component_labels(name, dim)))
+                entry = _Input([c.agent_id for c in self.configs
+                                if any(self.group_of[j] == group for j in c.neighbours)],
+                               topic_of[name](group), wire)
+                sub = node.create_subscription(JointState, entry.label, unused, EXCHANGE,
+                                               raw=True)
+                self.inbox.add(sub, self._sample_handler(entry), raw=True, with_info=True)
+                self.inputs[(name, group)] = entry
         self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
-        sub = lead.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
+        sub = node.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
                                        raw=True)
         self.inbox.add(sub, self._sample_handler(self.w_input), raw=True, with_info=True)
-        control = lead.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
+        control = node.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
         self.inbox.add(control, self._on_control, raw=False)
 
     def _sample_handler(self, entry: _Input):
@@ -400,9 +533,8 @@ class AgentHost:
         return missing
 
     def _say_hello(self) -> None:
-        for pubs in self.out_pubs:
-            for name, pub in pubs.items():
-                pub.publish(self.wires[name].hello())
+        for name, pub in self.out_pubs.items():
+            pub.publish(self.wires[name].hello())
         self.telemetry_pub.publish(self.telemetry_wire.hello())
 
     def handshake(self) -> None:
@@ -435,13 +567,17 @@ class AgentHost:
 
     # -- lock-step loop ----------------------------------------------------------------------
     def _publish_outputs(self, k: int, outputs: dict) -> None:
+        """One sample per signal with every hosted agent's value (a test fault of a hosted
+        agent at step k acts on it: dropped, duplicated, or the process crashes or hangs)."""
         stamp = stamp_ns(step_time(k, self.dt))
-        for a, pubs in enumerate(self.out_pubs):
-            repeat = copies_to_publish(self.faults.get(self.ids[a]), k)
-            for name, pub in pubs.items():
-                data = self.wires[name].encode(k, stamp, outputs[name][a])
-                for _ in range(repeat):
-                    pub.publish(data)
+        repeat = 1
+        for fault in self.faults.values():
+            if fault[1] == k:
+                repeat = copies_to_publish(fault, k)
+        for name, pub in self.out_pubs.items():
+            data = self.wires[name].encode(k, stamp, outputs[name])
+            for _ in range(repeat):
+                pub.publish(data)
 
     def _inputs_ready(self) -> bool:
         for entry in self.inputs.values():
@@ -449,16 +585,21 @@ class AgentHost:
                 return False
         return True
 
-    def _sums(self) -> tuple[dict, dict]:
-        """The neighbour sums of this step's samples, and the samples by slot (count, width,
-        dim) for the network section's hold."""
+    def _sums(self, outputs: dict) -> tuple[dict, dict]:
+        """sum_j a_ij v_j for each exchanged signal, from the neighbours' step-k samples
+        gathered into the padded slots (own outputs for in-neighbours hosted here), in slot
+        order; and those samples by slot (count * width, dim) for the network section's hold."""
         count, width = self.weights.shape
         sums, by_slot = {}, {}
         for name in self.kernel.exchanged:
-            samples = np.zeros((count, width, self.kernel.dims[name]))
-            for a, row in enumerate(self.slots[name]):
-                for s, entry in enumerate(row):
-                    samples[a, s] = entry.queue[0]
+            dim = self.kernel.dims[name]
+            blocks = [np.asarray(outputs[name]).reshape(len(self.ids), dim)]
+            blocks += [self.inputs[(name, g)].queue[0].reshape(len(g), dim)
+                       for g in self.remote_groups]
+            table = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
+            samples = table[self.gather]
+            if self.padded:
+                samples[~self.mask] = 0.0
             sums[name] = weighted_sum(self.weights, samples, self.mask)
             by_slot[name] = samples.reshape(count * width, -1)
         for entry in self.inputs.values():
@@ -476,11 +617,12 @@ class AgentHost:
             # the telemetry of t_k, once every in-neighbour's step-k sample is in
             while not self._inputs_ready():
                 last_heard = self._wait(last_heard)
-            sums, by_slot = self._sums()
+            sums, by_slot = self._sums(outputs)
             degree = self.degree
             if self.network is None:
                 telemetry = kernel.telemetry(self.state, degree, sums)
-            else:  # every sample came over DDS; the protocol gets what the network delivers
+            else:  # the protocol gets what the network delivers, on every edge (also those
+                # inside this process, whose samples are read in memory)
                 used = self.network.step(k, by_slot, self.slot_rows)
                 telemetry = self._network_telemetry(
                     kernel, self.state, degree, sums,
@@ -589,16 +731,20 @@ def _build(argv, nodes):
                         help="comma-separated ids of the agents this process hosts")
     options = parser.parse_args(rclpy.utilities.remove_ros_args(argv)[1:])
     ids = [None] if options.agents is None else _parse_agents(options.agents)
+    if len(set(ids)) != len(ids):
+        raise ParameterError(f"--agents: an agent is listed twice in {options.agents!r}")
     context = rclpy.get_default_context()
-    for agent_id in ids:
-        nodes.append(AgentNode(agent_id, context=context))
-    unstartable = [n.agent_id for n in nodes if n.config.fault and
-                   n.config.fault[0] == "nostart"]
+    if len(ids) == 1:
+        node = AgentNode(ids[0], context=context)
+    else:
+        node = HostNode(ids, argv, context=context)
+    nodes.append(node)
+    unstartable = [c.agent_id for c in node.configs if c.fault and c.fault[0] == "nostart"]
     if unstartable:  # testing only: a process that dies before it is ready
         print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
               file=sys.stderr)
         return EXIT_FAILED
-    return AgentHost(nodes, context)
+    return AgentHost(node, node.configs, context, node.groups_text)
 
 
 def main(args=None) -> int:

@@ -427,9 +427,14 @@ class Launch:
 
         graph = self.scenario.build_graph()
         source = os.path.abspath(self.scenario.source)
+        from deltasync_ros.ros.params import format_groups
+
+        groups = format_groups(self.hosts)
         files = []
         for h, agents in enumerate(self.hosts):
             sections = {}
+            if len(agents) > 1:  # one node for the process: its own parameter is the layout
+                sections[f"{self.namespace}/{topics.group_prefix(agents)}"] = {"groups": groups}
             for i in agents:
                 row = in_neighbours(graph, i)
                 params = {"agent_id": i, "neighbours": [j for j, _ in row],
@@ -437,6 +442,8 @@ class Launch:
                           "steps": self.steps}
                 if i in self.faults:
                     params["fault"] = self.faults[i]
+                if len(agents) == 1:
+                    params["groups"] = groups
                 sections[f"{self.namespace}/{topics.agent_prefix(i)}"] = params
             path = os.path.join(run_dir, f"host_{h}.yaml")
             write_params(path, sections)
@@ -444,7 +451,7 @@ class Launch:
         supervisor = os.path.join(run_dir, "supervisor.yaml")
         write_params(supervisor, {f"{self.namespace}/supervisor": {
             "scenario": source, "steps": self.steps,
-            "groups": ";".join(",".join(map(str, agents)) for agents in self.hosts),
+            "groups": groups,
             "window": self.window,
             "progress_timeout": self.progress_timeout, "startup_timeout": self.startup_timeout,
             "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True,

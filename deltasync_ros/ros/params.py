@@ -41,3 +41,47 @@ def declare(node: Node, name: str, kind: int, default=None):
     else:
         node.declare_parameter(name, default, descriptor)
     return node.get_parameter(name).value
+
+
+def parse_groups(text: str, n_agents: int, where: str) -> list:
+    """The agents of each agent process: "1,2,3;4,5" or "1-3;4,5" -> [[1, 2, 3], [4, 5]];
+    "" -> one each.
+
+    The groups must partition 1..N: they name the batched topics (``topics.group_prefix``)."""
+    if not text.strip():
+        return [[i] for i in range(1, n_agents + 1)]
+    groups = []
+    try:
+        for part in text.split(";"):
+            ids = []
+            for item in part.split(","):
+                first, dash, last = item.strip().partition("-")
+                ids.extend(range(int(first), int(last) + 1) if dash else [int(first)])
+            groups.append(sorted(ids))
+    except ValueError:
+        raise ParameterError(f"{where}: groups: expected ids like 1,2;3-5, found "
+                             f"{_shorten(text)!r}") from None
+    flat = sorted(i for g in groups for i in g)
+    if flat != list(range(1, n_agents + 1)):
+        raise ParameterError(f"{where}: groups: expected a partition of 1..{n_agents}, found "
+                             f"{_shorten(text)!r}")
+    return groups
+
+
+def format_groups(groups) -> str:
+    """The ``groups`` parameter of a layout, runs of ids as a-b: [[1, 2, 3], [4, 5]] -> "1-3;4-5".
+    """
+    parts = []
+    for group in groups:
+        ids, runs, start = sorted(group), [], None
+        for prev, cur in zip(ids, ids[1:] + [None], strict=True):
+            start = prev if start is None else start
+            if cur is None or cur != prev + 1:
+                runs.append(str(start) if start == prev else f"{start}-{prev}")
+                start = None
+        parts.append(",".join(runs))
+    return ";".join(parts)
+
+
+def _shorten(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[:limit] + "..."

@@ -28,7 +28,13 @@ from deltasync_ros.files import clean_json
 from deltasync_ros.kernel import make_kernel, step_time, step_times
 from deltasync_ros.ros.checks import SampleError, check_step_sample
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
-from deltasync_ros.ros.params import ParameterError, check_overrides, declare, node_options
+from deltasync_ros.ros.params import (
+    ParameterError,
+    check_overrides,
+    declare,
+    node_options,
+    parse_groups,
+)
 from deltasync_ros.ros.process import node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
 from deltasync_ros.run.lockstep import DIVERGENCE_HINT
@@ -77,7 +83,7 @@ class SupervisorNode(Node):
             slots = max_in_degree(self.scenario.build_graph())
         self.fields = telemetry_fields(self.kernel, slots)
         self.output_names = tuple(self.kernel.exchanged)
-        self.groups = parse_groups(self.groups_text, self.N)
+        self.groups = parse_groups(self.groups_text, self.N, "supervisor")
         labels = topics.signal_labels(self.fields)
         self.width = len(labels)
         self.telemetry_wires = [JointStateWire(topics.group_labels(g, labels))
@@ -522,24 +528,6 @@ class SupervisorNode(Node):
                 raise RunFailure(f"no progress for {self.progress_timeout:g} s at step "
                                  f"k={next_k}: no telemetry from agents {_ids(missing)} "
                                  f"({why})", kind="timeout", agents=missing, step=next_k)
-
-
-def parse_groups(text: str, n_agents: int) -> list:
-    """The agents of each agent process: "1,2,3;4,5" -> [[1, 2, 3], [4, 5]]; "" -> one each.
-
-    The groups must partition 1..N: they name the batched w and telemetry topics."""
-    if not text.strip():
-        return [[i] for i in range(1, n_agents + 1)]
-    try:
-        groups = [sorted(int(i) for i in part.split(",")) for part in text.split(";")]
-    except ValueError:
-        raise ParameterError(f"supervisor: groups: expected ids like 1,2;3,4, found {text!r}") \
-            from None
-    flat = sorted(i for g in groups for i in g)
-    if flat != list(range(1, n_agents + 1)):
-        raise ParameterError(f"supervisor: groups: expected a partition of 1..{n_agents}, found "
-                             f"{text!r}")
-    return groups
 
 
 def _ids(ids) -> str:

@@ -96,8 +96,9 @@ def signal_labels(fields) -> list:
 
 
 # Batched topics of a process hosting several agents (deltasync_ros.ros): the supervisor sends
-# one w sample per process and step and gets one telemetry sample back. For a single agent they
-# are exactly disturbance_topic(i) and telemetry_topic(i) with the per-agent layout.
+# one w sample per process and step and gets one telemetry sample back, and each process sends
+# one y (and x_hat) sample per step. For a single agent they are exactly the per-agent topics
+# (disturbance_topic(i), telemetry_topic(i), output_topic(i), xhat_topic(i)) and layouts.
 def group_prefix(agents) -> str:
     """agent_<i> for one agent; group_<runs> for several, runs of ids as <a>to<b> or <a>."""
     ids = sorted(int(i) for i in agents)
@@ -121,6 +122,17 @@ def group_disturbance_topic(agents) -> str:
 def group_telemetry_topic(agents) -> str:
     """The telemetry of every agent of a process at t_k, process -> supervisor."""
     return f"{group_prefix(agents)}/telemetry"
+
+
+def group_output_topic(agents) -> str:
+    """y of every agent of a process at t_k, process -> the processes hosting out-neighbours
+    (agent_<i>/y for one agent). In-neighbours hosted by the same process are read in memory."""
+    return f"{group_prefix(agents)}/y"
+
+
+def group_xhat_topic(agents) -> str:
+    """x_hat of every agent of a process at t_k (collaborative), as ``group_output_topic``."""
+    return f"{group_prefix(agents)}/xhat"
 
 
 def group_labels(agents, labels) -> list:

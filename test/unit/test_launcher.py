@@ -29,3 +29,50 @@ def test_one_process_per_agent_up_to_the_threshold_then_one_per_core():
     assert len(above) <= grouping_threshold()  # one process per core beyond it
     assert describe_layout(plan_hosts(25, 7)) == \
         "4 agent processes (7 agents each, the last 4) + the supervisor"
+
+
+@pytest.mark.parametrize("groups", [
+    [[1, 2, 3], [4, 5]], [[1], [2], [3]], [[1, 3], [2, 4, 5]], [list(range(1, 314)),
+                                                              list(range(314, 626))]])
+def test_groups_parameter_round_trips_in_its_compact_form(groups):
+    from deltasync_ros.ros.params import format_groups, parse_groups
+
+    text = format_groups(groups)
+    assert parse_groups(text, sum(map(len, groups)), "test") == groups
+    assert len(text) < 40  # runs of ids, not every id
+    # the long form (what a hand-written supervisor parameter may say) is the same layout
+    long_form = ";".join(",".join(map(str, g)) for g in groups)
+    assert parse_groups(long_form, sum(map(len, groups)), "test") == groups
+
+
+@pytest.mark.parametrize("text, message", [
+    ("1-3;3-5", "expected a partition of 1..5"),
+    ("1-2;4-5", "expected a partition of 1..5"),
+    ("1-x;3-5", "expected ids like"),
+])
+def test_groups_parameter_refuses_what_is_no_partition(text, message):
+    from deltasync_ros.ros.params import ParameterError, parse_groups
+
+    with pytest.raises(ParameterError, match=message):
+        parse_groups(text, 5, "agent_node")
+
+
+def test_agent_sections_of_a_parameters_file_are_read_as_rcl_reads_them(tmp_path):
+    """A process hosting several agents reads each agent's section of the file the launcher
+    writes (fully qualified names), nested namespaces, and the /** wildcard; a later file wins."""
+    from deltasync_ros.ros.agent_node import _parameter_sections
+    from deltasync_ros.ros.launcher import write_params
+
+    first, second = tmp_path / "a.yaml", tmp_path / "b.yaml"
+    write_params(str(first), {"/deltasync/r/agent_2": {"agent_id": 2, "neighbours": [1],
+                                                       "weights": [0.5], "steps": 3},
+                              "/**": {"steps": 7}})
+    second.write_text("deltasync:\n  r:\n    agent_2:\n      ros__parameters:\n"
+                      "        steps: 9\n")
+    argv = ["agent_node", "--agents", "2,3", "--ros-args", "--params-file", str(first),
+            "--params-file", str(second)]
+    sections = _parameter_sections(argv)
+    assert sections["/deltasync/r/agent_2"] == {"agent_id": 2, "neighbours": [1],
+                                                "weights": [0.5], "steps": 9}
+    assert sections["/**"] == {"steps": 7}
+    assert set(sections) == {"/deltasync/r/agent_2", "/**"}
