@@ -397,9 +397,8 @@ def _parse_precompensator(value: Any, m: int):
     return (A_p, B_p, C_p)
 
 
-def _parse_graph(section: Any) -> tuple[MappingProxyType, int, Any]:
-    from deltasync_ros.graphs import build_graph
-
+def _parse_graph(section: Any, build: bool = True) -> tuple[MappingProxyType, int, Any]:
+    """(section, N, the networkx graph, or None when not ``build``)."""
     section = _mapping(section, "graph")
     kind = section.get("kind")
     if not isinstance(kind, str) or kind not in GRAPH_KEYS:
@@ -411,6 +410,10 @@ def _parse_graph(section: Any) -> tuple[MappingProxyType, int, Any]:
     if "directed" in section:
         _boolean(section["directed"], "graph.directed")
     _check_graph_size(section, kind, n)
+    if not build:
+        return MappingProxyType(dict(section)), n, None
+    from deltasync_ros.graphs import build_graph
+
     try:
         graph = build_graph(dict(section))
     except GraphError as exc:
@@ -506,7 +509,13 @@ def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
 
 
 def parse_scenario(
-    data: Any, *, name: str, source: str | None = None, text: str = "", base_dir: str | None = None
+    data: Any,
+    *,
+    name: str,
+    source: str | None = None,
+    text: str = "",
+    base_dir: str | None = None,
+    check_graph: bool = True,
 ) -> Scenario:
     """Validate an already-parsed YAML document. See ``load_scenario``."""
     data = _mapping(data, "scenario")
@@ -522,7 +531,8 @@ def parse_scenario(
         raise _fail("description", "a string", data["description"])
     model = _parse_model(data["model"])
     protocol = _parse_protocol(data["protocol"], model)
-    graph, n_agents, built = _parse_graph(data["graph"])
+    # the network section checks its edges against the graph: built for it in any case
+    graph, n_agents, built = _parse_graph(data["graph"], check_graph or "network" in data)
     disturbance = _parse_disturbance(data["disturbance"], n_agents, model.q, base_dir)
     simulation = _parse_simulation(data.get("simulation"), n_agents, model.n)
     network = None
@@ -547,13 +557,16 @@ def parse_scenario(
     )
 
 
-def load_scenario(path: str | os.PathLike) -> Scenario:
+def load_scenario(path: str | os.PathLike, *, check_graph: bool = True) -> Scenario:
     """Read and validate a scenario YAML file.
 
     Parameters
     ----------
     path : path-like
         The scenario file. ``name`` defaults to the file's stem.
+    check_graph : bool
+        Build the graph to validate it (networkx). The runtime nodes, which get their
+        adjacency rows as parameters, skip it: N is then ``graph.n``, checked for range only.
 
     Returns
     -------
@@ -571,11 +584,17 @@ def load_scenario(path: str | os.PathLike) -> Scenario:
         name=os.path.splitext(os.path.basename(path))[0],
         source=os.path.abspath(path),
         base_dir=os.path.dirname(os.path.abspath(path)),
+        check_graph=check_graph,
     )
 
 
 def loads_scenario(
-    text: str, *, name: str = "scenario", source: str | None = None, base_dir: str | None = None
+    text: str,
+    *,
+    name: str = "scenario",
+    source: str | None = None,
+    base_dir: str | None = None,
+    check_graph: bool = True,
 ) -> Scenario:
     """Validate a scenario given as YAML text (as stored in a bag's attachment)."""
     where = inputs.shown_path(source or name)
@@ -585,4 +604,6 @@ def loads_scenario(
             f"{where}: empty scenario; expected a mapping with sections "
             f"{', '.join(REQUIRED_SECTIONS)}"
         )
-    return parse_scenario(data, name=name, source=source, text=text, base_dir=base_dir)
+    return parse_scenario(
+        data, name=name, source=source, text=text, base_dir=base_dir, check_graph=check_graph
+    )

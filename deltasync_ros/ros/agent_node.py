@@ -46,7 +46,7 @@ from deltasync_ros.ros.params import (
     node_options,
     parse_groups,
 )
-from deltasync_ros.ros.process import node_main
+from deltasync_ros.ros.process import CLOCK, node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
 from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
@@ -296,7 +296,7 @@ class AgentHost:
         self.ids = [config.agent_id for config in configs]
         if len(set(self.ids)) != len(self.ids):
             raise ParameterError(f"agents {self.ids}: an agent is hosted twice")
-        scenario = load_scenario(first.scenario)
+        scenario = load_scenario(first.scenario, check_graph=False)  # rows are parameters
         for config in configs:
             ids = (config.agent_id,) + config.neighbours
             if max(ids) > scenario.n_agents:
@@ -348,7 +348,9 @@ class AgentHost:
         self.control_hello = False
         self._next_stall_report = 0.0
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
+        CLOCK.mark("designed")
         self._open_endpoints()
+        CLOCK.mark("endpoints")
 
     def _groups(self, text: str, n_agents: int) -> dict:
         """agent id -> the (sorted tuple of) agents of the process that hosts it."""
@@ -556,7 +558,8 @@ class AgentHost:
             if not ready:
                 missing = self._missing()
                 if not missing:
-                    self._status("ready", writers=self.writers)
+                    CLOCK.mark("ready")
+                    self._status("ready", writers=self.writers, startup=CLOCK.marks)
                     ready = True
                 elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
                     self._status("waiting", missing=missing)

@@ -364,6 +364,7 @@ class Launch:
                 raise InputError(f"--inject-fault: agent {agent} out of range 1.."
                                  f"{scenario.n_agents}")
         self.keep_logs = keep_logs
+        self.startup_detail = None  # the processes' start-up marks (ros/process.StartupClock)
         self.python = python or sys.executable
         if foxglove_port is not None and not 0 <= int(foxglove_port) <= 65535:
             raise InputError(f"--foxglove: expected a port in 0..65535, found {foxglove_port}")
@@ -423,9 +424,9 @@ class Launch:
         return env
 
     def _params(self, run_dir: str) -> tuple:
-        from deltasync_ros.graphs import in_neighbours
+        from deltasync_ros.graphs import in_neighbour_rows
 
-        graph = self.scenario.build_graph()
+        rows = in_neighbour_rows(self.scenario.build_graph())  # one pass: O(N + edges)
         source = os.path.abspath(self.scenario.source)
         from deltasync_ros.ros.params import format_groups
 
@@ -436,7 +437,7 @@ class Launch:
             if len(agents) > 1:  # one node for the process: its own parameter is the layout
                 sections[f"{self.namespace}/{topics.group_prefix(agents)}"] = {"groups": groups}
             for i in agents:
-                row = in_neighbours(graph, i)
+                row = rows[i - 1]
                 params = {"agent_id": i, "neighbours": [j for j, _ in row],
                           "weights": [float(a) for _, a in row], "scenario": source,
                           "steps": self.steps}
@@ -554,6 +555,7 @@ class Launch:
                 kind = event.get("event")
                 if kind == "started":
                     startup = time.monotonic() - t0
+                    self.startup_detail = event.get("startup")
                     next_rss = next_shm_sample = 0.0  # every participant is up: sample now
                 elif kind == "progress" and self.progress is not None:
                     self.progress(int(event["k"]), steps, float(event["wall"]))

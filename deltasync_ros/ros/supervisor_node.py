@@ -35,9 +35,8 @@ from deltasync_ros.ros.params import (
     node_options,
     parse_groups,
 )
-from deltasync_ros.ros.process import node_main
+from deltasync_ros.ros.process import CLOCK, node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
-from deltasync_ros.run.lockstep import DIVERGENCE_HINT
 from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
@@ -68,7 +67,7 @@ class SupervisorNode(Node):
         from deltasync_ros.design import synthesize
         from deltasync_ros.scenario import load_scenario
 
-        self.scenario = load_scenario(self.scenario_path)
+        self.scenario = load_scenario(self.scenario_path, check_graph=False)  # not needed
         self.design = synthesize(self.scenario.model, self.scenario.protocol)
         sim = self.scenario.simulation
         self.N = self.scenario.n_agents
@@ -94,7 +93,9 @@ class SupervisorNode(Node):
         self.group_index = [np.array(g) - 1 for g in self.groups]
         self.interrupted = False
         self._notes = queue.Queue()
+        CLOCK.mark("designed")
         self._open_endpoints()
+        CLOCK.mark("endpoints")
 
     def _read_parameters(self) -> None:
         S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,
@@ -162,6 +163,7 @@ class SupervisorNode(Node):
         status = self.create_subscription(String, topics.STATUS_TOPIC, unused, LATCHED_READER)
         self.inbox.add(status, self._on_status, raw=False)
         self.ready = [False] * self.N
+        self.startups = {}  # first agent of a process -> its StartupClock marks at "ready"
         self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
         self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
         self.errors = []  # (agent, status dict), in arrival order
@@ -263,6 +265,8 @@ class SupervisorNode(Node):
         if kind == "ready":
             for i in agents:
                 self.ready[i - 1] = True
+            if isinstance(data.get("startup"), dict):
+                self.startups[agents[0]] = data["startup"]
             writers = data.get("writers")
             if isinstance(writers, dict):
                 self.writers.update({str(t): str(g) for t, g in writers.items()})
@@ -400,7 +404,9 @@ class SupervisorNode(Node):
                 self.tel_gids[h] = bytes.fromhex(gid) if gid else b""
             self._control("start", steps=self.steps, writers=self.writers)
             wall0[0] = time.perf_counter()
-            self.emit("started", handshake_s=startup, steps=self.steps)
+            CLOCK.mark("ready")
+            self.emit("started", handshake_s=startup, steps=self.steps,
+                      startup={"supervisor": CLOCK.marks, "agents": self.startups})
             self._lockstep(bag, acc, last, wall0[0], live)
         except RunFailure as failure:
             status, reason, code = "failed", str(failure), EXIT_FAILED
@@ -511,6 +517,8 @@ class SupervisorNode(Node):
                 if next_k >= first:  # every sample before the divergence is in
                     diverged_at = diverged_at or now
                     if now - diverged_at >= DIVERGENCE_GRACE_S:
+                        from deltasync_ros.run.lockstep import DIVERGENCE_HINT
+
                         step, agent, data = min(self.divergences, key=lambda d: (d[0], d[1]))
                         raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
                                          f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
