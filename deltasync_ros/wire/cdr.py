@@ -208,9 +208,13 @@ class JointStateWire:
 
     def __init__(self, names):
         self.names = list(names)
-        block = struct.pack("<I", len(self.names))
-        for name in self.names:
-            block += b"\0" * _pad(len(block), 4) + _cdr_string(name)
+        parts, size = [struct.pack("<I", len(self.names))], 4
+        for name in self.names:  # one join: a batched topic has thousands of names
+            pad = b"\0" * _pad(size, 4)
+            text = _cdr_string(name)
+            parts += (pad, text)
+            size += len(pad) + len(text)
+        block = b"".join(parts)
         self.names_block = block  # starts 4-aligned, so its inner padding is fixed
         self.width = len(self.names)
         self.nbytes = 8 * self.width
