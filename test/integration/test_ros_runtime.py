@@ -122,6 +122,8 @@ def assert_summary_matches(summary: dict, expected: dict) -> None:
     ("collab_vicsek_n5", 1.0, []),
     # grouped unevenly (7, 7, 7, 4), in-neighbours inside and across processes
     ("noncollab_vicsek_n25", 0.5, ["--agents-per-process", "7"]),
+    # the same with x_hat exchanged too (batched y and x_hat samples of each process)
+    ("collab_vicsek_n25", 0.3, ["--agents-per-process", "7"]),
 ])
 def test_launch_equals_reference(ros_runner, paper, tmp_path, stem, t_final, options):
     path = paper(stem)
