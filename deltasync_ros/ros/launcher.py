@@ -240,6 +240,16 @@ def _rss_bytes(pid: int) -> int:
     return 0
 
 
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (from /proc), None when it is gone."""
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as handle:
+            fields = handle.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _describe_exit(code: int) -> str:
     if code < 0:
         try:
@@ -365,6 +375,10 @@ class Launch:
                                  f"{scenario.n_agents}")
         self.keep_logs = keep_logs
         self.startup_detail = None  # the processes' start-up marks (ros/process.StartupClock)
+        # CPU seconds of each process at step 0 and at its last sample (every RSS_INTERVAL_S):
+        # the difference is what the lock-step loop cost, without start-up and shut-down
+        self.cpu_at_start, self.cpu_last = {}, {}
+        self.k_at_cpu_last = 0  # the last step the supervisor had logged at that sample
         self.python = python or sys.executable
         if foxglove_port is not None and not 0 <= int(foxglove_port) <= 65535:
             raise InputError(f"--foxglove: expected a port in 0..65535, found {foxglove_port}")
@@ -547,6 +561,7 @@ class Launch:
         last_event = time.monotonic()
         supervisor_deadline = None
         steps = self.steps
+        progress_k = 0
         while True:
             with lock:
                 fresh, events[:] = list(events), []
@@ -556,9 +571,15 @@ class Launch:
                 if kind == "started":
                     startup = time.monotonic() - t0
                     self.startup_detail = event.get("startup")
+                    for child in [supervisor] + hosts:
+                        cpu = _cpu_seconds(child.popen.pid)
+                        if cpu is not None:
+                            self.cpu_at_start[child.name] = cpu
                     next_rss = next_shm_sample = 0.0  # every participant is up: sample now
-                elif kind == "progress" and self.progress is not None:
-                    self.progress(int(event["k"]), steps, float(event["wall"]))
+                elif kind == "progress":
+                    progress_k = int(event["k"])
+                    if self.progress is not None:
+                        self.progress(progress_k, steps, float(event["wall"]))
                 elif kind == "result":
                     result = event
                 elif kind == "foxglove":  # the live view is up (its port, if 0 was asked)
@@ -575,6 +596,12 @@ class Launch:
                 everyone = [supervisor] + hosts
                 alive = [c.popen.pid for c in everyone if c.popen.poll() is None]
                 peak = max(peak, _rss_bytes(os.getpid()) + sum(_rss_bytes(p) for p in alive))
+                if startup is not None and result is None:  # stepping
+                    for child in everyone:
+                        cpu = _cpu_seconds(child.popen.pid)
+                        if cpu is not None:
+                            self.cpu_last[child.name] = cpu
+                    self.k_at_cpu_last = progress_k
                 next_rss = now + RSS_INTERVAL_S
                 if now >= next_shm_sample:  # which shared memory is ours, for the clean-up
                     self._shm_ours |= shm_mapped_by(alive)
@@ -636,6 +663,14 @@ class Launch:
             status, code = "interrupted", EXIT_INTERRUPTED
         return LaunchResult(status, code, result.get("reason"), result.get("summary"),
                             **common)
+
+    def loop_cpu_per_step(self) -> float | None:
+        """CPU seconds per step of all the run's processes while stepping (sampled from /proc:
+        from step 0 to the last sample, over the steps logged by then); None if unmeasured."""
+        names = set(self.cpu_at_start) & set(self.cpu_last)
+        if not names or self.k_at_cpu_last < 1:
+            return None
+        return sum(self.cpu_last[n] - self.cpu_at_start[n] for n in names) / self.k_at_cpu_last
 
     def _reap(self, children: list) -> None:
         """Wait for every child; SIGTERM, then SIGKILL, the ones that overstay."""
