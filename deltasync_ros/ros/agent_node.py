@@ -157,7 +157,9 @@ class HostNode(Node):
     /parameter_events writer), an entry in every participant's graph and a parse of the whole
     parameters file, which made start-up grow as N^2 (docs/benchmarks.md). The agents keep
     their own sections ``<namespace>/agent_<i>`` of the parameters file, read once here and
-    validated as ``AgentNode`` validates them; the node's own parameter is ``groups``."""
+    validated as ``AgentNode`` validates them; the node's own parameter is ``groups``, and
+    agent parameters given to the whole process (``-p``, the ``/**`` section) are defaults for
+    every agent."""
 
     def __init__(self, ids: list, argv: list, *, context=None):
         super().__init__(topics.group_prefix(ids), context=context, **node_options())
@@ -165,13 +167,17 @@ class HostNode(Node):
             self.groups_text = declare(self, "groups", ParameterType.PARAMETER_STRING, "")
         except Exception as exc:
             raise ParameterError(f"{self.get_name()}: {exc}") from None
-        check_overrides(self, ("groups",))
+        check_overrides(self, AGENT_PARAMETERS)  # "-p key:=value" and /** reach this node too
+        # what the process was given for every node (-p, the /** section) applies to every
+        # agent; the agent's own section wins
+        common = {name: param.value for name, param in self._parameter_overrides.items()
+                  if name in _DEFAULTS}
         sections = _parameter_sections(argv)
         namespace = self.get_namespace().rstrip("/")
         self.configs = []
         for agent in ids:
             name = topics.agent_prefix(agent)
-            values = {}
+            values = dict(common)
             for key in ("/**", f"{namespace}/{name}"):
                 values.update(sections.get(key, {}))
             unknown = sorted(set(values) - set(AGENT_PARAMETERS) - {"use_sim_time"})
