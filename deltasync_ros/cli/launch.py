@@ -63,6 +63,12 @@ def add_parser(verbs) -> None:
     parser.add_argument("--startup-timeout", type=float, default=None, metavar="S",
                         help="fail when the agents are not all matched after S seconds "
                              "(default 30 + N/4)")
+    parser.add_argument("--hosts", default=None, metavar="HOSTS.yaml",
+                        help="run across hosts: the hosts file (each host's name, address, "
+                             "agents or share, optional ssh target); the supervisor runs here")
+    parser.add_argument("--emulate-hosts", type=int, default=None, metavar="K",
+                        help="run across K emulated hosts: network namespaces on a bridge "
+                             "(needs root or CAP_NET_ADMIN; with --hosts, its K hosts)")
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep the processes' logs (their folder is printed on stderr)")
     parser.add_argument("--inject-fault", action="append", default=[], metavar="I:KIND@K",
@@ -91,6 +97,20 @@ def run(args) -> int:
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
+    hosts = None
+    if args.hosts is not None:
+        from deltasync_ros.ros.hosts import load_hosts
+
+        hosts = load_hosts(args.hosts)
+    if args.emulate_hosts is not None:
+        from deltasync_ros.ros.netns import unavailable
+
+        if args.emulate_hosts < 1:
+            raise InputError(f"--emulate-hosts: expected an integer >= 1, found "
+                             f"{args.emulate_hosts}")
+        why = unavailable()
+        if why:
+            raise InputError(why)
     scenario, design = load_and_design(args.scenario, "launch")
     check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
@@ -109,12 +129,14 @@ def run(args) -> int:
                         faults=_faults(args.inject_fault), keep_logs=args.keep_logs,
                         transport=args.transport, run_id=args.run_id,
                         foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,
-                        design=design)
+                        design=design, hosts=hosts, emulate_hosts=args.emulate_hosts)
         bag = "none" if not args.out else os.path.abspath(args.out)
         print(f"deltasync launch: run {launch.run_id}: domain {launch.domain.domain_id}, "
               f"namespace {launch.namespace}, bag {bag}", file=sys.stderr)
         print(f"deltasync launch: layout: {describe_layout(launch.hosts)}; watch it with "
               f"'deltasync watch --run {launch.run_id}'", file=sys.stderr, flush=True)
+        if launch.plan is not None:
+            _describe_hosts(launch)
         progress = progress_for("launch", launch.steps, scenario.simulation.dt, args.quiet)
         launch.progress = progress
         result = launch.run()
@@ -144,6 +166,27 @@ def run(args) -> int:
             raise InputError(result.reason or "bad input")
         raise RunFailed(result.reason or "the run failed")
     return 0
+
+
+def _describe_hosts(launch) -> None:
+    """One line per host: its agents, processes and the ports its firewall must accept."""
+    from deltasync_ros.ros.host_runner import _ids
+    from deltasync_ros.ros.hosts import describe_ports
+
+    plan = launch.plan
+    kind = " (emulated)" if launch.emulation is not None else ""
+    print(f"deltasync launch: across {len(plan['hosts'])} hosts{kind}: supervisor on "
+          f"{plan['launcher']['address']}, discovery by unicast initial peers, domain "
+          f"{plan['domain_id']}", file=sys.stderr)
+    ports = describe_ports(plan)
+    for host, line in zip(plan["hosts"], ports, strict=False):
+        agents = [i for p in host["processes"] for i in p["agents"]]
+        print(f"deltasync launch:   {host['name']} ({host['address']}): agents {_ids(agents)} "
+              f"in {len(host['processes'])} process{'es' if len(host['processes']) > 1 else ''}"
+              f"; {line.split(': ', 1)[1]}", file=sys.stderr)
+    for line in ports[len(plan["hosts"]):]:
+        print(f"deltasync launch:   {line}", file=sys.stderr)
+    sys.stderr.flush()
 
 
 def _report(args, scenario, result) -> None:

@@ -140,6 +140,9 @@ def run(args) -> int:
     from deltasync_ros.ros.watcher import Watcher
 
     registered = identity.get("registered", True)
+    if identity.get("hosts"):  # its participants talk only to the peers of its plan
+        raise InputError(f"run {identity.get('run_id')} spans hosts: deltasync watch cannot "
+                         f"join it (use --foxglove on its launch)")
     watcher = Watcher(identity["domain_id"],
                       discovery=args.discovery or identity.get("discovery", "localhost"),
                       transport=identity.get("transport", "udp"))

@@ -301,6 +301,7 @@ class Child:
     log: str
     agents: list = field(default_factory=list)
     reported: bool = False
+    host: str | None = None  # a host's ``deltasync host`` (a run across hosts)
 
 
 @dataclass
@@ -339,7 +340,8 @@ class Launch:
                  startup_timeout: float | None = None, progress=None, faults=None,
                  keep_logs: bool = False, python: str | None = None, transport: str = "udp",
                  run_id: str | None = None, foxglove_port: int | None = None,
-                 foxglove_rate: float = 20.0, design=None):
+                 foxglove_rate: float = 20.0, design=None, hosts=None,
+                 emulate_hosts: int | None = None):
         if discovery not in ("localhost", "subnet"):
             raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
         if transport not in TRANSPORTS:
@@ -362,7 +364,8 @@ class Launch:
         horizon = sim.t_final if t_final is None else float(t_final)
         self.steps = horizon_steps(horizon, sim.dt)
         self.out = None if out is None else os.path.abspath(out)
-        self.hosts = plan_hosts(scenario.n_agents, agents_per_process)
+        across = hosts is not None or emulate_hosts is not None  # the plan places the agents
+        self.hosts = [] if across else plan_hosts(scenario.n_agents, agents_per_process)
         self.discovery, self.window = discovery, int(window)
         self.progress_timeout = float(progress_timeout)
         self.startup_timeout = (float(startup_timeout) if startup_timeout is not None
@@ -410,7 +413,44 @@ class Launch:
         except BaseException:
             self.claim.release()
             raise
+        self.plan, self.emulation = None, None
+        if hosts is not None or emulate_hosts is not None:
+            try:
+                self._plan_hosts(hosts, emulate_hosts, agents_per_process)
+            except BaseException:
+                self.domain.release()
+                self.claim.release()
+                raise
         self.claim.publish(self.identity(design))
+
+    def _plan_hosts(self, hosts, emulate_hosts, agents_per_process) -> None:
+        """The plan of a run across hosts (``--hosts`` and/or ``--emulate-hosts``)."""
+        from deltasync_ros.ros import hosts as H
+
+        if self.transport != "udp":
+            raise InputError("--transport shm: a run across hosts is UDP only")
+        if self.discovery != "localhost":
+            raise InputError(f"--discovery {self.discovery}: a run across hosts discovers by "
+                             f"unicast initial peers (its own Fast DDS profiles)")
+        if emulate_hosts is not None:
+            from deltasync_ros.ros.netns import Emulation
+
+            if hosts is None:
+                hosts = H.HostsFile([H.HostSpec(f"h{k}", "0.0.0.0", share=1.0)
+                                     for k in range(1, emulate_hosts + 1)])
+            elif len(hosts.hosts) != emulate_hosts:
+                raise InputError(f"--emulate-hosts {emulate_hosts}: the hosts file lists "
+                                 f"{len(hosts.hosts)} hosts")
+            self.emulation = Emulation(self.run_id, emulate_hosts, self.domain.domain_id)
+            for spec, address in zip(hosts.hosts, self.emulation.addresses, strict=True):
+                spec.address, spec.ssh = address, None
+            hosts.launcher = self.emulation.launcher_address
+        self.plan = H.build_plan(hosts=hosts, scenario=self.scenario, run_id=self.run_id,
+                                 namespace=self.namespace, domain_id=self.domain.domain_id,
+                                 steps=self.steps, agents_per_process=agents_per_process,
+                                 faults=self.faults, emulated=self.emulation is not None,
+                                 default_per_process=default_agents_per_process)
+        self.hosts = H.plan_groups(self.plan)
 
     def identity(self, design=None) -> dict:
         """Who the run is, for ``deltasync watch`` and the start-up lines: run id, namespace,
@@ -418,8 +458,13 @@ class Launch:
         info = {"namespace": self.namespace, "domain_id": self.domain.domain_id,
                 "bag": self.out, "pid": os.getpid(), "started": time.time(),
                 "scenario": self.scenario.name, "N": self.scenario.n_agents,
-                "steps": self.steps, "discovery": self.discovery, "transport": self.transport,
+                "steps": self.steps, "transport": self.transport,
+                "discovery": self.discovery if self.plan is None else "initial peers",
                 "layout": [len(h) for h in self.hosts],
+                "hosts": None if self.plan is None else [
+                    {"name": h["name"], "address": h["address"],
+                     "agents": [i for p in h["processes"] for i in p["agents"]]}
+                    for h in self.plan["hosts"]],
                 "foxglove_port": self.foxglove_port}
         if design is not None:
             info.update(protocol=design.kind, delta=float(design.delta))
@@ -446,7 +491,7 @@ class Launch:
 
         groups = format_groups(self.hosts)
         files = []
-        for h, agents in enumerate(self.hosts):
+        for h, agents in enumerate(self.hosts if self.plan is None else []):  # else: each host's
             sections = {}
             if len(agents) > 1:  # one node for the process: its own parameter is the layout
                 sections[f"{self.namespace}/{topics.group_prefix(agents)}"] = {"groups": groups}
@@ -471,7 +516,10 @@ class Launch:
             "progress_timeout": self.progress_timeout, "startup_timeout": self.startup_timeout,
             "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True,
             "foxglove_port": -1 if self.foxglove_port is None else int(self.foxglove_port),
-            "foxglove_rate": self.foxglove_rate}})
+            "foxglove_rate": self.foxglove_rate,
+            **({} if self.plan is None else {"hosts": ";".join(
+                f"{h['name']}=" + ",".join(str(i) for p in h["processes"] for i in p["agents"])
+                for h in self.plan["hosts"])})}})
         return supervisor, files
 
     def _spawn(self, name: str, module: str, extra: list, params: str, run_dir: str, env,
@@ -506,10 +554,15 @@ class Launch:
         events = []
         try:
             sup_params, host_params = self._params(run_dir)
+            if self.plan is not None:
+                env = self._multihost_env(run_dir, env)
             supervisor = self._spawn("supervisor", "deltasync_ros.ros.supervisor_node", [],
                                      sup_params, run_dir, env, stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE)
-            for h, (agents, params) in enumerate(zip(self.hosts, host_params, strict=True)):
+            if self.plan is not None:  # every host starts its own agent processes
+                hosts = self._start_hosts(run_dir, supervisor)
+            for h, (agents, params) in enumerate(zip(self.hosts if host_params else [],
+                                                     host_params, strict=True)):
                 child = self._spawn(f"agents_{h}", "deltasync_ros.ros.agent_node",
                                     ["--agents", ",".join(map(str, agents))], params, run_dir,
                                     env)
@@ -537,6 +590,8 @@ class Launch:
         finally:
             everyone = ([supervisor] if supervisor else []) + hosts
             self._reap(everyone)
+            if self.emulation is not None:
+                self.emulation.destroy()
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
             # before the domain is free again: its port files cannot be a newer run's yet
@@ -617,16 +672,19 @@ class Launch:
                     continue
                 child.reported = True
                 tail = _tail(child.log, 1)
-                detail = f"its process (pid {child.popen.pid}) {_describe_exit(code)}"
+                what = "process" if child.host is None else "'deltasync host' process"
+                detail = f"its {what} (pid {child.popen.pid}) {_describe_exit(code)}"
                 if tail and code > 0:
                     detail += f" ({tail[-1].strip()[:200]})"
                 self._note(supervisor, {"kind": "lost", "agents": child.agents,
-                                        "detail": detail})
+                                        "detail": detail, "host": child.host})
             if sup_code is not None:
                 break
-            # a wedged supervisor: it has its own timeouts, this is the last resort
+            # a wedged supervisor: it has its own timeouts, this is the last resort (its
+            # start-up clock starts after its own imports and design, slow on a loaded machine)
             limit = self.startup_timeout if startup is None else self.progress_timeout
-            if now - last_event > limit + 30.0 and supervisor_deadline is None:
+            margin = 30.0 if startup is not None else 120.0
+            if now - last_event > limit + margin and supervisor_deadline is None:
                 self._send(supervisor, signal.SIGTERM)
                 supervisor_deadline = now + KILL_GRACE_S
             if supervisor_deadline is not None and now > supervisor_deadline:
@@ -641,7 +699,7 @@ class Launch:
                     result = event
         per_process = max(len(h) for h in self.hosts)
         common = {"run_id": self.run_id, "domain_id": self.domain.domain_id,
-                  "processes": len(hosts) + 1, "agents_per_process": per_process,
+                  "processes": len(self.hosts) + 1, "agents_per_process": per_process,
                   "startup_s": startup, "peak_rss_bytes": peak, "namespace": self.namespace,
                   "foxglove_port": self.foxglove_port}
         if result is None:
@@ -659,6 +717,9 @@ class Launch:
                                 else EXIT_FAILED, reason, None, **common)
         status = result.get("status", "failed")
         code = int(result.get("exit", EXIT_FAILED))
+        for child in hosts:  # a lost host never hears "stop": do not wait for it
+            if child.host and f"host {child.host} lost" in (result.get("reason") or ""):
+                self._send(child, signal.SIGTERM)
         if state["signal"] is not None and status == "ok":
             status, code = "interrupted", EXIT_INTERRUPTED
         return LaunchResult(status, code, result.get("reason"), result.get("summary"),
@@ -707,8 +768,15 @@ class Launch:
             except ProcessLookupError:
                 pass
 
+    _note_lock = threading.Lock()
+
+    @classmethod
+    def _note(cls, supervisor: Child, note: dict) -> None:
+        with cls._note_lock:
+            cls._write_note(supervisor, note)
+
     @staticmethod
-    def _note(supervisor: Child, note: dict) -> None:
+    def _write_note(supervisor: Child, note: dict) -> None:
         try:
             supervisor.popen.stdin.write((json.dumps(note) + "\n").encode())
             supervisor.popen.stdin.flush()
@@ -723,3 +791,73 @@ class Launch:
                 for line in _tail(child.log, 2):
                     lines.append(f"{child.name}: {line.strip()[:300]}")
         return lines[:12]
+
+    # -- a run across hosts ------------------------------------------------------------------
+    def _multihost_env(self, run_dir: str, env: dict) -> dict:
+        """The supervisor's environment: its Fast DDS profile (participant 0 on the launcher's
+        address, every agent process as a peer); the plan, written for the hosts."""
+        from deltasync_ros.ros import hosts as H
+
+        if self.emulation is not None:  # before the supervisor binds to its address
+            self.emulation.create()
+        launcher = self.plan["launcher"]
+        profile = os.path.join(run_dir, "supervisor.xml")
+        with open(profile, "w", encoding="utf-8") as handle:
+            handle.write(H.fastdds_profile(launcher["address"], 0, self.domain.domain_id,
+                                           [tuple(p) for p in launcher["peers"]]))
+        self.plan_path = os.path.join(run_dir, "plan.json")
+        with open(self.plan_path, "w", encoding="utf-8") as handle:
+            json.dump(self.plan, handle)
+        return H.participant_env(env, self.domain.domain_id, profile)
+
+    def _start_hosts(self, run_dir: str, supervisor: Child) -> list:
+        """Start every host's ``deltasync host``: in its emulated host, over ssh, or here;
+        for any other host print the command to run there (the supervisor waits for it)."""
+        from deltasync_ros.ros import hosts as H
+
+        line = (json.dumps(self.plan) + "\n").encode()
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        children = []
+        for index, entry in enumerate(self.plan["hosts"]):
+            agents = [i for p in entry["processes"] for i in p["agents"]]
+            local = [self.python, "-m", "deltasync_ros.cli.main", "host", "-", "--host",
+                     entry["name"]]
+            if self.emulation is not None:
+                cmd = ["ip", "netns", "exec", self.emulation.netns_of(index), *local]
+            elif entry.get("ssh"):
+                cmd = H.ssh_argv(entry)
+            elif H.is_local(entry["address"]):
+                cmd = local
+            else:
+                print(f"deltasync launch: host {entry['name']} ({entry['address']}): waiting "
+                      f"for it; copy {self.plan_path} there and run: "
+                      f"{H.host_command(entry, self.plan_path)}", file=sys.stderr, flush=True)
+                continue
+            log = os.path.join(run_dir, f"host_{entry['name']}.log")
+            with open(log, "wb") as handle:
+                popen = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE,
+                                         stdout=subprocess.PIPE, stderr=handle,
+                                         preexec_fn=_die_with_parent, close_fds=True)
+            child = Child(f"host_{entry['name']}", popen, log, agents=agents,
+                          host=entry["name"])
+            try:
+                popen.stdin.write(line)
+                popen.stdin.flush()
+            except OSError:
+                pass
+            threading.Thread(target=self._host_events, args=(child, supervisor),
+                             daemon=True).start()
+            children.append(child)
+        return children
+
+    def _host_events(self, child: Child, supervisor: Child) -> None:
+        """Forward a host's 'lost' events (an agent process exited early) to the supervisor."""
+        for line in child.popen.stdout:
+            try:
+                event = json.loads(line)
+            except ValueError:
+                continue
+            if event.get("event") == "lost":
+                self._note(supervisor, {"kind": "lost", "agents": event.get("agents", []),
+                                        "detail": event.get("detail", ""),
+                                        "host": child.host})

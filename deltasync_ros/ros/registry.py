@@ -109,3 +109,20 @@ def find_run(run_id: str | None = None, domain_id: int | None = None,
         names = ", ".join(f"{r['run_id']} (domain {r.get('domain_id')})" for r in runs)
         raise InputError(f"{len(runs)} live runs: {names}; choose one with --run NAME")
     return runs[0] if runs else None
+
+
+def is_live(run_id: str, folder: str = RUNS_DIR) -> bool:
+    """Whether a run of that id holds its claim on this machine now."""
+    try:
+        fd = os.open(_path(run_id, folder), os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    else:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return False
+    finally:
+        os.close(fd)

@@ -47,7 +47,9 @@ DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same st
 PROGRESS_INTERVAL_S = 0.2
 SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
                          "startup_timeout", "hello_period", "out", "run_id", "report",
-                         "watch_stdin", "foxglove_port", "foxglove_rate")
+                         "watch_stdin", "foxglove_port", "foxglove_rate", "hosts")
+HOST_CHECK_AFTER_S = 1.0  # a run across hosts: stalled this long, ask the graph who is gone
+HOST_CHECK_EVERY_S = 0.5
 
 
 class RunFailure(Exception):
@@ -91,6 +93,8 @@ class SupervisorNode(Node):
         w_labels = topics.disturbance_labels(nodes_per_step, self.scenario.model.q)
         self.w_wires = [JointStateWire(topics.group_labels(g, w_labels)) for g in self.groups]
         self.group_index = [np.array(g) - 1 for g in self.groups]
+        self.host_agents = parse_hosts(self.hosts_text, self.N)
+        self.host_of = {i: h for h, agents in self.host_agents.items() for i in agents}
         self.interrupted = False
         self._notes = queue.Queue()
         CLOCK.mark("designed")
@@ -114,6 +118,7 @@ class SupervisorNode(Node):
             self.watch_stdin = declare(self, "watch_stdin", B, False)
             self.foxglove_port = declare(self, "foxglove_port", I, -1)  # -1: no live view
             self.foxglove_rate = declare(self, "foxglove_rate", D, 20.0)
+            self.hosts_text = declare(self, "hosts", S, "")  # "name=1,2;name2=3" (across hosts)
         except Exception as exc:
             raise ParameterError(f"supervisor: {exc}") from None
         check_overrides(self, SUPERVISOR_PARAMETERS)
@@ -302,13 +307,7 @@ class SupervisorNode(Node):
                 break
             if note.get("kind") == "lost":
                 agents = [int(i) for i in note.get("agents", [])]
-                owed = [self.tel_expected[h] for h, g in enumerate(self.groups)
-                        if set(g) & set(agents)]
-                step = min(owed) if owed else k  # the first sample it never delivered
-                noun = "agent" if len(agents) == 1 else "agents"
-                raise RunFailure(f"{noun} {_ids(agents)} lost at step k={step}: "
-                                 f"{note.get('detail', '')}".rstrip(": "), kind="lost",
-                                 agents=agents, step=step)
+                self._lost(agents, note.get("detail", ""), note.get("host"), k)
             if note.get("kind") == "eof":  # the launcher is gone
                 raise KeyboardInterrupt
         if self.errors:
@@ -316,6 +315,46 @@ class SupervisorNode(Node):
             raise RunFailure(data.get("message") or f"agent {agent} reported an error",
                              kind=data.get("fault", "fault"), agent=agent,
                              step=data.get("step"))
+
+    def _lost(self, agents: list, detail: str, host: str | None, k: int) -> None:
+        """Fail the run: these agents (or all of a host's) are gone."""
+        owed = [self.tel_expected[h] for h, g in enumerate(self.groups)
+                if set(g) & set(agents)]
+        step = min(owed) if owed else k  # the first sample it never delivered
+        fields = {"agents": agents, "step": step}
+        if host and sorted(agents) == self.host_agents.get(host):
+            fields["host"] = host
+            raise RunFailure(f"host {host} lost (agents {_ids(agents)}) at step k={step}: "
+                             f"{detail}".rstrip(": "), kind="lost", **fields)
+        noun = "agent" if len(agents) == 1 else "agents"
+        where = f" (host {host})" if host else ""
+        if host:
+            fields["host"] = host
+        raise RunFailure(f"{noun} {_ids(agents)}{where} lost at step k={step}: "
+                         f"{detail}".rstrip(": "), kind="lost", **fields)
+
+    def _check_hosts(self, k: int) -> None:
+        """A run across hosts, stalled: the agents whose DDS participants left the graph (their
+        lease ran out: the processes died, or their host's link is down) fail the run."""
+        present = {name for name, ns in self.get_node_names_and_namespaces()
+                   if ns == self.get_namespace()}
+        from deltasync_ros.ros.hosts import LEASE_S
+
+        why = (f"its DDS participants left the graph (not heard for {LEASE_S} s: its "
+               f"processes died or its link is down)")
+        absent = set()  # a process's node: agent_<i> alone, group_<ids> for several
+        for group in self.groups:
+            node = topics.agent_prefix(group[0]) if len(group) == 1 else \
+                topics.group_prefix(group)
+            if node not in present:
+                absent |= set(group)
+        for host, agents in self.host_agents.items():
+            gone = [i for i in agents if i in absent]
+            if gone:
+                self._lost(gone, why if len(gone) == len(agents) else
+                           why.replace("its DDS", "their DDS").replace("its processes",
+                                                                        "their processes"),
+                           host, k)
 
     # -- output ------------------------------------------------------------------------------
     def emit(self, event: str, **fields) -> None:
@@ -355,6 +394,9 @@ class SupervisorNode(Node):
                              f"{', '.join(self.waiting[host[0]][:5])})")
                 elif missing:
                     what += f" (agent {missing[0]} never reported)"
+                if missing and missing[0] in self.host_of:
+                    late = sorted({self.host_of[i] for i in missing})
+                    what += f"; host{'s' if len(late) > 1 else ''} {', '.join(late)}"
                 raise RunFailure(f"startup: {what} after {self.startup_timeout:g} s",
                                  kind="startup", agents=missing or silent)
             if now >= next_hello:
@@ -474,6 +516,7 @@ class SupervisorNode(Node):
         last_progress = time.monotonic()
         last_emit = 0.0
         diverged_at = None
+        next_host_check = 0.0
         while next_k <= steps:
             self.inbox.poll(0.1)
             self._check_notes(next_k)
@@ -523,6 +566,10 @@ class SupervisorNode(Node):
                         raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
                                          f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
                                          kind="diverged", agent=agent, step=step)
+            if (self.host_agents and now - last_progress > HOST_CHECK_AFTER_S
+                    and now >= next_host_check):
+                next_host_check = now + HOST_CHECK_EVERY_S
+                self._check_hosts(next_k)
             if now - last_progress > self.progress_timeout:
                 behind = [g for h, g in enumerate(self.groups) if self.tel_expected[h] <= next_k]
                 missing = [i for g in behind for i in g]
@@ -536,6 +583,23 @@ class SupervisorNode(Node):
                 raise RunFailure(f"no progress for {self.progress_timeout:g} s at step "
                                  f"k={next_k}: no telemetry from agents {_ids(missing)} "
                                  f"({why})", kind="timeout", agents=missing, step=next_k)
+
+
+def parse_hosts(text: str, n_agents: int) -> dict:
+    """The agents of each host of a run across hosts: "a=1,2;b=3" -> {"a": [1, 2], "b": [3]}."""
+    hosts = {}
+    if not text.strip():
+        return hosts
+    try:
+        for part in text.split(";"):
+            name, _sep, ids = part.partition("=")
+            hosts[name.strip()] = sorted(int(i) for i in ids.split(","))
+    except ValueError:
+        raise ParameterError(f"supervisor: hosts: expected name=ids;..., found "
+                             f"{text[:80]!r}") from None
+    if sorted(i for a in hosts.values() for i in a) != list(range(1, n_agents + 1)):
+        raise ParameterError(f"supervisor: hosts: expected a partition of 1..{n_agents}")
+    return hosts
 
 
 def _ids(ids) -> str:

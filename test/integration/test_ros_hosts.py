@@ -1,0 +1,340 @@
+"""A run across hosts, on emulated hosts (network namespaces on a bridge): bit-identical to the
+one-host run, one process per agent beyond what one host manages, a host killed, a host's
+link down, two runs at once, and ``deltasync cleanup`` after a SIGKILL of the launcher.
+
+Loopback discovery cannot cross namespaces, so these runs go through the real multi-host
+path: unicast discovery to initial peers, each host's own address and ports. Every run is
+named ``emu<token>_<i>``; the fixture checks that none of its namespaces or links is left (and
+removes them after failing). Each test prints what it measured."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import time
+import uuid
+
+import pytest
+from conftest import REPO
+from test_ros_faults import _alive, _children, _cmdline
+from test_ros_runtime import assert_bag_matches, assert_summary_matches, reference
+
+from deltasync_ros.bag import read_bag
+from deltasync_ros.ros import netns
+
+WHY = netns.unavailable()
+needs_netns = pytest.mark.skipif(WHY is not None, reason=WHY or "")
+
+
+@pytest.fixture
+def emu(ros_runner):
+    """Run names of this test; afterwards none of their namespaces or links is left."""
+    prefix = f"emu{uuid.uuid4().hex[:8]}"
+
+    def ours(run_id):
+        return run_id.startswith(prefix)
+
+    yield prefix
+    left = {run_id: found for run_id, found in netns.leftovers(lambda r: not ours(r)).items()
+            if ours(run_id)}
+    if left:  # remove them (ours only), then fail
+        netns.cleanup(lambda r: not ours(r))
+    assert not left, f"emulation left behind: {left}"
+
+
+def _launch(ros_runner, scenario, run_id, *args):
+    return ros_runner.start(*ros_runner.command("launch", scenario, "--run-id", run_id,
+                                                *map(str, args)))
+
+
+def _netns_of(run_id: str) -> list:
+    out = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    return sorted(line.split()[0] for line in out.splitlines()
+                  if line.startswith(f"deltasync-{run_id}-h"))
+
+
+def _wait_for_netns(run_id: str, count: int, proc, timeout: float = 60.0) -> list:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        found = _netns_of(run_id)
+        if len(found) == count:
+            return found
+        time.sleep(0.1)
+    raise AssertionError(f"the emulated hosts of {run_id} did not appear ({proc.poll()})")
+
+
+def _wait_stepping(bag_path, proc, timeout: float = 120.0) -> None:
+    """Until the run has recorded a few hundred steps' worth of bag."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        paths = [bag_path, *bag_path.parent.glob(f"{bag_path.stem}.partial-*.mcap")]
+        if any(p.exists() and p.stat().st_size > 150_000 for p in paths):
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"the run did not get going: {proc.poll()}")
+
+
+# --- equality with the one-host run, two runs at once --------------------------------------
+@needs_netns
+def test_emulated_hosts_are_bit_identical_and_concurrent_runs_isolated(ros_runner, paper,
+                                                                       tmp_path, emu):
+    """N = 25 over 3 emulated hosts, noncollaborative and collaborative at the same time (two
+    concurrent emulated runs: own domains, subnets and namespaces): each bag and summary equal
+    the reference engine's bit for bit (which the one-host run equals too, see
+    test_ros_runtime), and neither run saw a sample of the other (no intrusion event)."""
+    stems = ("noncollab_vicsek_n25", "collab_vicsek_n25")
+    t0 = time.monotonic()
+    procs = [_launch(ros_runner, paper(stem), f"{emu}_{i}", "--emulate-hosts", 3,
+                     "--t-final", 0.5, "--json", "--out", tmp_path / f"run{i}.mcap")
+             for i, stem in enumerate(stems)]
+    outputs = [proc.communicate(timeout=300) for proc in procs]
+    wall = time.monotonic() - t0
+    assert [p.returncode for p in procs] == [0, 0], [err[-2000:] for _out, err in outputs]
+    summaries = [json.loads(out) for out, _err in outputs]
+    assert summaries[0]["ros"]["domain_id"] != summaries[1]["ros"]["domain_id"]
+    for i, stem in enumerate(stems):
+        err = outputs[i][1]
+        assert "across 3 hosts (emulated)" in err
+        subnet = f"10.213.{summaries[i]['ros']['domain_id']}."
+        assert f"supervisor on {subnet}1," in err and f"h3 ({subnet}13)" in err
+        expected, recorder = reference(paper(stem), 0.5)
+        assert_summary_matches(summaries[i], expected.summary)
+        bag = assert_bag_matches(tmp_path / f"run{i}.mcap", recorder, expected.summary["steps"])
+        assert bag.status == "ok"
+        assert not [e for e in bag.events if e.get("kind") == "intrusion"]
+        assert not _netns_of(f"{emu}_{i}")
+    print(f"\n2 concurrent emulated runs (N = 25 over 3 hosts, both protocols): exact, "
+          f"startup {summaries[0]['ros']['startup_s']:.1f} s / "
+          f"{summaries[1]['ros']['startup_s']:.1f} s, {wall:.1f} s wall")
+
+
+@needs_netns
+def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path, emu):
+    path = paper("noncollab_vicsek_n121")
+    bag_path = tmp_path / "run.mcap"
+    proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 4, "--t-final", 0.3,
+                   "--json", "--out", bag_path)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads(out)
+    expected, recorder = reference(path, 0.3)
+    assert_summary_matches(summary, expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    assert "h1 (10.213." in err and "agents 1-31" in err and "agents 92-121" in err
+    print(f"\nN = 121 over 4 emulated hosts: exact, startup {summary['ros']['startup_s']:.1f} s")
+
+
+@needs_netns
+@pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
+                    reason="150 agent processes (~3 min, ~10 GB on 2 cores): set "
+                           "DELTASYNC_HEAVY_TESTS=1")
+def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
+    """150 DDS participants (one process per agent), more than Fast DDS manages on one host
+    (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each."""
+    path = tmp_path / "n150.yaml"
+    text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
+    path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
+                                                            "name: noncollab_circulant_n150"))
+    bag_path = tmp_path / "run.mcap"
+    proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 3, "--agents-per-process",
+                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 600)
+    out, err = proc.communicate(timeout=900)
+    assert proc.returncode == 0, err[-2000:]
+    summary = json.loads(out)
+    assert summary["ros"]["processes"] == 151
+    expected, recorder = reference(str(path), 0.2)
+    assert_summary_matches(summary, expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    print(f"\nN = 150, one process per agent over 3 emulated hosts: exact, startup "
+          f"{summary['ros']['startup_s']:.1f} s")
+
+
+# --- faults --------------------------------------------------------------------------------
+FAULT_STEM = "noncollab_vicsek_n5"  # over 3 hosts: h1 agents 1, 2; h2 agents 3, 4; h3 agent 5
+LOST = "host h2 lost (agents 3, 4) at step k="
+
+
+def _fault_run(ros_runner, paper, tmp_path, run_id):
+    bag_path = tmp_path / "run.mcap"
+    proc = _launch(ros_runner, paper(FAULT_STEM), run_id, "--emulate-hosts", 3,
+                   "--agents-per-process", 2, "--t-final", 60, "--out", bag_path)
+    return proc, bag_path
+
+
+def _supervisor(proc) -> int:
+    for pid in _children(proc.pid):
+        if "deltasync_ros.ros.supervisor_node" in _cmdline(pid):
+            return pid
+    raise AssertionError("no supervisor process")
+
+
+def _wait_failed(proc, supervisor: int, t0: float) -> tuple:
+    """(seconds until the supervisor exited (the run failed, its bag finalized), until the
+    launcher exited, the launcher's stderr)."""
+    failed = None
+    while proc.poll() is None and time.monotonic() - t0 < 60:
+        if failed is None and not _alive(supervisor):
+            failed = time.monotonic() - t0
+        time.sleep(0.01)
+    _out, err = proc.communicate(timeout=60)
+    exited = time.monotonic() - t0
+    return failed if failed is not None else exited, exited, err
+
+
+def _check_failed_bag(bag_path, paper):
+    bag = read_bag(bag_path)
+    assert bag.finished and bag.status == "failed" and LOST in bag.reason, bag.reason
+    assert bag.complete_step > 0
+    lost = [e for e in bag.events if e.get("kind") == "lost"]
+    assert lost and lost[0]["host"] == "h2" and lost[0]["agents"] == [3, 4]
+    _expected, recorder = reference(paper(FAULT_STEM), 60.0)
+    assert_bag_matches(bag_path, recorder, 6000, upto=bag.complete_step)
+    return bag
+
+
+@needs_netns
+def test_killing_every_process_of_one_emulated_host(ros_runner, paper, tmp_path, emu):
+    """Every process in host h2's namespace SIGKILLed mid-run: the run fails in one line naming
+    the host and its agents, the bag is finalized with every completed step (equal to the
+    reference), exit 1, and the emulation is gone."""
+    run_id = f"{emu}_0"
+    proc, bag_path = _fault_run(ros_runner, paper, tmp_path, run_id)
+    try:
+        spaces = _wait_for_netns(run_id, 3, proc)
+        _wait_stepping(bag_path, proc)
+        victims = netns.netns_pids(spaces[1])
+        supervisor = _supervisor(proc)
+        t_kill = time.monotonic()
+        for pid in victims:
+            os.kill(pid, signal.SIGKILL)
+        failed_s, launcher_s, err = _wait_failed(proc, supervisor, t_kill)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"deltasync launch: run failed: {LOST}"), last
+    assert "killed by SIGKILL" in last
+    assert failed_s < 10.0 and launcher_s < 20.0  # ~2.4 s at a load of 20, 5.3 s at 40
+    bag = _check_failed_bag(bag_path, paper)
+    assert not _netns_of(run_id)
+    print(f"\nkilled {len(victims)} processes of host h2: run failed (supervisor exited, bag "
+          f"finalized) after {failed_s:.2f} s, launcher exited after {launcher_s:.2f} s; bag "
+          f"complete to step {bag.complete_step}")
+
+
+@needs_netns
+def test_one_emulated_hosts_link_down(ros_runner, paper, tmp_path, emu):
+    """Host h2's veth set down mid-run (its processes live on, unreachable): the supervisor
+    sees its participants leave the graph once their lease runs out and fails the run naming
+    the host and its agents, within the progress timeout (10 s); bag finalized, exit 1."""
+    run_id = f"{emu}_0"
+    proc, bag_path = _fault_run(ros_runner, paper, tmp_path, run_id)
+    try:
+        _wait_for_netns(run_id, 3, proc)
+        _wait_stepping(bag_path, proc)
+        link = netns.names(run_id, 3)["veth"][1]
+        supervisor = _supervisor(proc)
+        t_down = time.monotonic()
+        subprocess.run(["ip", "link", "set", link, "down"], check=True)
+        failed_s, launcher_s, err = _wait_failed(proc, supervisor, t_down)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 1, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"deltasync launch: run failed: {LOST}"), last
+    assert "link is down" in last
+    assert failed_s < 10.0 and launcher_s < 20.0  # within the progress timeout (10 s)
+    bag = _check_failed_bag(bag_path, paper)
+    assert not _netns_of(run_id)
+    print(f"\nhost h2's link down: run failed (supervisor exited, bag finalized) after "
+          f"{failed_s:.2f} s, launcher exited after {launcher_s:.2f} s; bag complete to step "
+          f"{bag.complete_step}")
+
+
+@needs_netns
+def test_cleanup_after_sigkill_of_the_launcher(ros_runner, paper, tmp_path, emu):
+    """The launcher SIGKILLed mid-run leaves its namespaces and links; ``deltasync cleanup``
+    removes exactly those (a namespace of a live run and one without our prefix are kept) and
+    says what it removed."""
+    run_id = f"{emu}_0"
+    proc, bag_path = _fault_run(ros_runner, paper, tmp_path, run_id)
+    foreign = f"deltasync_foreign_{emu}"  # not our prefix: never touched
+    subprocess.run(["ip", "netns", "add", foreign], check=True)
+    try:
+        _wait_for_netns(run_id, 3, proc)
+        _wait_stepping(bag_path, proc)
+        proc.kill()
+        proc.communicate(timeout=30)
+        left = netns.leftovers(lambda r: False).get(run_id)
+        assert left and len(left["netns"]) == 3 and len(left["links"]) == 4, left
+        done = subprocess.run(ros_runner.command("cleanup"), capture_output=True, text=True,
+                              cwd=REPO, env=ros_runner.env, timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        subprocess.run(["ip", "netns", "del", foreign], check=False)
+    assert done.returncode == 0, done.stderr
+    lines = done.stdout.splitlines()
+    for space in netns.names(run_id, 3)["netns"]:
+        assert any(line.startswith(f"deltasync cleanup: removed network namespace {space}")
+                   for line in lines), lines
+    assert any(f"removed link {netns.names(run_id, 3)['bridge']}" in line for line in lines)
+    assert not _netns_of(run_id) and foreign not in " ".join(lines)
+    assert run_id not in netns.leftovers(lambda r: False)
+    again = subprocess.run(ros_runner.command("cleanup"), capture_output=True, text=True,
+                           cwd=REPO, env=ros_runner.env, timeout=60)
+    assert run_id not in again.stdout
+    print(f"\ncleanup after SIGKILL of the launcher: {len(lines)} lines: {lines[:4]}")
+
+
+# --- a hosts file without emulation (no root needed) ---------------------------------------
+HOSTS_LOOPBACK = """\
+launcher: 127.0.0.1
+hosts:
+  - {name: left, address: 127.0.0.2, agents: 2}
+  - {name: right, address: 127.0.0.3, share: 1, agents_per_process: 3}
+"""
+
+
+def test_a_hosts_file_of_this_machines_addresses(ros_runner, paper, tmp_path):
+    """--hosts with two hosts on loopback addresses of this machine (127.0.0.2 and .3): the
+    launcher runs both 'deltasync host' here, discovery goes through the generated profiles
+    (unicast, bound to each host's address), and the result is the reference's bit for bit."""
+    hosts = tmp_path / "hosts.yaml"
+    hosts.write_text(HOSTS_LOOPBACK)
+    path = paper("noncollab_vicsek_n5")
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--hosts", hosts, "--t-final", 0.5, "--json", "--out",
+                               bag_path, timeout=240)
+    assert result.returncode == 0, result.stderr[-2000:]
+    assert "left (127.0.0.2): agents 1,2 in 2 processes" in result.stderr
+    assert "right (127.0.0.3): agents 3-5 in 1 process;" in result.stderr
+    summary = json.loads(result.stdout)
+    expected, recorder = reference(path, 0.5)
+    assert_summary_matches(summary, expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    print(f"\nhosts file on 127.0.0.2/3: exact, startup {summary['ros']['startup_s']:.1f} s")
+
+
+def test_a_host_without_ssh_gets_its_command_printed(ros_runner, paper, tmp_path):
+    """A host that is neither this machine nor reachable by ssh: the launcher prints the exact
+    'deltasync host' command and waits; nobody runs it, so the start-up timeout fails the run
+    naming its agents and the host (exit 1)."""
+    hosts = tmp_path / "hosts.yaml"
+    hosts.write_text("launcher: 127.0.0.1\nhosts:\n  - {name: here, address: 127.0.0.2, "
+                     "agents: 3}\n  - {name: far, address: 192.0.2.7, share: 1}\n")
+    result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--hosts", hosts, "--t-final",
+                               0.5, "--startup-timeout", 30, timeout=240)
+    assert result.returncode == 1, result.stderr[-2000:]
+    printed = [line for line in result.stderr.splitlines() if "host far (192.0.2.7)" in line]
+    assert printed and "waiting for it; copy " in printed[0]
+    assert printed[0].rstrip().endswith("plan.json --host far")
+    last = result.stderr.strip().splitlines()[-1]
+    assert "startup: no 'ready' from agents 4, 5 " in last and "; host far after" in last, last
