@@ -591,7 +591,7 @@ class Launch:
             everyone = ([supervisor] if supervisor else []) + hosts
             self._reap(everyone)
             if self.emulation is not None:
-                self.emulation.destroy()
+                self.emulation.destroy([h["name"] for h in self.plan["hosts"]])
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
             # before the domain is free again: its port files cannot be a newer run's yet

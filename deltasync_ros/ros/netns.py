@@ -11,12 +11,15 @@ that are no longer live (the run registry's lock is free) and nothing else. Pure
 
 from __future__ import annotations
 
+import glob
 import hashlib
 import ipaddress
 import json
 import os
+import shutil
 import signal
 import subprocess
+import tempfile
 import time
 
 from deltasync_ros.errors import InputError
@@ -152,9 +155,14 @@ class Emulation:
         """Take host ``index``'s link down (tests: a lost link)."""
         _ip("link", "set", self.names["veth"][index], "down")
 
-    def destroy(self) -> list:
-        """Remove everything created (processes left in the namespaces are killed)."""
+    def destroy(self, hosts=()) -> list:
+        """Remove everything created (processes left in the namespaces are killed), and the
+        folders of ``hosts``' runners that were killed before they could remove them."""
         removed = _remove(self.created.get("netns", []), self.created.get("links", []))
+        for host in hosts:
+            for folder in glob.glob(os.path.join(tempfile.gettempdir(),
+                                                 f"deltasync-{self.run_id}-{host}-*")):
+                shutil.rmtree(folder, ignore_errors=True)
         try:
             os.unlink(_state_path(self.run_id))
         except OSError:
@@ -248,4 +256,10 @@ def cleanup(is_live) -> list:
                 removed.append(f"state file {found['state']}")
             except OSError:
                 pass
+        # the folders of its launcher and host runners (params, profiles, logs)
+        for folder in sorted(glob.glob(os.path.join(tempfile.gettempdir(),
+                                                    f"deltasync-{_run_id}-*"))):
+            if os.path.isdir(folder) and not os.path.islink(folder):
+                shutil.rmtree(folder, ignore_errors=True)
+                removed.append(f"folder {folder}")
     return removed
