@@ -53,14 +53,16 @@ def _mix(z: np.ndarray) -> np.ndarray:
 
 def _edge_key(seed: int, source, target) -> np.ndarray:
     """The step-independent part of ``loss_uniform``: h after seed, source and target."""
-    h = _mix(np.asarray(np.uint64(int(seed))) + _GAMMA)
-    for value in (source, target):
-        h = _mix((h ^ np.asarray(value, dtype=np.int64).astype(np.uint64)) + _GAMMA)
+    with np.errstate(over="ignore"):  # the additions wrap modulo 2^64 by design
+        h = _mix(np.asarray(np.uint64(int(seed))) + _GAMMA)
+        for value in (source, target):
+            h = _mix((h ^ np.asarray(value, dtype=np.int64).astype(np.uint64)) + _GAMMA)
     return h
 
 
 def _uniform(key: np.ndarray, step) -> np.ndarray:
-    h = _mix((key ^ np.asarray(step, dtype=np.int64).astype(np.uint64)) + _GAMMA)
+    with np.errstate(over="ignore"):  # wraps modulo 2^64 by design
+        h = _mix((key ^ np.asarray(step, dtype=np.int64).astype(np.uint64)) + _GAMMA)
     return (h >> _S11).astype(np.float64) * (2.0 ** -53)
 
 
