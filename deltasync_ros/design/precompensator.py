@@ -1,4 +1,4 @@
-"""The precompensator of Theorem 2a: integrators in front of the agent that make it uniform rank.
+"""The precompensator of Theorem 2a: unit-DC-gain lags in front of the agent, to uniform rank.
 
 The proof of Theorem (theorem2a) puts a preliminary dynamic feedback x_p' = A_p x_p + B_p v,
 u = C_p x_p in front of the agent, so that the agent seen from v has uniform rank and keeps
@@ -33,6 +33,21 @@ DIRECTION_GAP = 1e6
 # Two zero sets agree when every zero has a partner within this tolerance relative to
 # 1 + |z| (zeros of multiplicity k are only accurate to about eps**(1/k)).
 ZERO_MATCH_RTOL = 1e-6
+# Every delay of the construction is the lag a / (s + a) (unit DC gain) with a = the larger of
+# LAG_POLE and the fastest stable mode |Re lambda| of A. A lag is transparent below a: the
+# slower a, the more the precompensated agent differs from the agent in the band where the
+# protocol acts (on the random bank at alpha = 20, the DC gain from w to y under the (are)
+# feedback was 1.8-3.9x larger with a -> 0, pure integrators, than with a = 5). A faster a
+# costs a larger eta of (are0) (eta > 2 a) and so a larger Q; with a no faster than A's own
+# fastest mode, eta is the one of the agent alone.
+LAG_POLE = 5.0
+# a is moved up by this factor while it is within ZERO_MATCH_RTOL (1 + a) of minus an invariant
+# zero of the agent (a pole there would cancel the zero and lose observability).
+LAG_POLE_STEP = 1.25
+# A wide agent (p < m) gets distinct lag poles, a (1 + LAG_SPREAD j) for its j-th lag state: a
+# pole lambda of A_p whose eigenvectors map (through C_p) onto more than p input directions
+# meets the (m - p)-dimensional right kernel of G(lambda), and y cannot see that mode.
+LAG_SPREAD = 0.1
 
 
 @dataclass(frozen=True, eq=False)
@@ -100,7 +115,9 @@ def construct(model: AgentModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     The algorithm equalizes the infinite-zero orders one delay at a time (the column version of
     the Wolovich-Falb interactor, in the special coordinate basis of Sannuti and Saberi, 1987,
     and Sannuti, Saberi and Zhang, Automatica 50, 2014, in which the infinite zeros are
-    integrator chains of lengths q_1 <= ... <= q_p). With the current cascade G(s) P(s),
+    integrator chains of lengths q_1 <= ... <= q_p). A delay is the lag l(s) = a / (s + a),
+    a = :func:`lag_pole`: at infinity it is a / s, so it raises an infinite-zero order exactly
+    like an integrator, and l(0) = 1. With the current cascade G(s) P(s),
     P(s) = C_p (sI - A_p)^{-1} B_p + D_p (starting from P = I):
 
     1. read its infinite-zero orders from SLICOT; stop when they are all equal;
@@ -108,18 +125,21 @@ def construct(model: AgentModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
        M = C A^{k-1} B has rank r. Its r dominant right singular vectors V1 are the input
        directions of the order-k channels (the decoupling input transformation); V2 spans
        the rest, and M V2 = 0;
-    3. put one integrator in front of the V1 directions: P <- P V diag(I_r / s, I). The
-       Markov parameters of orders below k + 1 then vanish, so the lowest order grows, and
-       each pass adds r to the sum of the orders.
+    3. put one lag in front of the V1 directions: P <- P V diag(l(s) I_r, I). The Markov
+       parameters of orders below k + 1 then vanish, so the lowest order grows, and each pass
+       adds r to the sum of the orders.
 
-    For a square agent with decoupled channels this puts q_p - q_k integrators in front of
-    channel k. A last integrator in front of every channel (P <- P / s) removes D_p, as the
-    form u = C_p x_p of the proof requires, so that every order of the augmented agent is
-    q_p + 1: a strictly proper P raises every order by at least one, so q_p itself cannot be
-    reached. Integrators add no finite invariant zeros (the cascade's zeros are those of G and
-    of P, and P(s) = product of invertible matrices and diag(1/s, 1) has none), and a mode at
-    s = 0 of P stays observable and controllable unless G has an invariant zero at 0, which
-    minimum phase excludes; the verification checks all of it anyway.
+    For a square agent with decoupled channels this puts q_p - q_k lags in front of channel k.
+    A last lag in front of every channel (P <- P l(s)) removes D_p, as the form u = C_p x_p of
+    the proof requires, so that every order of the augmented agent is q_p + 1: a strictly
+    proper P raises every order by at least one, so q_p itself cannot be reached.
+
+    The lags add no finite invariant zeros (the cascade's zeros are those of G and of P, and
+    P(s) = product of orthogonal matrices and diag(l(s) I, I) has none: det P = l(s)^{n_p}),
+    their modes at s = -a are stable, and they stay observable and controllable unless G has
+    an invariant zero at -a, which :func:`lag_pole` avoids. P(0) is orthogonal: at low
+    frequencies the agent seen from v is the agent itself, up to an orthogonal input change.
+    The verification checks all of it anyway.
 
     Parameters
     ----------
@@ -138,13 +158,13 @@ def construct(model: AgentModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         orders do not equalize within m n steps.
     """
     n, m = model.n, model.m
-    if model.p != m:
-        # For p < m, integrators on input directions that G(0) annihilates leave modes at 0
-        # that y cannot see, so the plain construction would lose observability.
+    if model.p > m:
         raise DesignError(
-            f"protocol.precompensator: the automatic construction needs as many inputs as "
-            f"outputs, found m = {m}, p = {model.p}; give A_p, B_p, C_p explicitly"
+            f"protocol.precompensator: the construction needs a right-invertible agent (p <= m), "
+            f"found m = {m}, p = {model.p}"
         )
+    pole = lag_pole(model)
+    spread = 0.0 if model.p == m else LAG_SPREAD
     A_p, B_p, C_p, D_p = np.zeros((0, 0)), np.zeros((0, m)), np.zeros((m, 0)), np.eye(m)
     for _ in range(m * n + 1):
         cascade = _cascade(model, A_p, B_p, C_p, D_p)
@@ -163,18 +183,34 @@ def construct(model: AgentModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
                 f"{next_value:.3g} of C A^{k - 1} B); give A_p, B_p, C_p explicitly"
             )
         V1, V2 = Vt[:count].T, Vt[count:].T
-        A_p, B_p, C_p, D_p = _delay(A_p, B_p, C_p, D_p, V1, V2)
+        poles = pole * (1.0 + spread * np.arange(A_p.shape[0], A_p.shape[0] + count))
+        A_p, B_p, C_p, D_p = _delay(A_p, B_p, C_p, D_p, V1, V2, poles)
     else:
         raise DesignError(
             f"protocol.precompensator: the infinite-zero orders did not equalize within "
             f"{m * n} delays"
         )
-    # u = C_p x_p has no feedthrough: one integrator in front of every channel
+    # u = C_p x_p has no feedthrough: one lag in front of every channel
     n_p = A_p.shape[0]
-    A_p = np.block([[A_p, B_p], [np.zeros((m, n_p + m))]])
+    poles = pole * (1.0 + spread * np.arange(n_p, n_p + m))
+    A_p = np.block([[A_p, B_p], [np.zeros((m, n_p)), -np.diag(poles)]])
     C_p = np.hstack([C_p, D_p])
-    B_p = np.vstack([np.zeros((n_p, m)), np.eye(m)])
+    B_p = np.vstack([np.zeros((n_p, m)), np.diag(poles)])
     return A_p, B_p, C_p
+
+
+def lag_pole(model: AgentModel) -> float:
+    """The a > 0 of the construction's lags a / (s + a).
+
+    a = max(LAG_POLE, fastest stable mode |Re lambda| of A), moved up by LAG_POLE_STEP while
+    -a is (within ZERO_MATCH_RTOL (1 + a)) an invariant zero of the agent.
+    """
+    eigenvalues = np.linalg.eigvals(model.A)
+    pole = max(LAG_POLE, float(np.max(-eigenvalues.real, initial=0.0)))
+    zeros = np.asarray(system_structure(model.A, model.B, model.C).invariant_zeros, complex)
+    while np.any(np.abs(zeros + pole) <= ZERO_MATCH_RTOL * (1.0 + pole)):
+        pole *= LAG_POLE_STEP
+    return pole
 
 
 def _cascade(model, A_p, B_p, C_p, D_p) -> AgentModel:
@@ -186,14 +222,14 @@ def _cascade(model, A_p, B_p, C_p, D_p) -> AgentModel:
     return AgentModel.from_matrices(A, B, C, B)
 
 
-def _delay(A_p, B_p, C_p, D_p, V1, V2):
-    """P(s) V diag(I_r / s, I): r new integrator states z, z' = v1, in front of V1.
+def _delay(A_p, B_p, C_p, D_p, V1, V2, poles):
+    """P(s) V diag(a_j / (s + a_j), I): r new lag states z, z' = -diag(a) (z - v1), before V1.
 
     The new input is v = [v1; v2] and the old one V1 z + V2 v2.
     """
     n_p, r, m = A_p.shape[0], V1.shape[1], V1.shape[0]
-    A_new = np.block([[A_p, B_p @ V1], [np.zeros((r, n_p + r))]])
-    B_new = np.block([[np.zeros((n_p, r)), B_p @ V2], [np.eye(r), np.zeros((r, m - r))]])
+    A_new = np.block([[A_p, B_p @ V1], [np.zeros((r, n_p)), -np.diag(poles)]])
+    B_new = np.block([[np.zeros((n_p, r)), B_p @ V2], [np.diag(poles), np.zeros((r, m - r))]])
     C_new = np.hstack([C_p, D_p @ V1])
     D_new = np.hstack([np.zeros((m, r)), D_p @ V2])
     return A_new, B_new, C_new, D_new

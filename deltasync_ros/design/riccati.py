@@ -33,9 +33,26 @@ def care_residual(A, B, Qw, P, R=None) -> float:
 
 
 # Up to this state dimension the batched Lyapunov solve uses the Kronecker form (one gufunc call
-# for the whole batch, O(n^6) each); above it, Bartels-Stewart (scipy) agent by agent, O(n^3),
+# for the whole batch, O(n^6) each); above it, Bartels-Stewart (LAPACK) agent by agent, O(n^3),
 # which the augmented agents of Theorem 2a (n ~ 10-20) need. Either is exact per agent.
 KRONECKER_MAX_N = 5
+_GEES, _TRSYL = sla.lapack.dgees, sla.lapack.dtrsyl
+
+
+def _lyapunov_schur(F: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """Solve F^T X + X F = -W by Bartels-Stewart: LAPACK dgees, then dtrsyl.
+
+    The algorithm of ``scipy.linalg.solve_continuous_lyapunov`` called without its input
+    validation, which costs more than the solve at these sizes (2-4x faster at n = 6-17). With
+    F = Z T Z^T (real Schur), Y = Z^T X Z solves T^T Y + Y T = -Z^T W Z. A solve LAPACK flags
+    (common eigenvalues of F and -F) goes to scipy, which reports it the same way as before.
+    """
+    T, _, _, _, Z, _, info = _GEES(lambda re, im: None, F, compute_v=1, sort_t=0)
+    if info == 0:
+        Y, scale, info = _TRSYL(T, T, -(Z.T @ W @ Z), trana="T", tranb="N", isgn=1)
+        if info == 0:
+            return Z @ (Y if scale == 1.0 else Y / scale) @ Z.T
+    return sla.solve_continuous_lyapunov(F.T, -W)
 
 
 def _lyapunov_batch(F: np.ndarray, W: np.ndarray) -> np.ndarray:
@@ -43,14 +60,14 @@ def _lyapunov_batch(F: np.ndarray, W: np.ndarray) -> np.ndarray:
 
     For n <= KRONECKER_MAX_N via the Kronecker form (row-major vec): the operator
     kron(F^T, I) + kron(I, F^T) is assembled with elementwise operations and solved with
-    numpy's gufunc, which calls LAPACK on each matrix independently. For larger n with
-    ``scipy.linalg.solve_continuous_lyapunov`` in a loop over the batch.
+    numpy's gufunc, which calls LAPACK on each matrix independently. For larger n by
+    Bartels-Stewart (``_lyapunov_schur``) in a loop over the batch.
     """
     k, n, _ = F.shape
     if n > KRONECKER_MAX_N:
         X = np.empty_like(W)
         for b in range(k):
-            X[b] = sla.solve_continuous_lyapunov(F[b].T, -W[b])
+            X[b] = _lyapunov_schur(F[b], W[b])
         return 0.5 * (X + np.swapaxes(X, 1, 2))
     eye = np.eye(n)
     Ft = np.swapaxes(F, 1, 2)

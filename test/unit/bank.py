@@ -69,7 +69,8 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
     start = time.perf_counter()
     scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0)
     record = {"seed": seed, "structure": structure_label(scenario.model),
-              "precompensator": precompensator}
+              "precompensator": precompensator, "t_final": t_final, "dt": dt, "d": d,
+              "alpha0": alpha0}
     try:
         design = synthesize(scenario.model, scenario.protocol)
     except InputError as exc:

@@ -221,3 +221,55 @@ def nonuniform_rank_system(seed: int) -> AgentModel:
     model = _hide(rng, A, B, C, E)
     Gamma_i = rng.standard_normal((m, m)) + 3 * np.eye(m)
     return AgentModel.from_matrices(model.A, model.B @ Gamma_i, model.C, model.E)
+
+
+def wide_nonuniform_rank_system(seed: int) -> AgentModel:
+    """A random wide agent (p = 2 or 3 outputs, m = p + 1 inputs) that is not uniform rank.
+
+    In the special coordinate basis of a right-invertible system: p integrator chains of mixed
+    lengths as in ``nonuniform_rank_system`` (the infinite-zero orders), stable zero dynamics
+    x_a, and one state x_c of the right-invertibility structure (a right Kronecker index 1):
+    x_c' = a_c x_c + u_{p+1} + ..., which reaches the chain ends. x_c is not a zero: u_{p+1}
+    moves it whatever y does. A is unstable, neutral or Hurwitz by the same rule, all hidden
+    behind random state, input and output transformations.
+    """
+    rng = np.random.default_rng(40000 + seed)
+    p = 2 + seed % 2
+    m = p + 1
+    while True:
+        orders = sorted(int(q) for q in rng.integers(1, 4, p))
+        if len(set(orders)) > 1:
+            break
+    n_a = int(rng.integers(0, 3))
+    n = n_a + sum(orders) + 1
+    c = n - 1  # the x_c state
+    A = np.zeros((n, n))
+    B = np.zeros((n, m))
+    C = np.zeros((p, n))
+    A[:n_a, :n_a] = _hurwitz(rng, n_a)
+    starts = np.cumsum([n_a] + orders[:-1])
+    ends = [start + q - 1 for start, q in zip(starts, orders, strict=True)]
+    for k, (start, q) in enumerate(zip(starts, orders, strict=True)):
+        for j in range(q - 1):
+            A[start + j, start + j + 1] = 1.0
+        B[start + q - 1, k] = 1.0
+        C[k, start] = 1.0
+    B[c, p] = 1.0
+    kind = seed % 3
+    if kind == 0:  # random coupling of every chain end and of x_c: A generically unstable
+        A[ends + [c], :] = rng.standard_normal((p + 1, n))
+    elif kind == 1:  # neutral: pure integrator chains and x_c' = u_{p+1}, fed by x_a only
+        A[ends + [c], :n_a] = rng.standard_normal((p + 1, n_a))
+        A[ends, c] = rng.standard_normal(p)  # x_c reaches the chain ends (A stays nilpotent)
+    else:  # chain ends damped, x_c stable: A Hurwitz with some coupling
+        A[ends + [c], :] = 0.3 * rng.standard_normal((p + 1, n))
+        for start, q in zip(starts, orders, strict=True):
+            coefficients = np.poly(-np.arange(1.0, q + 1.0))[1:][::-1]
+            A[start + q - 1, start:start + q] -= coefficients
+        A[c, c] -= 1.0
+    if n_a and kind != 1:
+        A[:n_a, n_a:] = rng.standard_normal((n_a, p)) @ C[:, n_a:]  # L y
+    E = rng.standard_normal((n, int(rng.integers(1, 3))))
+    model = _hide(rng, A, B, C, E)
+    Gamma_i = rng.standard_normal((m, m)) + 3 * np.eye(m)
+    return AgentModel.from_matrices(model.A, model.B @ Gamma_i, model.C, model.E)
