@@ -37,9 +37,9 @@ ZERO_MATCH_RTOL = 1e-6
 # LAG_POLE and the fastest stable mode |Re lambda| of A. A lag is transparent below a: the
 # slower a, the more the precompensated agent differs from the agent in the band where the
 # protocol acts (on the random bank at alpha = 20, the DC gain from w to y under the (are)
-# feedback was 1.8-3.9x larger with a -> 0, pure integrators, than with a = 5). A faster a
-# costs a larger eta of (are0) (eta > 2 a) and so a larger Q; with a no faster than A's own
-# fastest mode, eta is the one of the agent alone.
+# feedback was 1.2-3.9x, median 1.9x, larger with a -> 0, pure integrators, than with a = 5).
+# A faster a costs a larger eta of (are0) (eta > 2 a) and so a larger Q; with a no faster than
+# A's own fastest mode, eta is the one of the agent alone.
 LAG_POLE = 5.0
 # a is moved up by this factor while it is within ZERO_MATCH_RTOL (1 + a) of minus an invariant
 # zero of the agent (a pole there would cancel the zero and lose observability).

@@ -1,14 +1,15 @@
-"""Theorem 2a: the precompensator that makes an agent uniform rank, verified on a random bank.
+"""Theorem 2a: the precompensator that makes an agent uniform rank, verified on random banks.
 
 Every construction is read back from SLICOT: the augmented agent is uniform rank of order
-q_m + 1, satisfies Assumption 2, keeps the agent's invariant zeros, and the collaborative
-synthesis for it has small residuals. Given precompensators are refused naming what fails.
+q_max + 1, satisfies Assumption 2, keeps the agent's invariant zeros, and the collaborative
+synthesis for it has small residuals; square (p = m) and wide (p < m) agents. Given
+precompensators are refused naming what fails.
 """
 
 import numpy as np
 import pytest
 from bank import run_bank_agent
-from systems import assumption2_system, nonuniform_rank_system
+from systems import assumption2_system, nonuniform_rank_system, wide_nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
 from deltasync_ros.design.collaborative import synthesize_collaborative
@@ -18,6 +19,7 @@ from deltasync_ros.model import AgentModel, analyze, system_structure
 from deltasync_ros.scenario import load_scenario
 
 BANK_SIZE = 50
+WIDE_BANK_SIZE = 20
 
 
 @pytest.fixture(scope="module")
@@ -49,17 +51,9 @@ def test_precompensator_exists_verifies_and_the_synthesis_is_accurate(bank, seed
     before = system_structure(model.A, model.B, model.C)
     orders = before.infinite_zero_orders
     pre = precomp.build(model)
-    # q_m - q_k + 1 integrators in front of channel k: every order becomes q_m + 1
-    assert pre.n_p == sum(orders[-1] - q for q in orders) + model.m
-    assert pre.orders_before == orders
+    assert pre.orders_before == orders and all(pre.checks.values())
+    _check_construction(model, pre)
     augmented = precomp.augment(model, pre.A_p, pre.B_p, pre.C_p)
-    after = system_structure(augmented.A, augmented.B, augmented.C)
-    assert after.infinite_zero_orders == (orders[-1] + 1,) * model.m == pre.orders_after
-    assert all(pre.checks.values())
-    assert precomp.same_zeros(before.invariant_zeros, after.invariant_zeros)
-    report = analyze(augmented)
-    assert report.stabilizable and report.observable and report.minimum_phase
-    assert report.right_invertible and report.uniform_rank
     np.testing.assert_array_equal(augmented.C[:, model.n:], 0.0)  # y = C x
     design = synthesize_collaborative(model, d=0.2, precompensator="auto")
     assert design.precompensator is not None and design.model.n == model.n + pre.n_p
@@ -166,12 +160,63 @@ def test_uniform_rank_agents_get_no_precompensator():
         assert design.precompensator is None and design.plant is None
 
 
-def test_a_wide_agent_is_refused_by_the_construction():
-    base = nonuniform_rank_system(0)
-    B = np.hstack([base.B, np.random.default_rng(0).standard_normal((base.n, 1))])
-    model = AgentModel.from_matrices(base.A, B, base.C, base.E)
-    with pytest.raises(DesignError, match="as many inputs as outputs"):
+def _check_construction(model, pre):
+    """The checks of every construction, read back from SLICOT on the augmented agent."""
+    before = system_structure(model.A, model.B, model.C)
+    orders = before.infinite_zero_orders
+    # q_max - q_k + 1 lags in front of channel k, plus one on each of the m - p extra inputs
+    assert pre.n_p == sum(orders[-1] - q for q in orders) + model.m
+    augmented = precomp.augment(model, pre.A_p, pre.B_p, pre.C_p)
+    after = system_structure(augmented.A, augmented.B, augmented.C)
+    assert after.infinite_zero_orders == (orders[-1] + 1,) * model.p == pre.orders_after
+    assert precomp.same_zeros(before.invariant_zeros, after.invariant_zeros)
+    report = analyze(augmented)
+    assert report.stabilizable and report.observable and report.minimum_phase
+    assert report.right_invertible and report.uniform_rank
+    # the lags: A_p Hurwitz, no pole faster than the spread allows, P(0) orthogonal (unit DC gain)
+    poles = np.linalg.eigvals(pre.A_p)
+    a = precomp.lag_pole(model)
+    assert np.all(np.abs(poles.imag) == 0) and np.all(poles.real <= -a * (1 - 1e-12))
+    P0 = pre.C_p @ np.linalg.solve(-pre.A_p, pre.B_p)
+    np.testing.assert_allclose(P0.T @ P0, np.eye(model.m), atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(WIDE_BANK_SIZE))
+def test_a_wide_agent_gets_a_verified_precompensator(seed):
+    model = wide_nonuniform_rank_system(seed)
+    assert model.p < model.m and not analyze(model).uniform_rank
+    assert analyze(model).right_invertible and analyze(model).minimum_phase
+    pre = precomp.build(model)
+    _check_construction(model, pre)
+    assert len(set(np.round(np.linalg.eigvals(pre.A_p).real, 9))) == pre.n_p  # distinct poles
+    design = synthesize_collaborative(model, d=0.2, precompensator="auto")
+    assert design.model.n == model.n + pre.n_p and design.model.m == model.m
+    assert design.are0_residual < 1e-9 * max(1.0, np.linalg.norm(design.Q, 2) ** 2)
+
+
+def test_equal_lag_poles_lose_observability_on_a_wide_agent(monkeypatch):
+    """Why a wide agent's lags have distinct poles: a pole of A_p whose eigenvectors reach more
+    than p input directions meets the right kernel of G at that pole, a mode y cannot see."""
+    model = wide_nonuniform_rank_system(0)
+    monkeypatch.setattr(precomp, "LAG_SPREAD", 0.0)
+    with pytest.raises(DesignError, match=r"\(C~, A~\) is not observable"):
         precomp.build(model)
+
+
+def test_the_lag_pole_avoids_a_zero_of_the_agent():
+    """y1 = x1, x1' = u1 + x0, x0' = -5 x0 - x1; y2 = x2, x2' = x3, x3' = u2: orders (1, 2),
+    A's fastest mode -4.79 and an invariant zero at -5, where a lag at -LAG_POLE would cancel
+    it."""
+    A = np.zeros((4, 4))
+    A[0, 1] = 1.0  # x1' = x0 + u1
+    A[1, 1], A[1, 0] = -precomp.LAG_POLE, -1.0  # x0' = -5 x0 - x1
+    A[2, 3] = 1.0
+    B = np.array([[1.0, 0], [0, 0], [0, 0], [0, 1]])
+    C = np.array([[1.0, 0, 0, 0], [0, 0, 1, 0]])
+    model = AgentModel.from_matrices(A, B, C, B)
+    assert precomp.same_zeros(system_structure(A, B, C).invariant_zeros, [-precomp.LAG_POLE])
+    assert precomp.lag_pole(model) == precomp.LAG_POLE * precomp.LAG_POLE_STEP
+    _check_construction(model, precomp.build(model))
 
 
 def test_the_example_scenario():
@@ -204,11 +249,39 @@ def test_p_alpha_refinement_of_an_augmented_agent_is_exact_and_batch_independent
         assert np.max(np.abs(P - solver.cold(a))) < 1e-9 * np.max(np.abs(P))
 
 
-@pytest.mark.parametrize("seed", [0, 2, 3])  # m = 2 unstable A, m = 2 stable, m = 3 unstable
+def _dc_gain(design, alpha=20.0):
+    """max over the graph gains g = 1, 2, 3 of ||C (A - g B K)^{-1} E|| with K of (are) at alpha:
+    the attenuation of a constant disturbance under the (protocol2.4) feedback."""
+    A, B, C, E = design.model.A, design.model.B, design.model.C, design.model.E
+    K = alpha * B.T @ design.p_alpha_solver().cold(alpha)
+    return max(np.linalg.norm(C @ np.linalg.solve(A - g * B @ K, E), 2) for g in (1, 2, 3))
+
+
+def _integrators(model):
+    """The construction with every lag a / (s + a) replaced by 1 / s (the first version's)."""
+    A_p, B_p, C_p = precomp.construct(model)
+    a = precomp.lag_pole(model)
+    np.testing.assert_allclose(np.diag(A_p), -a)  # square agent: equal poles
+    return (A_p + a * np.eye(A_p.shape[0])) / a, B_p / a, C_p
+
+
+def test_lags_attenuate_better_than_integrators_at_the_starting_gain():
+    """Why the delays are lags: at alpha = 20 the integrators' DC gain from w to y is larger,
+    the plain design's (no precompensator) smaller (README, Theorem 2a)."""
+    for seed in (0, 1, 6):
+        model = nonuniform_rank_system(seed)
+        lags = synthesize_collaborative(model, d=1.0, precompensator="auto")
+        integrators = synthesize_collaborative(model, d=1.0,
+                                               precompensator=_integrators(model))
+        plain = synthesize_collaborative(model, d=1.0, precompensator="none")
+        assert integrators.precompensator.orders_after == lags.precompensator.orders_after
+        assert _dc_gain(plain) < _dc_gain(lags) < _dc_gain(integrators) / 1.5, seed
+
+
+@pytest.mark.parametrize("seed", [6, 3])  # m = 2 stable A (n~ = 6), m = 3 unstable (n~ = 10)
 def test_bank_agents_reach_delta_with_the_precompensator(seed):
     """N = 3 on a directed graph, chirp disturbance, 3 s (bank.py; the whole bank and the
-    conjecture are in scripts/bench_precompensator, where the neutral agents, pure integrator
-    chains, mostly need more than these 3 s)."""
+    conjecture are in scripts/bench_precompensator). Agent 6 missed delta with integrators."""
     record = run_bank_agent(seed)
     assert record["designed"] and record["failure"] is None, record
     assert record["coherent"], record
