@@ -21,8 +21,13 @@ def step_time(k: int, dt: float) -> float:
 
 def step_times(k: int, dt: float, substeps: int) -> np.ndarray:
     """The 2 substeps + 1 RK4 nodes of step k: t_k + j dt / (2 substeps), j = 0..2 substeps."""
+    return node_times(k * dt, dt, substeps)
+
+
+def node_times(t: float, dt: float, substeps: int) -> np.ndarray:
+    """The RK4 nodes of a step of length dt from t (a varying step: ``run.stepping``)."""
     half = dt / (2 * substeps)
-    return np.array([k * dt + j * half for j in range(2 * substeps + 1)])
+    return np.array([t + j * half for j in range(2 * substeps + 1)])
 
 
 def weighted_sum(weights: np.ndarray, samples: np.ndarray, mask: np.ndarray | None = None):

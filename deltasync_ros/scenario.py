@@ -55,7 +55,12 @@ DISTURBANCE_KEYS = {
     "random": ("kind", "amplitude", "bandwidth", "seed"),
     "table": ("kind", "file"),
 }
-SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound")
+SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound", "step",
+                   "dt_max", "dt_min", "tolerance")
+STEP_KINDS = ("fixed", "adaptive")
+ADAPTIVE_KEYS = ("dt_max", "dt_min", "tolerance")
+DT_MIN_RATIO = 512  # step: adaptive: dt_min defaults to dt_max / 512
+DEFAULT_TOLERANCE = 2.5e-3  # step: adaptive: the hold error per step, relative (docs)
 SIMULATION_DEFAULTS = MappingProxyType(
     {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8}
 )
@@ -230,10 +235,14 @@ class SimulationSpec:
     substeps: int
     divergence_bound: float
     x0: np.ndarray | None = None
+    step: str = "fixed"  # or "adaptive": dt is then dt_max, the largest step
+    dt_min: float | None = None  # adaptive only
+    tolerance: float | None = None  # adaptive only
 
     @property
     def steps(self) -> int:
-        """Number of communication steps of the scenario's own horizon (``horizon_steps``)."""
+        """Number of communication steps of the scenario's own horizon (``horizon_steps``);
+        with ``step: adaptive`` the steps of dt_max (the run takes at least that many)."""
         return horizon_steps(self.t_final, self.dt)
 
 
@@ -487,25 +496,55 @@ def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
     values = dict(SIMULATION_DEFAULTS)
     values.update(section)
     t_final = _number(values["t_final"], "simulation.t_final", positive=True)
-    dt = _number(values["dt"], "simulation.dt", positive=True)
+    step = values.get("step", "fixed")
+    if not isinstance(step, str) or step not in STEP_KINDS:
+        raise _fail("simulation.step", f"one of {', '.join(STEP_KINDS)}", step)
+    adaptive = step == "adaptive"
+    if not adaptive:
+        for key in ADAPTIVE_KEYS:
+            if key in section:
+                raise ScenarioError(f"simulation.{key}: only with step: adaptive (the step is "
+                                    f"fixed: simulation.dt)")
+    dt_key = "dt_max" if adaptive and "dt_max" in section else "dt"
+    if adaptive and "dt_max" in section and "dt" in section:
+        raise ScenarioError("simulation.dt_max: expected either dt or dt_max with step: "
+                            "adaptive (both are the largest step), found both")
+    dt = _number(values[dt_key], f"simulation.{dt_key}", positive=True)
     if dt > t_final:
-        raise ScenarioError(f"simulation.dt: expected at most t_final={t_final}, found {dt}")
+        raise ScenarioError(f"simulation.{dt_key}: expected at most t_final={t_final}, "
+                            f"found {dt}")
     steps = t_final / dt
     if abs(steps - round(steps)) > 1e-9 * max(1.0, steps):
         raise ScenarioError(
-            f"simulation.dt: expected a divisor of t_final={t_final}, found {dt} "
+            f"simulation.{dt_key}: expected a divisor of t_final={t_final}, found {dt} "
             f"(t_final/dt = {steps:.6g})"
         )
+    dt_min = tolerance = None
+    if adaptive:
+        dt_min = _number(values.get("dt_min", dt / DT_MIN_RATIO), "simulation.dt_min",
+                         positive=True)
+        if dt_min > dt:
+            raise ScenarioError(f"simulation.dt_min: expected at most dt_max={dt}, found "
+                                f"{dt_min}")
+        tolerance = _number(values.get("tolerance", DEFAULT_TOLERANCE), "simulation.tolerance",
+                            positive=True, high=1.0)
+        from deltasync_ros.run.stepping import adaptive_grid
+
+        levels, tick = adaptive_grid(dt, dt_min)
+        if levels > 40:
+            raise ScenarioError(f"simulation.dt_min: dt_max / dt_min = {dt / dt_min:.3g}; the "
+                                f"limit is 2^40")
+        dt_min = tick
     seed = _integer(values["seed"], "simulation.seed", minimum=0, maximum=MAX_SEED)
     substeps = _integer(values["substeps"], "simulation.substeps", minimum=1,
                         maximum=MAX_SUBSTEPS)
-    whole_steps(t_final, dt, "simulation.t_final", substeps)
+    whole_steps(t_final, dt_min if adaptive else dt, "simulation.t_final", substeps)
     bound = _number(values["divergence_bound"], "simulation.divergence_bound", positive=True,
                     high=1e300)
     x0 = None
     if "x0" in section:
         x0 = matrix(section["x0"], "simulation.x0", (n_agents, n))
-    return SimulationSpec(t_final, dt, seed, substeps, bound, x0)
+    return SimulationSpec(t_final, dt, seed, substeps, bound, x0, step, dt_min, tolerance)
 
 
 def parse_scenario(
@@ -538,6 +577,10 @@ def parse_scenario(
     network = None
     if "network" in data:
         from deltasync_ros.network import parse_network
+
+        if simulation.step == "adaptive":  # its delays count whole steps of a fixed dt
+            raise ScenarioError("network: not available with simulation.step: adaptive yet "
+                                "(use step: fixed)")
 
         network = parse_network(data["network"] if data["network"] is not None else {},
                                 graph=built, dt=simulation.dt, seed=simulation.seed,

@@ -171,7 +171,15 @@ def cross_check(metadata: dict, attachments: dict, bad_attachments: set, stored:
             problems.append(f"the metadata says d = {metadata['d']} but the scenario attachment "
                             f"has protocol.d = {shown(proto['d'])}")
         if isinstance(sim, dict):
-            for key, default in (("dt", 0.01), ("substeps", 1), ("seed", 0)):
+            adaptive = metadata.get("step") == "adaptive"
+            checked = (("substeps", 1), ("seed", 0)) if adaptive else \
+                (("dt", 0.01), ("substeps", 1), ("seed", 0))
+            if adaptive:  # the largest step is dt_max (or dt); the metadata's dt is the tick
+                largest = sim.get("dt_max", sim.get("dt", 0.01))
+                if not _same(largest, metadata.get("dt_max")):
+                    problems.append(f"the metadata says dt_max = {shown(metadata.get('dt_max'))} "
+                                    f"but the scenario attachment has {shown(largest)}")
+            for key, default in checked:
                 if key in metadata and not _same(sim.get(key, default), metadata[key]):
                     problems.append(f"the metadata says {key} = {metadata[key]} but the scenario "
                                     f"attachment has simulation.{key} = "
@@ -183,7 +191,9 @@ def cross_check(metadata: dict, attachments: dict, bad_attachments: set, stored:
                 problems.append(f"the metadata says {key} = {shown(metadata.get(key))} but the "
                                 f"stored summary says {shown(summary[key])}")
         if (stored or {}).get("status") == "ok":
-            for key in ("steps", "t_final"):
+            # adaptive: the metadata counts the horizon in ticks, the summary the steps taken
+            keys = ("t_final",) if metadata.get("step") == "adaptive" else ("steps", "t_final")
+            for key in keys:
                 if key in summary and not _same(summary[key], metadata.get(key)):
                     problems.append(f"the metadata says {key} = {shown(metadata.get(key))} but "
                                     f"the stored summary of the finished run says "

@@ -42,9 +42,10 @@ class BagLayout:
     n: int
     q: int
     nodes_per_step: int
-    dt: float
+    dt: float  # the time grid: every t_k is a multiple (adaptive: the tick, dt_max / 2^J)
     n_p: int = 0  # precompensator states (Theorem 2a); n includes them
     network_slots: int = 0  # with a network section: the graph's largest in-degree, else 0
+    adaptive: bool = False  # simulation.step: adaptive (the /deltasync/step topic holds dt_k)
 
     @property
     def signals(self) -> tuple:
@@ -61,10 +62,12 @@ class BagLayout:
             from deltasync_ros.network import max_in_degree
 
             slots = max_in_degree(scenario.build_graph())
+        adaptive = getattr(sim, "step", "fixed") == "adaptive"
         return cls(n_agents=int(scenario.n_agents), protocol=design.kind, p=int(model.p),
                    n=int(model.n), q=int(model.q), nodes_per_step=2 * sim.substeps + 1,
-                   dt=float(sim.dt), n_p=0 if pre is None else int(pre.n_p),
-                   network_slots=slots)
+                   dt=float(sim.dt_min if adaptive else sim.dt),
+                   n_p=0 if pre is None else int(pre.n_p), network_slots=slots,
+                   adaptive=adaptive)
 
     def labels(self, signal_name: str) -> list | None:
         if signal_name == "w":
@@ -100,7 +103,7 @@ class SignalData:
     name: str
     msg_type: str
     labels: list | None
-    t: np.ndarray  # (S,) = k dt
+    t: np.ndarray  # (S,) = t_k (k dt, or the adaptive step times)
     values: np.ndarray  # (S, N, c) for JointState, (S, N) for Float64
     counts: np.ndarray  # (S, N) messages per step and agent
 
@@ -134,6 +137,8 @@ class Bag:
     # when a tool dropped the metadata and attachments)
     identity_source: str = "metadata"
     bad_attachments: tuple = ()  # names of the attachments whose CRC fails
+    step_times: np.ndarray | None = None  # adaptive: t_k of every recorded step time
+    step_sizes: np.ndarray | None = None  # adaptive: dt_k of every recorded step
 
     @property
     def n_agents(self) -> int:
@@ -161,7 +166,19 @@ class Bag:
         return (self.stored or {}).get("reason") or None
 
     @property
+    def adaptive(self) -> bool:
+        return self.metadata.get("step") == "adaptive"
+
+    def times(self, count: int) -> np.ndarray:
+        """t_0 .. t_{count - 1}: k dt, or (adaptive) the recorded step times."""
+        if self.step_times is None:
+            return np.arange(count) * self.dt
+        return self.step_times[:count]
+
+    @property
     def complete_t(self) -> float:
+        if self.step_times is not None and self.complete_step >= 0:
+            return float(self.step_times[self.complete_step])
         return max(self.complete_step, 0) * self.dt
 
     @property
@@ -176,7 +193,7 @@ class Bag:
     def arrays(self) -> dict:
         """Plot arrays over the complete prefix: t (K+1,), zeta_norm/rho/alpha/... (K+1, N)."""
         K = self.complete_step
-        out = {"t": np.arange(K + 1) * self.dt}
+        out = {"t": self.times(K + 1)}
         for name in ("zeta_norm", "rho", "alpha", "czeta_tilde_norm"):
             data = self.signals.get(name)
             out[name] = None if data is None else data.values[: K + 1]

@@ -39,6 +39,7 @@ from deltasync_ros.wire.cdr import (
 from deltasync_ros.wire.messages import FLOAT64, JOINT_STATE
 
 _EVENTS_MARK = 1000  # chan_signal of the events channel (signals are 0..10)
+_STEP_MARK = 1001  # chan_signal of /deltasync/step (adaptive: dt_k)
 
 
 def _not_ours(path: str, why: str) -> InputError:
@@ -153,6 +154,9 @@ class _Collector:
         self.expected_labels = {}
         self.widths = {}  # signal -> component counts seen
         self.max_step = -1  # the largest step any sample is stamped with
+        self.adaptive = False  # simulation.step: adaptive (stamps on the tick grid)
+        self.step_rows = []  # adaptive: (sequence k, log ns, dt_k) arrays of /deltasync/step
+        self.step_times = self.step_sizes = None
 
     def set_layout(self, metadata: dict) -> None:
         try:
@@ -162,6 +166,7 @@ class _Collector:
             self.planned_steps = int(metadata["steps"])
         except (KeyError, ValueError):
             return  # read_bag refuses such metadata
+        self.adaptive = metadata.get("step") == "adaptive"
         try:
             n_p = int(metadata.get("n_p", 0))
         except ValueError:
@@ -194,6 +199,16 @@ class _Collector:
             self.chan_signal[cid], self.chan_agent[cid] = si, agent
         elif topic == T.EVENTS_TOPIC:
             self.chan_signal[cid] = _EVENTS_MARK
+        elif topic == T.RECORDED_STEP_TOPIC:
+            self.chan_signal[cid] = _STEP_MARK
+
+    def times(self, count: int) -> np.ndarray:
+        if self.step_times is None:
+            return np.arange(count) * self.dt
+        out = np.full(count, np.nan)
+        have = min(count, len(self.step_times))
+        out[:have] = self.step_times[:have]
+        return out
 
     def add_channel(self, cid: int, topic: str, schema_id: int) -> None:
         if cid in self.channels:
@@ -239,9 +254,61 @@ class _Collector:
                 if si == _EVENTS_MARK:
                     for row, ns in zip(sub, sub_log, strict=True):
                         self._event(row[R.MESSAGE_HEAD_SIZE:].tobytes(), int(ns))
+                elif si == _STEP_MARK:
+                    self._step_rows(sub, sub_log)
                 else:
                     self._decode_rows(self.signal_names[si], sub, sub_log,
                                       self.chan_agent[sub_chans])
+
+    def _step_rows(self, rows, log) -> None:
+        """dt_k of /deltasync/step (Float64, sequence k, stamped t_k)."""
+        if rows.shape[1] != R.MESSAGE_HEAD_SIZE + 12:
+            self.problem(f"{T.RECORDED_STEP_TOPIC}: messages of {rows.shape[1]} bytes, "
+                         f"expected Float64")
+            return
+        seq = rows[:, 11:15].copy().view("<u4").ravel().astype(np.int64)
+        at = R.MESSAGE_HEAD_SIZE + 4
+        values = rows[:, at : at + 8].copy().view("<f8").ravel()
+        self.step_rows.append((seq, log.copy(), values))
+
+    def step_table(self) -> np.ndarray | None:
+        """Adaptive: the tick of every step time t_0 .. t_K from /deltasync/step (None when
+        fixed). Sample k's stamp must be t_k; step k's dt_k the distance to t_{k+1}."""
+        if not self.adaptive:
+            return None
+        if not self.step_rows:
+            self.step_times, self.step_sizes = np.zeros(1), np.zeros(0)
+            return np.zeros(1, np.int64)
+        seq = np.concatenate([r[0] for r in self.step_rows])
+        log = np.concatenate([r[1] for r in self.step_rows])
+        size = np.concatenate([r[2] for r in self.step_rows])
+        order = np.argsort(seq, kind="stable")
+        seq, log, size = seq[order], log[order], size[order]
+        keep = len(seq)
+        wrong = np.flatnonzero(seq != np.arange(len(seq)))
+        if wrong.size:
+            keep = int(wrong[0])
+            self.problem(f"{T.RECORDED_STEP_TOPIC}: step {keep} is missing or repeated")
+        seq, log, size = seq[:keep], log[:keep], size[:keep]
+        ticks, exact = self.steps_of(log)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            span = np.rint(size / self.dt)
+        good = exact & np.isfinite(span) & (span >= 1) & (np.abs(span * self.dt - size)
+                                                          <= 1e-9 * np.abs(size))
+        if len(ticks) > 1:
+            good[:-1] &= np.diff(ticks) == span[:-1]
+        if len(ticks):
+            good[0] &= ticks[0] == 0
+        if not good.all():
+            first = int(np.flatnonzero(~good)[0])
+            self.problem(f"{T.RECORDED_STEP_TOPIC}: step {first} is not on the step grid "
+                         f"(t_k or dt_k inconsistent)")
+            ticks, span, size = ticks[:first], span[:first], size[:first]
+        table = np.concatenate([ticks, [ticks[-1] + int(span[-1])] if len(ticks) else [0]])
+        table = table.astype(np.int64)
+        self.step_times = table * self.dt
+        self.step_sizes = size
+        return table
 
     def _event(self, payload: bytes, log_ns: int) -> None:
         try:
@@ -337,8 +404,9 @@ class _Collector:
 
     def assemble(self) -> tuple[dict, int]:
         signals = {}
-        n_agents, dt = self.n_agents, self.dt
+        n_agents = self.n_agents
         prefix = {}
+        table = self.step_table()
         for name in self.signal_names:
             pieces = self.pieces[name]
             scalar = name in SAMPLE_SCALARS
@@ -362,6 +430,13 @@ class _Collector:
             else:
                 k = agents = np.empty(0, np.int64)
                 values = np.empty((0,) if scalar else (0, width))
+            if table is not None and len(k):  # ticks -> steps through the recorded step times
+                at = np.clip(np.searchsorted(table, k), 0, len(table) - 1)
+                on = table[at] == k
+                if not on.all():
+                    self.problem(f"{name}: {int((~on).sum())} message(s) whose stamp is not a "
+                                 f"recorded step time t_k")
+                k, agents, values = at[on], agents[on], values[on]
             if len(k):
                 self.max_step = max(self.max_step, int(k.max()))
             # bound what is allocated by the horizon and by what the file holds: a forged stamp
@@ -403,7 +478,7 @@ class _Collector:
             prefix[name] = int(np.argmin(complete)) if not complete.all() else steps
             signals[name] = SignalData(
                 name=name, msg_type=FLOAT64 if scalar else JOINT_STATE,
-                labels=self.labels.get(name), t=np.arange(steps) * dt, values=full, counts=counts)
+                labels=self.labels.get(name), t=self.times(steps), values=full, counts=counts)
         samples = [prefix[s] for s in self.signal_names if s not in STEP_VECTORS]
         complete_step = min(min(samples) - 1, prefix.get("w", 0)) if samples else -1
         return signals, complete_step
@@ -583,7 +658,8 @@ def read_bag(path, *, decode: bool = True, stop_after_attachments: bool = False)
               events=collector.events, topics=topics, finished=finished, cut_reason=cut_reason,
               complete_step=complete_step, problems=collector.problems, stored=stored,
               topic_types=topic_types, identity_source=source,
-              bad_attachments=tuple(sorted(bad_attachments)))
+              bad_attachments=tuple(sorted(bad_attachments)),
+              step_times=collector.step_times, step_sizes=collector.step_sizes)
     good = {name: data for name, data in attachments.items() if name not in bad_attachments}
     decoded = decode and not stop_after_attachments
     for text in integrity.cross_check(

@@ -29,7 +29,10 @@ def rebuild_summary(bag: Bag) -> dict:
     dt = bag.dt
     closed = bag.stored is not None
     steps = bag.planned_steps if (closed or K >= bag.planned_steps) else K
-    t_final = float(meta["t_final"]) if steps == bag.planned_steps else K * dt
+    times = bag.times(K + 1)
+    if bag.step_times is not None and steps != bag.planned_steps:  # a cut adaptive bag
+        steps = int(round(times[K] / dt))
+    t_final = float(meta["t_final"]) if steps == bag.planned_steps else float(times[K])
     acc = SummaryAccumulator(n_agents=bag.n_agents, protocol=bag.protocol, steps=steps, dt=dt,
                              d=float(meta["d"]), delta=float(meta["delta"]))
     zeta_norm = bag.signals["zeta_norm"].values
@@ -45,10 +48,16 @@ def rebuild_summary(bag: Bag) -> dict:
             tel["czeta_tilde_norm"] = czeta.values[k]
         if alpha is not None:
             tel["alpha"] = alpha.values[k]
-        acc.update(k, tel)
+        t = float(times[k])
+        acc.update(k, tel, t=t, tick=int(round(t / dt)) if bag.step_times is not None else k)
     summary = acc.summary(rho_final=bag.signals["rho"].values[K],
                           alpha_final=None if alpha is None else alpha.values[K],
                           t_final=t_final, wall_s=0.0)
+    if bag.step_times is not None:
+        sizes = bag.step_sizes[:K] if bag.step_sizes is not None else []
+        summary.update(step="adaptive", dt_min_used=float(min(sizes)) if len(sizes) else None,
+                       dt_max_used=float(max(sizes)) if len(sizes) else None,
+                       t_reached=float(times[K]))
     stored = (bag.stored or {}).get("summary") or {}
     summary["wall_s"] = stored.get("wall_s")
     summary["steps_per_s"] = stored.get("steps_per_s")
@@ -60,7 +69,7 @@ def rebuild_summary(bag: Bag) -> dict:
     summary["topics"] = dict(bag.topics)
     summary["bag"] = {
         "status": bag.status, "reason": bag.reason, "engine": meta.get("engine"),
-        "scenario": meta.get("scenario"), "complete_step": K, "complete_t": K * dt,
+        "scenario": meta.get("scenario"), "complete_step": K, "complete_t": float(times[K]),
         "planned_steps": bag.planned_steps, "cut": not bag.finished,
         "consistent": bag.consistent,
     }

@@ -131,8 +131,11 @@ class BagWriter:
         """
         sim = scenario.simulation
         horizon = sim.t_final if t_final is None else float(t_final)
-        steps = horizon_steps(horizon, sim.dt)
         layout = BagLayout.for_run(scenario, design)
+        # adaptive: steps and dt of the tick grid (the horizon in ticks), dt_max besides
+        steps = horizon_steps(horizon, sim.dt)
+        if layout.adaptive:
+            steps = horizon_steps(steps * sim.dt, layout.dt)
         metadata = {
             "format": FORMAT,
             "scenario": scenario.name,
@@ -141,10 +144,10 @@ class BagWriter:
             "protocol": design.kind,
             "d": repr(float(design.d)),
             "delta": repr(float(design.delta)),
-            "dt": repr(float(sim.dt)),
+            "dt": repr(float(layout.dt)),
             "substeps": str(sim.substeps),
             "seed": str(sim.seed),
-            "t_final": repr(float(steps * sim.dt)),
+            "t_final": repr(float(steps * layout.dt)),
             "steps": str(steps),
             "p": str(layout.p),
             "n": str(layout.n),
@@ -158,6 +161,9 @@ class BagWriter:
         }
         if layout.network_slots:  # only with a network section: other bags are unchanged
             metadata["network_slots"] = str(layout.network_slots)
+        if layout.adaptive:
+            metadata.update(step="adaptive", dt_max=repr(float(sim.dt)),
+                            tolerance=repr(float(sim.tolerance)))
         for key, value in (extra_metadata or {}).items():
             metadata[str(key)] = str(value)
         attachments = [
@@ -220,6 +226,10 @@ class BagWriter:
                 payload, values_at = joint_state_at(0, labels, np.zeros(len(labels)))
                 self._blocks[signal_name] = Block(signal_name, channels, payload, values_at,
                                                   len(labels))
+        if layout.adaptive:  # dt_k of every step, stamped t_k
+            cid = self._add_channel(T.RECORDED_STEP_TOPIC, FLOAT64, names)
+            self._blocks["step"] = Block("step", np.array([cid], np.uint16),
+                                         encode_float64(0.0), 4, 0)
         self._events_channel = self._add_channel(T.EVENTS_TOPIC, STRING, names)
         # the attachments again, as latched messages: they survive tools that drop MCAP
         # metadata and attachments, and ros2 bag play republishes them transient-local
@@ -244,7 +254,7 @@ class BagWriter:
         self._message_start = self._message_end = None
         self._chunk_count = 0
         self._event_seq = 0
-        self.last_k, self.last_ns, self.last_w_k = -1, 0, -1
+        self.last_k, self.last_ns, self.last_w_k, self.last_t = -1, 0, -1, 0.0
         self.messages = 0
         for cid, data in self._identity:
             self._string_record(cid, 0, data.decode("utf-8"), sequence=0)
@@ -347,7 +357,7 @@ class BagWriter:
         with self._lock, _critical():
             self._check_open()
             self._maybe_flush(t)
-            ns = self._stamp(k)
+            ns = stamp_ns(t) if self.layout.adaptive else self._stamp(k)
             if self._chunk_t0 is None:
                 self._chunk_t0 = t
             n_agents = self.layout.n_agents
@@ -367,10 +377,11 @@ class BagWriter:
                                      f"expected {want}")
                 self._append(block, k, ns, values)
             self._note_times(ns)
-            self.last_k, self.last_ns = int(k), ns
+            self.last_k, self.last_ns, self.last_t = int(k), ns, float(t)
 
-    def disturbance(self, k: int, times, w_nodes) -> None:
-        """Record w_i at the RK4 nodes of step k (stamped t_k), for all agents."""
+    def disturbance(self, k: int, times, w_nodes, dt: float | None = None) -> None:
+        """Record w_i at the RK4 nodes of step k (stamped t_k), for all agents; with an adaptive
+        step also dt_k on /deltasync/step."""
         with self._lock, _critical():
             self._check_open()
             block = self._blocks["w"]
@@ -379,8 +390,12 @@ class BagWriter:
                 raise ValueError(f"disturbance k={k}: w_nodes has shape {w.shape}, expected "
                                  f"({self.layout.n_agents}, {self.layout.nodes_per_step}, "
                                  f"{self.layout.q})")
-            ns = self._stamp(k)
+            ns = stamp_ns(float(times[0])) if self.layout.adaptive else self._stamp(k)
             self._append(block, k, ns, w)
+            if self.layout.adaptive:
+                if dt is None:
+                    raise ValueError(f"disturbance k={k}: an adaptive run records dt_k")
+                self._append(self._blocks["step"], k, ns, np.array([float(dt)]))
             self._note_times(ns)
             self.last_w_k = int(k)
 
@@ -495,7 +510,8 @@ class BagWriter:
     def _finish(self, summary, status, reason) -> None:
         self.status = status
         # the stop event carries the summary too (a copy that survives metadata-dropping tools)
-        self._event_record(max(self.last_k, 0) * self.dt, "stop",
+        self._event_record(self.last_t if self.layout.adaptive else
+                           max(self.last_k, 0) * self.dt, "stop",
                            {"status": status, "reason": reason, "last_step": self.last_k,
                             "summary": summary})
         if self._used:

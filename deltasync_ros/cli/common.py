@@ -171,6 +171,19 @@ def progress_for(verb: str, steps: int, dt: float, quiet: bool, **options):
     return Progress(steps, dt=dt, label=f"deltasync {verb}", quiet=quiet, **options)
 
 
+def run_progress(verb: str, scenario, t_final, quiet: bool, **options):
+    """The progress report of a lock-step or distributed run: in steps of dt, or with
+    ``step: adaptive`` in ticks of the step grid (the engines report t_k = ticks * tick)."""
+    from deltasync_ros.scenario import horizon_steps
+
+    sim = scenario.simulation
+    steps = horizon_steps(sim.t_final if t_final is None else t_final, sim.dt)
+    if sim.step == "adaptive":
+        ticks = round(sim.dt / sim.dt_min)
+        return progress_for(verb, steps * ticks, sim.dt_min, quiet, unit="tick", **options)
+    return progress_for(verb, steps, sim.dt, quiet, **options)
+
+
 class StopFlag:
     """SIGINT/SIGTERM set a flag that the engine checks at every step boundary, so a run stops
     cleanly with the summary of what completed; a second signal goes to the handler that was
@@ -254,7 +267,9 @@ def verdict_lines(summary: dict) -> list:
     window = f"the tail window t >= {tail_t:.4g} s (the last {TAIL_FRACTION:.0%})"
     after = summary.get("coherent_after")
     if summary.get("max_zeta_tail") is None:
-        reached_t = max(summary.get("steps") or 0, 0) * dt
+        reached_t = summary.get("t_reached")
+        if reached_t is None:  # a fixed step: t = steps dt
+            reached_t = max(summary.get("steps") or 0, 0) * dt
         return [f"  coherent after: {'n/a' if after is None else f'{after:.4g} s'} (of the "
                 f"{reached_t:.4g} s completed)",
                 f"  verdict: none: the run stopped at t = {reached_t:.4g} s, before {window}"]

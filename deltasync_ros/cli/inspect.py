@@ -100,9 +100,13 @@ def human(bag, summary: dict) -> str:
         f"deltasync {meta.get('version')} (git {meta.get('git_revision', 'unknown')[:12]})",
         f"  status: {info['status']}" + (f" ({info['reason']})" if info["reason"] else "")
         + ("; the file was cut (no MCAP footer)" if info["cut"] else ""),
-        f"  duration: {summary['t_final']:g} s of sim time, dt = {summary['dt']:g} s; data "
-        f"complete up to step {info['complete_step']} (t = {info['complete_t']:g} s) of "
-        f"{info['planned_steps']} planned",
+        (f"  duration: {summary['t_final']:g} s of sim time, dt = {summary['dt']:g} s; data "
+         f"complete up to step {info['complete_step']} (t = {info['complete_t']:g} s) of "
+         f"{info['planned_steps']} planned" if summary.get("step") != "adaptive" else
+         f"  duration: {summary['t_final']:g} s of sim time, adaptive step dt_k in "
+         f"[{_fmt(summary.get('dt_min_used'))}, {_fmt(summary.get('dt_max_used'))}] s (grid "
+         f"{summary['dt']:g} s, dt_max {meta.get('dt_max')} s); data complete up to step "
+         f"{info['complete_step']} (t = {info['complete_t']:g} s)"),
         f"  {summary['protocol']}, N = {summary['N']}, d = {summary['d']:.6g}, "
         f"delta = {summary['delta']:.6g}",
         *verdict_lines(summary),
@@ -154,7 +158,7 @@ def write_csv(folder: str, bag) -> list:
             values = values.reshape(steps, n_agents, 1)
         else:
             columns = list(data.labels or [f"{name}{c}" for c in range(1, values.shape[2] + 1)])
-        t = np.repeat(np.arange(steps) * bag.dt, n_agents)
+        t = np.repeat(bag.times(steps), n_agents)
         agent = np.tile(np.arange(1, n_agents + 1), steps)
         flat = values.reshape(steps * n_agents, -1)
         table = np.column_stack([t, agent, flat])
@@ -164,6 +168,14 @@ def write_csv(folder: str, bag) -> list:
             # t = k dt to 12 digits (0.07, not 0.070000000000000007); values exact
             fmt = ["%.12g", "%d"] + ["%.17g"] * flat.shape[1]
             np.savetxt(out, table, fmt=fmt, delimiter=",")
+        written.append(path)
+    if bag.step_sizes is not None:  # adaptive: the step times and dt_k
+        path = os.path.join(folder, "step.csv")
+        sizes = bag.step_sizes[:K]
+        table = np.column_stack([np.arange(len(sizes)), bag.times(len(sizes)), sizes])
+        with atomic_path(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8") as out:
+            out.write("k,t,dt\n")
+            np.savetxt(out, table, fmt=["%d", "%.12g", "%.17g"], delimiter=",")
         written.append(path)
     return written
 

@@ -14,7 +14,7 @@ from deltasync_ros.cli.common import (
     check_plot_arguments,
     dump_json,
     load_and_design,
-    progress_for,
+    run_progress,
     write_plot,
 )
 from deltasync_ros.cli.simulate import check_dt, check_t_final, human_summary
@@ -137,7 +137,7 @@ def run(args) -> int:
               f"'deltasync watch --run {launch.run_id}'", file=sys.stderr, flush=True)
         if launch.plan is not None:
             _describe_hosts(launch)
-        progress = progress_for("launch", launch.steps, scenario.simulation.dt, args.quiet)
+        progress = run_progress("launch", scenario, args.t_final, args.quiet)
         launch.progress = progress
         result = launch.run()
         interrupted = result.status == "interrupted"
@@ -158,9 +158,11 @@ def run(args) -> int:
             shutil.rmtree(scratch, ignore_errors=True)
     if interrupted:
         done = (result.summary or {}).get("steps")
+        reached = (result.summary or {}).get("t_reached")  # step: adaptive
         raise RunInterrupted("" if done is None else
                              f"at t = {done * scenario.simulation.dt:.6g} s (step {done} of "
-                             f"{launch.steps})")
+                             f"{launch.steps})" if reached is None else
+                             f"at t = {reached:.6g} s (step {done})")
     if result.status != "ok":
         if result.code == 2:
             raise InputError(result.reason or "bad input")

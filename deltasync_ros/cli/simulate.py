@@ -14,6 +14,7 @@ from deltasync_ros.cli.common import (
     dump_json,
     load_and_design,
     progress_for,
+    run_progress,
     verdict_lines,
     warn,
     write_plot,
@@ -66,9 +67,15 @@ def network_line(net: dict) -> str:
 
 def human_summary(summary: dict, name: str) -> str:
     """The run summary as a few lines of text (robust to runs that stopped early)."""
+    if summary.get("step") == "adaptive":
+        span = (f"{_fmt(summary.get('dt_min_used'), 'g')}..{_fmt(summary.get('dt_max_used'), 'g')}"
+                f" s")
+        steps = f"{summary['steps']} adaptive steps of {span}"
+    else:
+        steps = f"{summary['steps']} steps of {summary['dt']:g} s"
     lines = [
         f"scenario {name}: {summary['protocol']}, N = {summary['N']}, "
-        f"{summary['steps']} steps of {summary['dt']:g} s (t_final = {summary['t_final']:g} s)",
+        f"{steps} (t_final = {summary['t_final']:g} s)",
         f"  d = {summary['d']:.6g}, delta = {summary['delta']:.6g}",
         f"  max ||zeta_i|| over the last 20 %: {_fmt(summary['max_zeta_tail'])}",
     ]
@@ -168,42 +175,58 @@ def _run_lockstep(args, scenario, design, progress):
     return result
 
 
-DT_HINT = ("halve simulation.dt again, or compare with --engine continuous (the "
-           "continuous-time reference)")
+DT_HINT = ("try simulation.step: adaptive (dt_k follows the gains), or halve simulation.dt "
+           "again, or compare with --engine continuous (the continuous-time reference)")
+DT_HINT_ADAPTIVE = ("lower simulation.tolerance (and dt_min), or compare with --engine "
+                    "continuous (the continuous-time reference)")
 
 
 def dt_check_line(check: dict) -> str:
     """One line: is the verdict the same at dt/2 (``--check-dt``)?"""
     change = check["max_gain_change"]
     moved = "n/a" if change is None else f"{100 * change:.3g} %"
+    at = f"dt/2 = {check['dt']:g} s"
+    if check.get("step") == "adaptive":
+        at = (f"half the step (dt_max = {check['dt']:g} s, tolerance "
+              f"{check['tolerance_half']:g})")
     if check["converged"]:
-        return (f"  dt check: dt-converged (at dt/2 = {check['dt']:g} s the verdict is unchanged "
+        return (f"  dt check: dt-converged (at {at} the verdict is unchanged "
                 f"and the final gains moved by at most {moved})")
     if check["failure"] is not None:
-        why = f"the run at dt/2 = {check['dt']:g} s failed: {check['failure']}"
+        why = f"the run at {at} failed: {check['failure']}"
     elif not check["verdict_unchanged"]:
         verdict = "REACHED" if check["coherent"] else "NOT reached"
-        why = f"at dt/2 = {check['dt']:g} s the verdict is {verdict}, final gains moved {moved}"
+        why = f"at {at} the verdict is {verdict}, final gains moved {moved}"
     else:
-        why = (f"at dt/2 = {check['dt']:g} s the final gains moved by up to {moved} "
+        why = (f"at {at} the final gains moved by up to {moved} "
                f"(tolerance {100 * check['tolerance']:g} %)")
-    return f"  dt check: not dt-converged: {why}; {DT_HINT}"
+    hint = DT_HINT_ADAPTIVE if check.get("step") == "adaptive" else DT_HINT
+    return f"  dt check: not dt-converged: {why}; {hint}"
 
 
 def check_dt(scenario, design, summary: dict, t_final, failure) -> dict:
-    """Rerun at dt/2 in the lock-step engine and compare (the ``dt_check`` summary object)."""
+    """Rerun at dt/2 in the lock-step engine and compare (the ``dt_check`` summary object).
+
+    With ``step: adaptive`` the rerun halves dt_max, dt_min and the tolerance."""
     import dataclasses
 
     from deltasync_ros.run.lockstep import run_lockstep
     from deltasync_ros.run.summary import compare_dt
 
     sim = scenario.simulation
-    half = dataclasses.replace(sim, dt=sim.dt / 2)
+    if sim.step == "adaptive":
+        half = dataclasses.replace(sim, dt=sim.dt / 2, dt_min=sim.dt_min / 2,
+                                   tolerance=sim.tolerance / 2)
+    else:
+        half = dataclasses.replace(sim, dt=sim.dt / 2)
     rerun = run_lockstep(dataclasses.replace(scenario, simulation=half), design,
                          t_final=summary["t_final"] if t_final is None else t_final,
                          keep_trajectory=False)
-    return compare_dt(summary, rerun.summary, dt_half=half.dt, failure=failure,
-                      half_failure=rerun.failure)
+    check = compare_dt(summary, rerun.summary, dt_half=half.dt, failure=failure,
+                       half_failure=rerun.failure)
+    if sim.step == "adaptive":
+        check.update(step="adaptive", tolerance_half=half.tolerance)
+    return check
 
 
 def run(args) -> int:
@@ -229,10 +252,18 @@ def run(args) -> int:
 
     sim = scenario.simulation
     steps = horizon_steps(sim.t_final if args.t_final is None else args.t_final, sim.dt)
-    progress = progress_for("simulate", steps, sim.dt, args.quiet,
-                            reached=args.engine == "continuous")
     if args.engine == "continuous":
+        progress = progress_for("simulate", steps, sim.dt, args.quiet, reached=True)
+    else:
+        progress = run_progress("simulate", scenario, args.t_final, args.quiet)
+    if args.engine == "continuous":
+        import dataclasses
+
         from deltasync_ros.run.continuous import run_continuous
+
+        if sim.step == "adaptive":  # no communication step: sampled on the dt_max grid
+            fixed = dataclasses.replace(sim, step="fixed", dt_min=None, tolerance=None)
+            scenario = dataclasses.replace(scenario, simulation=fixed)
 
         with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             # Ctrl-C: end after the current solver step, summarize

@@ -33,7 +33,6 @@ from deltasync_ros.kernel import (
     in_degree,
     make_kernel,
     neighbour_slots,
-    step_time,
     weighted_sum,
 )
 from deltasync_ros.ros.checks import SampleError, check_step_sample
@@ -241,7 +240,7 @@ class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
     __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "gid", "early",
-                 "intruders")
+                 "intruders", "stamps")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
         self.listeners, self.label, self.wire = list(listeners), label, wire
@@ -253,6 +252,9 @@ class _Input:
         self.gid = None
         self.early = []
         self.intruders = {}  # foreign GID -> samples dropped
+        # adaptive step: the stamps of queued samples that came before their t_k was known
+        # (checked when used), None for the checked ones; empty with a fixed step
+        self.stamps = deque()
 
 
 ANY_WRITER = b""
@@ -313,6 +315,10 @@ class AgentHost:
         sim = scenario.simulation
         self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
         self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
+        # simulation.step: adaptive: dt_k comes with w of step k; t_k = ticks[k] * tick
+        self.adaptive = sim.step == "adaptive"
+        self.tick = sim.dt_min if self.adaptive else sim.dt
+        self.ticks = [0]
         self.hello_period = min(c.hello_period for c in configs)
         self.idle_timeout = max(c.idle_timeout for c in configs)
         self.kernel = make_kernel(design, rho0=scenario.protocol.rho0)
@@ -344,9 +350,11 @@ class AgentHost:
             topics.group_labels(self.ids, topics.signal_labels(self.fields)))
         nodes_per_step = 2 * self.substeps + 1
         self.w_shape = (count, nodes_per_step, scenario.model.q)
+        step_label = [topics.STEP_LABEL] if self.adaptive else []  # dt_k, last
         self.w_wire = JointStateWire(
             topics.group_labels(self.ids, topics.disturbance_labels(nodes_per_step,
-                                                                    scenario.model.q)))
+                                                                    scenario.model.q))
+            + step_label)
         self.k = 0
         self.started = False
         self.stopped = None  # the stop message, once received
@@ -436,9 +444,13 @@ class AgentHost:
         control = node.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
         self.inbox.add(control, self._on_control, raw=False)
 
+    def step_time(self, k: int) -> float:
+        """t_k: k dt, or (adaptive) from the ticks of the dt_k received so far."""
+        return k * self.dt if not self.adaptive else self.ticks[k] * self.tick
+
     def _sample_handler(self, entry: _Input):
-        dt = self.dt
         wire = entry.wire
+        is_w = entry is getattr(self, "w_input", None)
 
         def handle(buf, info):
             gid = publisher_gid(info)
@@ -452,14 +464,25 @@ class AgentHost:
                 self._intrusion(entry, gid)
                 return
             k = entry.expected
-            values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
-            if values is None:  # a hello, or a fault: the slow path says which
-                values = self._check_sample(entry, buf)
+            if self.adaptive and k >= len(self.ticks):  # t_k not known yet: checked when used
+                stamps = []
+                values = self._check_sample(entry, buf, stamps)
                 if values is None:
                     return
+                entry.stamps.append(stamps[0])
+            else:
+                values = wire.take_step(buf, k, stamp_ns(self.step_time(k)))
+                if values is None:  # a hello, or a fault: the slow path says which
+                    values = self._check_sample(entry, buf)
+                    if values is None:
+                        return
+                if self.adaptive:
+                    entry.stamps.append(None)
             entry.expected = k + 1
             entry.hello = True
             entry.queue.append(values)
+            if is_w and self.adaptive:
+                self._next_tick(k, float(values[-1]))
 
         return handle
 
@@ -495,13 +518,27 @@ class AgentHost:
             for buf, gid in early:
                 handler(buf, {"publisher_gid": None if gid is None else {"data": gid}})
 
-    def _check_sample(self, entry: _Input, buf):
+    def _next_tick(self, k: int, dt: float) -> None:
+        """w of step k came with dt_k: t_{k+1} (dt_k = 0: sample k is the last, no step k)."""
+        if dt == 0.0 and len(self.ticks) == k + 1:
+            return
+        span = dt / self.tick
+        if not (math.isfinite(span) and span >= 1 and span == round(span)
+                and len(self.ticks) == k + 1):
+            raise AgentFault(self.ids[0], "bad_sample", f"agents {self._id_text()}: w of step "
+                             f"k={k} has dt_k = {dt!r}, not a step of the grid {self.tick:g} s")
+        self.ticks.append(self.ticks[k] + int(span))
+
+    def _check_sample(self, entry: _Input, buf, stamps=None):
         """The values of a sample that is not the expected one byte for byte, None for a hello;
-        raises AgentFault for a gap, duplicate, wrong stamp or wrong layout."""
+        raises AgentFault for a gap, duplicate, wrong stamp or wrong layout (``stamps``: the
+        stamp is returned there, not checked)."""
         me = entry.listeners[0]  # the (first hosted) agent that reads this topic
         try:
             values = check_step_sample(entry.wire, buf, entry.label, entry.expected, self.dt,
-                                       f"agent {me}")
+                                       f"agent {me}", t_k=None if not self.adaptive else
+                                       self.step_time(entry.expected) if stamps is None
+                                       else None, stamp_out=stamps)
         except SampleError as exc:
             raise AgentFault(me, exc.kind, str(exc), **exc.fields) from None
         if values is None:
@@ -578,7 +615,7 @@ class AgentHost:
     def _publish_outputs(self, k: int, outputs: dict) -> None:
         """One sample per signal with every hosted agent's value (a test fault of a hosted
         agent at step k acts on it: dropped, duplicated, or the process crashes or hangs)."""
-        stamp = stamp_ns(step_time(k, self.dt))
+        stamp = stamp_ns(self.step_time(k))
         repeat = 1
         for fault in self.faults.values():
             if fault[1] == k:
@@ -594,10 +631,19 @@ class AgentHost:
                 return False
         return True
 
-    def _sums(self, outputs: dict) -> tuple[dict, dict]:
+    def _sums(self, k: int, outputs: dict) -> tuple[dict, dict]:
         """sum_j a_ij v_j for each exchanged signal, from the neighbours' step-k samples
         gathered into the padded slots (own outputs for in-neighbours hosted here), in slot
         order; and those samples by slot (count * width, dim) for the network section's hold."""
+        if self.adaptive:  # the stamps that could not be checked on arrival
+            want = stamp_ns(self.step_time(k))
+            for entry in self.inputs.values():
+                stamp = entry.stamps.popleft()
+                if stamp is not None and stamp != want:
+                    raise AgentFault(entry.listeners[0], "bad_sample",
+                                     f"agent {entry.listeners[0]}: sample k={k} on "
+                                     f"{entry.label} stamped {stamp} ns, expected t_k = {want} "
+                                     f"ns")
         count, width = self.weights.shape
         sums, by_slot = {}, {}
         for name in self.kernel.exchanged:
@@ -626,7 +672,7 @@ class AgentHost:
             # the telemetry of t_k, once every in-neighbour's step-k sample is in
             while not self._inputs_ready():
                 last_heard = self._wait(last_heard)
-            sums, by_slot = self._sums(outputs)
+            sums, by_slot = self._sums(k, outputs)
             degree = self.degree
             if self.network is None:
                 telemetry = kernel.telemetry(self.state, degree, sums)
@@ -639,21 +685,29 @@ class AgentHost:
                 sums, degree = used.sums, used.degree
             rows = pack_telemetry(self.fields, telemetry, outputs)
             self.telemetry_pub.publish(
-                self.telemetry_wire.encode(k, stamp_ns(step_time(k, dt)), rows))
-            if k == self.steps:
+                self.telemetry_wire.encode(k, stamp_ns(self.step_time(k)), rows))
+            if not self.adaptive and k == self.steps:
                 return
             # to t_k+1 once w of step k is in
             while not w_input.queue:
                 last_heard = self._wait(last_heard)
-            w_nodes = w_input.queue.popleft().reshape(self.w_shape)
+            values = w_input.queue.popleft()
+            if self.adaptive:
+                w_input.stamps.popleft()  # w is always checked on arrival (t_k is known)
+                dt = float(values[-1])
+                if dt == 0.0:  # "no step k": sample k was the last
+                    return
+                values = values[:-1]
+            w_nodes = values.reshape(self.w_shape)
             stepped = kernel.step(self.state, degree, sums, w_nodes, dt, substeps)
             bad = kernel.divergence(stepped, self.bound)
             if bad is not None:
                 index, detail = bad
                 agent = self.ids[index]
+                t_next = self.step_time(k + 1)
                 raise AgentFault(agent, "diverged", f"agent {agent} diverged at "
-                                 f"t={step_time(k + 1, dt):.6g}: {detail}", step=k + 1,
-                                 t=step_time(k + 1, dt), detail=detail)
+                                 f"t={t_next:.6g}: {detail}", step=k + 1,
+                                 t=t_next, detail=detail)
             self.state = stepped
             k += 1
             self.k = k

@@ -21,9 +21,13 @@ class SampleError(Exception):
         self.kind, self.fields = kind, fields
 
 
-def check_step_sample(wire, buf, label: str, expected: int, dt: float, who: str):
+def check_step_sample(wire, buf, label: str, expected: int, dt: float, who: str,
+                      t_k: float | None = None, stamp_out: list | None = None):
     """The values of ``buf`` on topic ``label`` if it is the step-``expected`` sample, None for a
-    hello; raises SampleError naming ``who`` (e.g. "agent 3") otherwise."""
+    hello; raises SampleError naming ``who`` (e.g. "agent 3") otherwise.
+
+    t_k is the step's time (default k dt; a varying step gives it). With ``stamp_out`` (a list)
+    the stamp is not checked but appended to it, for a reader that learns t_k later."""
     try:
         frame, stamp, values = wire.decode(buf)
     except (WireError, ValueError, struct.error) as exc:
@@ -38,7 +42,10 @@ def check_step_sample(wire, buf, label: str, expected: int, dt: float, who: str)
         what = "gap" if k > expected else "duplicate or out-of-order sample"
         raise SampleError("sequence", f"{who}: {what} on {label}: expected step k={expected}, "
                           f"found k={k}", step=expected, found=k)
-    want = stamp_ns(step_time(k, dt))
+    if stamp_out is not None:
+        stamp_out.append(stamp)
+        return values
+    want = stamp_ns(step_time(k, dt) if t_k is None else t_k)
     if stamp != want:
         raise SampleError("bad_sample", f"{who}: sample k={k} on {label} stamped {stamp} ns, "
                           f"expected t_k = {want} ns")

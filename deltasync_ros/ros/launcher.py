@@ -634,7 +634,8 @@ class Launch:
                 elif kind == "progress":
                     progress_k = int(event["k"])
                     if self.progress is not None:
-                        self.progress(progress_k, steps, float(event["wall"]))
+                        self.progress(progress_k, int(event.get("steps", steps)),
+                                      float(event["wall"]))
                 elif kind == "result":
                     result = event
                 elif kind == "foxglove":  # the live view is up (its port, if 0 was asked)

@@ -25,7 +25,7 @@ from std_msgs.msg import String
 
 from deltasync_ros.errors import EXIT_FAILED, EXIT_INPUT, EXIT_INTERRUPTED, EXIT_OK, InputError
 from deltasync_ros.files import clean_json
-from deltasync_ros.kernel import make_kernel, step_time, step_times
+from deltasync_ros.kernel import make_kernel, node_times
 from deltasync_ros.ros.checks import SampleError, check_step_sample
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
 from deltasync_ros.ros.params import (
@@ -37,7 +37,9 @@ from deltasync_ros.ros.params import (
 )
 from deltasync_ros.ros.process import CLOCK, node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
+from deltasync_ros.run.stepping import STEP_LAG, StepClock
 from deltasync_ros.run.summary import SummaryAccumulator
+from deltasync_ros.run.wiring import Wiring
 from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 from deltasync_ros.wire.cdr import JointStateWire, WireError, stamp_ns
@@ -77,6 +79,14 @@ class SupervisorNode(Node):
         self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
         self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
+        # the run's clock: t_k and dt_k (simulation.step: adaptive chooses dt_k from the
+        # telemetry, the rule of the reference engine on the same data)
+        self.wiring = Wiring.from_graph(self.scenario.build_graph())
+        self.clock = StepClock(sim, self.kernel, self.wiring.degree, delta=self.design.delta,
+                               t_final=self.steps * sim.dt)
+        self.adaptive = self.clock.adaptive
+        if self.adaptive:
+            self.window = min(self.window, STEP_LAG)  # dt_k needs the telemetry of k - lag
         slots = 0
         if self.scenario.network is not None:
             from deltasync_ros.network import max_in_degree
@@ -91,7 +101,9 @@ class SupervisorNode(Node):
                                 for g in self.groups]
         nodes_per_step = 2 * self.substeps + 1
         w_labels = topics.disturbance_labels(nodes_per_step, self.scenario.model.q)
-        self.w_wires = [JointStateWire(topics.group_labels(g, w_labels)) for g in self.groups]
+        step_label = [topics.STEP_LABEL] if self.adaptive else []  # dt_k, last
+        self.w_wires = [JointStateWire(topics.group_labels(g, w_labels) + step_label)
+                        for g in self.groups]
         self.group_index = [np.array(g) - 1 for g in self.groups]
         self.host_agents = parse_hosts(self.hosts_text, self.N)
         self.host_of = {i: h for h, agents in self.host_agents.items() for i in agents}
@@ -179,7 +191,7 @@ class SupervisorNode(Node):
     def _telemetry_handler(self, h: int):
         group = self.groups[h]
         label = topics.group_telemetry_topic(group)
-        wire, dt, index = self.telemetry_wires[h], self.dt, self.group_index[h]
+        wire, index, clock = self.telemetry_wires[h], self.group_index[h], self.clock
         shape = (len(group), self.width)
 
         def handle(buf, info):
@@ -198,12 +210,15 @@ class SupervisorNode(Node):
                 self._intrusion(h, publisher_gid(info), expected_gid)
                 return
             k = self.tel_expected[h]
-            values = wire.take_step(buf, k, stamp_ns(step_time(k, dt)))
+            if clock.adaptive and k >= len(clock.ticks):
+                raise RunFailure(f"agent {group[0]}: sample k={k} on {label} beyond the last "
+                                 f"step planned ({len(clock.ticks) - 1})", agent=group[0])
+            values = wire.take_step(buf, k, stamp_ns(clock.t(k)))
             if values is None:
                 values = self._check_telemetry(h, buf, label)
                 if values is None:
                     return
-            if k > self.steps:
+            if not clock.adaptive and k > self.steps:
                 raise RunFailure(f"agent {group[0]}: sample k={k} on {label} beyond the last "
                                  f"step {self.steps}", agent=group[0])
             self.tel_expected[h] = k + 1
@@ -221,8 +236,9 @@ class SupervisorNode(Node):
         hello); raises RunFailure for a gap, duplicate, wrong stamp or wrong layout."""
         agent = self.groups[h][0]
         try:
-            values = check_step_sample(self.telemetry_wires[h], buf, label, self.tel_expected[h],
-                                       self.dt, f"agent {agent}")
+            k = self.tel_expected[h]
+            values = check_step_sample(self.telemetry_wires[h], buf, label, k, self.dt,
+                                       f"agent {agent}", t_k=self.clock.t(k))
         except SampleError as exc:
             kind = "sequence" if exc.kind == "sequence" else "fault"
             raise RunFailure(str(exc), kind=kind, agent=agent, **exc.fields) from None
@@ -252,7 +268,9 @@ class SupervisorNode(Node):
         k = report.get("k")
         if self.bag is not None:
             try:
-                self.bag.event(step_time(int(k or 0), self.dt), "intrusion", reason=message,
+                self.bag.event(self.clock.t(min(int(k or 0), len(self.clock.ticks) - 1))
+                               if self.adaptive else int(k or 0) * self.dt, "intrusion",
+                               reason=message,
                                **clean_json(report))
             except Exception:
                 pass
@@ -368,12 +386,23 @@ class SupervisorNode(Node):
         self.control_pub.publish(msg)
 
     def _send_w(self, k: int) -> tuple:
-        times = step_times(k, self.dt, self.substeps)
+        """w of step k at its RK4 nodes (adaptive: and dt_k last; dt = 0 after the last
+        sample K says "no step K": the run ends)."""
+        clock = self.clock
+        stamp = stamp_ns(clock.t(k))
+        if self.adaptive and clock.is_last(k):
+            for pub, wire in zip(self.w_pubs, self.w_wires, strict=True):
+                pub.publish(wire.encode(k, stamp, np.zeros(len(wire.names))))
+            return None
+        dt = clock.dt(k)
+        times = node_times(clock.t(k), dt, self.substeps)
         w_nodes = np.stack([self.disturbance.sample_all(tau) for tau in times], axis=1)
-        stamp = stamp_ns(step_time(k, self.dt))
         for pub, wire, index in zip(self.w_pubs, self.w_wires, self.group_index, strict=True):
-            pub.publish(wire.encode(k, stamp, w_nodes[index]))
-        return times, w_nodes
+            values = w_nodes[index]
+            if self.adaptive:
+                values = np.concatenate([values.ravel(), [dt]])
+            pub.publish(wire.encode(k, stamp, values))
+        return times, w_nodes, dt
 
     # -- phases ------------------------------------------------------------------------------
     def handshake(self) -> float:
@@ -409,8 +438,9 @@ class SupervisorNode(Node):
 
     def run(self) -> int:
         bag = None
-        acc = SummaryAccumulator(n_agents=self.N, protocol=self.design.kind, steps=self.steps,
-                                 dt=self.dt, d=self.design.d, delta=self.design.delta)
+        acc = SummaryAccumulator(n_agents=self.N, protocol=self.design.kind,
+                                 steps=self.clock.max_steps, dt=self.clock.tick,
+                                 d=self.design.d, delta=self.design.delta)
         last = {"k": -1, "telemetry": None}
         wall0 = [time.perf_counter()]
         status, reason, code = "ok", None, EXIT_OK
@@ -423,8 +453,11 @@ class SupervisorNode(Node):
             else:
                 rho = tel["rho"]
                 alpha = tel.get("alpha")
-            return acc.summary(rho_final=rho, alpha_final=alpha, t_final=self.steps * self.dt,
-                               wall_s=time.perf_counter() - wall0[0])
+            out = acc.summary(rho_final=rho, alpha_final=alpha, t_final=self.clock.horizon,
+                              wall_s=time.perf_counter() - wall0[0])
+            if self.adaptive:
+                out.update(self.clock.describe(), t_reached=acc.last_t)
+            return out
 
         live = None
         try:
@@ -455,7 +488,7 @@ class SupervisorNode(Node):
             if failure.kind == "input":
                 code = EXIT_INPUT
             if bag is not None:
-                bag.event(max(last["k"], 0) * self.dt, failure.kind, reason=reason,
+                bag.event(self.clock.t(max(last["k"], 0)), failure.kind, reason=reason,
                           **clean_json(failure.fields))
         except KeyboardInterrupt:
             status, reason, code = "interrupted", "interrupted (SIGINT/SIGTERM)", EXIT_INTERRUPTED
@@ -508,49 +541,68 @@ class SupervisorNode(Node):
         return live
 
     def _lockstep(self, bag, acc, last, wall0, live=None) -> None:
-        steps, window, dt = self.steps, self.window, self.dt
-        sent = {}  # k -> (times, w_nodes), until logged
-        for k in range(min(window, steps)):
-            sent[k] = self._send_w(k)
+        window, clock = self.window, self.clock
+        sent = {}  # k -> (times, w_nodes, dt), until logged
+        clock.plan(STEP_LAG - 1)  # what can be planned before any telemetry
+        next_send = 0
+
+        def send_through(k_ahead: int) -> int:
+            """Send w of every step up to k_ahead that is planned (adaptive: and the end)."""
+            nonlocal next_send
+            while next_send <= k_ahead and (next_send < clock.planned or (
+                    self.adaptive and next_send == clock.planned and clock.is_last(next_send))):
+                record = self._send_w(next_send)
+                if record is not None:
+                    sent[next_send] = record
+                next_send += 1
+            return next_send
+
+        send_through(window - 1)
         next_k = 0
         last_progress = time.monotonic()
         last_emit = 0.0
         diverged_at = None
         next_host_check = 0.0
-        while next_k <= steps:
+        finished = False
+        while not finished:
             self.inbox.poll(0.1)
             self._check_notes(next_k)
             advanced = False
-            while True:
+            while not finished:
                 slot = self.pending.get(next_k)
                 if slot is None or slot[1] < len(self.groups):
                     break
                 del self.pending[next_k]
                 telemetry, outputs = unpack_telemetry(self.fields, slot[0], self.output_names)
-                acc.update(next_k, telemetry)
-                t = step_time(next_k, dt)
+                t = clock.t(next_k)
+                acc.update(next_k, telemetry, t=t, tick=clock.tick_of(next_k))
+                if self.adaptive:
+                    clock.observe(next_k, telemetry, self.wiring.sums(outputs))
+                    clock.plan(next_k + STEP_LAG)
                 if bag is not None:
                     bag.sample(next_k, t, outputs, telemetry)
                 if live is not None:
                     live.sample(next_k, t, outputs, telemetry)
-                if next_k < steps:
-                    times, w_nodes = sent.pop(next_k)
+                finished = clock.is_last(next_k)
+                if not finished:
+                    times, w_nodes, dt = sent.pop(next_k)
                     if bag is not None:
-                        bag.disturbance(next_k, times, w_nodes)
+                        if self.adaptive:
+                            bag.disturbance(next_k, times, w_nodes, dt=dt)
+                        else:
+                            bag.disturbance(next_k, times, w_nodes)
                     if live is not None:
                         live.disturbance(next_k, times, w_nodes)
                 last["k"], last["telemetry"] = next_k, telemetry
-                ahead = next_k + window
-                if ahead < steps:
-                    sent[ahead] = self._send_w(ahead)
+                send_through(next_k + window)
                 next_k += 1
                 advanced = True
             now = time.monotonic()
             if advanced:
                 last_progress = now
-                if now - last_emit >= PROGRESS_INTERVAL_S or next_k > steps:
+                if now - last_emit >= PROGRESS_INTERVAL_S or finished:
                     last_emit = now
-                    self.emit("progress", k=next_k - 1, steps=steps,
+                    self.emit("progress", k=clock.tick_of(next_k - 1), steps=clock.final_tick,
                               wall=time.perf_counter() - wall0)
                 continue
             if bag is not None:

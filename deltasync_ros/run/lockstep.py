@@ -13,15 +13,15 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deltasync_ros.errors import DivergenceError, RunInterrupted
-from deltasync_ros.kernel import make_kernel, step_time, step_times
+from deltasync_ros.kernel import make_kernel, node_times
 from deltasync_ros.network import network_telemetry
+from deltasync_ros.run.stepping import STEP_LAG, StepClock
 from deltasync_ros.run.summary import SummaryAccumulator
 from deltasync_ros.run.wiring import Wiring
-from deltasync_ros.scenario import horizon_steps
 
-DIVERGENCE_HINT = ("the held samples at this dt may be unstable for the gains reached: try a "
-                   "smaller simulation.dt, or --engine continuous for the continuous-time "
-                   "reference")
+DIVERGENCE_HINT = ("the held samples at this dt may be unstable for the gains reached: try "
+                   "simulation.step: adaptive (dt_k follows the gains) or a smaller "
+                   "simulation.dt, or --engine continuous for the continuous-time reference")
 
 
 @dataclass
@@ -90,22 +90,25 @@ class RunSetup:
     kernel: object
     state0: object
     accumulator: SummaryAccumulator
+    clock: StepClock
     network: object = None  # deltasync_ros.network.NetworkHold of all N agents, or None
 
     @classmethod
     def build(cls, scenario, design, t_final: float | None) -> RunSetup:
         """The run of ``scenario``; t_final (or simulation.t_final) rounded to whole steps."""
         sim = scenario.simulation
-        horizon = sim.t_final if t_final is None else float(t_final)
-        steps = horizon_steps(horizon, sim.dt)
         kernel = make_kernel(design, rho0=scenario.protocol.rho0)
-        accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
-                                         steps=steps, dt=sim.dt, d=design.d, delta=design.delta)
         wiring = Wiring.from_graph(scenario.build_graph())
+        clock = StepClock(sim, kernel, wiring.degree, delta=design.delta, t_final=t_final)
+        steps = clock.max_steps
+        accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
+                                         steps=steps, dt=clock.tick, d=design.d,
+                                         delta=design.delta)
         network = None if scenario.network is None else wiring.network_hold(
             scenario.network, kernel.dims, sim.dt, steps)
-        return cls(sim, sim.dt, steps, steps * sim.dt, wiring, scenario.build_disturbance(),
-                   kernel, kernel.initial_state(scenario.initial_states()), accumulator, network)
+        return cls(sim, clock.tick, steps, clock.horizon, wiring, scenario.build_disturbance(),
+                   kernel, kernel.initial_state(scenario.initial_states()), accumulator, clock,
+                   network)
 
 
 def run_lockstep(
@@ -144,7 +147,7 @@ def run_lockstep(
         (DivergenceError) or the run was interrupted (RunInterrupted).
     """
     run = RunSetup.build(scenario, design, t_final)
-    sim, dt, substeps, steps, horizon = run.sim, run.dt, run.sim.substeps, run.steps, run.horizon
+    sim, substeps, horizon, clock = run.sim, run.sim.substeps, run.horizon, run.clock
     wiring, disturbance, kernel, state, acc = (run.wiring, run.disturbance, run.kernel,
                                                run.state0, run.accumulator)
     network = run.network
@@ -153,16 +156,19 @@ def run_lockstep(
     start = time.perf_counter()
     failure = None
     k = 0
+    clock.plan(STEP_LAG - 1)  # what the supervisor sends before any telemetry
     while True:
-        t = step_time(k, dt)
+        t = clock.t(k)
+        last = clock.is_last(k)
         outputs = kernel.outputs(state)
         sums = wiring.sums(outputs)
         degree = wiring.degree
         if network is not None:  # the protocol gets the held samples (deltasync_ros.network)
             used = network.step(k, outputs, wiring.index)
             degree, sums, true_sums = used.degree, used.sums, sums
-        if k < steps:
-            times = step_times(k, dt, substeps)
+        if not last:
+            dt = clock.dt(k)
+            times = node_times(t, dt, substeps)
             w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
             # telemetry at t_k and the step share their first RK4 stage (same bits as
             # kernel.telemetry followed by kernel.step, which the agent node may call)
@@ -172,30 +178,39 @@ def run_lockstep(
         if network is not None:  # logged and judged: the true zeta_i(t_k), plus what was used
             telemetry = network_telemetry(kernel, state, wiring.degree, true_sums, telemetry,
                                           used)
-        acc.update(k, telemetry)
+        acc.update(k, telemetry, t=t, tick=clock.tick_of(k))
+        clock.observe(k, telemetry, sums)
+        clock.plan(k + STEP_LAG)
         if trajectory is not None:
             trajectory.add(t, outputs, telemetry)
         if sink is not None:
             sink.sample(k, t, outputs, telemetry)
-        if k == steps:
+        if last:
             break
         if sink is not None:
-            sink.disturbance(k, times, w_nodes)
+            if clock.adaptive:
+                sink.disturbance(k, times, w_nodes, dt=dt)
+            else:
+                sink.disturbance(k, times, w_nodes)
         bad = kernel.divergence(stepped, sim.divergence_bound)
         if bad is not None:
             # the diverged state is neither logged nor summarized: the run ends at t_k
             agent, detail = bad
-            failure = DivergenceError(agent + 1, step_time(k + 1, dt), detail, DIVERGENCE_HINT)
+            failure = DivergenceError(agent + 1, clock.t(k + 1), detail, DIVERGENCE_HINT)
             break
         if interrupt is not None and interrupt.is_set():
             # like a divergence: the run ends at t_k, the last sample taken
-            failure = RunInterrupted(f"at t = {t:.6g} s (step {k} of {steps})")
+            where = (f"step {k}, t_final {horizon:g} s" if clock.adaptive else
+                     f"step {k} of {run.steps}")
+            failure = RunInterrupted(f"at t = {t:.6g} s ({where})")
             break
         state = stepped
         k += 1
-        ticker(k, steps, time.perf_counter() - start)
+        ticker(clock.tick_of(k), clock.final_tick, time.perf_counter() - start)
     wall = time.perf_counter() - start
     summary = acc.summary(
         rho_final=kernel.rho(state), alpha_final=kernel.alpha(state), t_final=horizon, wall_s=wall
     )
+    if clock.adaptive:
+        summary.update(clock.describe(), t_reached=acc.last_t)
     return RunResult(summary, trajectory, state, failure)

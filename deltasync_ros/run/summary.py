@@ -15,7 +15,10 @@ GAINS_SETTLED_FRACTION = 0.01  # gains_settled: no gain moved more than 1 % over
 
 
 def tail_start_index(steps: int) -> int:
-    """First sample index k with t_k in the last 20 % of the horizon (t_k >= 0.8 t_final)."""
+    """First sample index k with t_k in the last 20 % of the horizon (t_k >= 0.8 t_final).
+
+    With a varying step (``run.stepping``) the same rule on the time grid: ``steps`` is the
+    horizon in ticks and the tail holds the samples at tick >= tail_start_index(ticks)."""
     return int(math.ceil((1.0 - TAIL_FRACTION) * steps - 1e-9))
 
 
@@ -25,7 +28,8 @@ def _number(value):
 
 
 class SummaryAccumulator:
-    """Streaming δ verdict over samples k = 0..steps (t_k = k dt).
+    """Streaming δ verdict over samples k = 0..steps (t_k = k dt; with a varying step, fed
+    each sample's time t_k and its tick, t_k = tick dt, and ``steps`` is the horizon in ticks).
 
     Definition 1 (noncollaborative): ||zeta_i|| <= delta. Definition 2 (collaborative): also
     ||C zeta~_i|| <= delta. ``coherent_after`` is the earliest sample time after which every
@@ -48,23 +52,29 @@ class SummaryAccumulator:
         self.max_zeta_tail = 0.0
         self.max_czeta_tail = 0.0
         self.last_violation = None
+        self.after_violation = None  # t of the first sample after the last violation
+        self.last_t = None
         self.samples = 0
         self.tail_samples = 0
         self.last_k = -1
         self.gain_range = {}  # gain name -> (min over the tail, max over the tail, last), (k,)
         self.network = None  # with a network section: [samples, lost, max age, max used tail]
 
-    def update(self, k: int, telemetry: dict) -> None:
-        """Add sample k, given the telemetry of all N agents at t_k."""
+    def update(self, k: int, telemetry: dict, t: float | None = None,
+               tick: int | None = None) -> None:
+        """Add sample k, given the telemetry of all N agents at t_k (default t_k = k dt; with a
+        varying step its time and tick)."""
+        t = k * self.dt if t is None else t
+        tick = k if tick is None else tick
         zeta = np.asarray(telemetry["zeta_norm"])
         worst = float(np.max(zeta))
         violated = worst > self.delta
         if self.protocol == "collaborative":
             czeta = float(np.max(telemetry["czeta_tilde_norm"]))
             violated = violated or czeta > self.delta
-            if k >= self.tail_start:
+            if tick >= self.tail_start:
                 self.max_czeta_tail = max(self.max_czeta_tail, czeta)
-        if k >= self.tail_start:
+        if tick >= self.tail_start:
             self.max_zeta_tail = max(self.max_zeta_tail, worst)
             self.tail_samples += 1
             for name in ("rho", "alpha"):
@@ -77,8 +87,12 @@ class SummaryAccumulator:
             self._network(k, telemetry)
         if violated:
             self.last_violation = k
+            self.after_violation = None
+        elif self.last_violation is not None and self.after_violation is None:
+            self.after_violation = t
         self.samples += 1
         self.last_k = k
+        self.last_t = t
 
     def _network(self, k: int, telemetry: dict) -> None:
         lost = np.asarray(telemetry["lost"], float)
@@ -111,7 +125,7 @@ class SummaryAccumulator:
         elif self.last_violation >= self.last_k:
             coherent_after = None
         else:
-            coherent_after = (self.last_violation + 1) * self.dt
+            coherent_after = self.after_violation
         has_tail = self.tail_samples > 0  # a run that stopped early has no tail to judge
         tail_ok = has_tail and self.max_zeta_tail <= self.delta
         if self.protocol == "collaborative":

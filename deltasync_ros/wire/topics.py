@@ -69,6 +69,10 @@ EVENTS_TOPIC = "/deltasync/events"  # std_msgs/msg/String (JSON): faults, intrus
 # MCAP metadata and attachments (rosbags-convert), and a bag replayed with ros2 bag play
 RECORDED_SCENARIO_TOPIC = "/deltasync/scenario"  # std_msgs/msg/String: scenario.yaml
 RECORDED_DESIGN_TOPIC = "/deltasync/design"  # std_msgs/msg/String: design.json
+# simulation.step: adaptive: dt_k of every step k (stamped t_k, MCAP sequence k)
+RECORDED_STEP_TOPIC = "/deltasync/step"  # std_msgs/msg/Float64
+# the label of dt_k, last in every w sample of an adaptive run (after the RK4 nodes' values)
+STEP_LABEL = "dt"
 
 
 def component_labels(prefix: str, size: int) -> list:

@@ -64,6 +64,7 @@ def test_check_dt_on_a_converged_run_and_on_one_that_is_not(tmp_path):
     assert coarse.returncode == 0, coarse.stderr
     line = [t for t in coarse.stdout.splitlines() if "dt check" in t][0]
     assert "not dt-converged" in line and "halve simulation.dt" in line, line
+    assert "step: adaptive" in line, line
 
 
 def test_compare_dt_needs_the_verdict_and_every_gain():
