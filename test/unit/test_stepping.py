@@ -181,3 +181,11 @@ def test_tail_window_and_coherent_after_use_the_step_times():
     s = acc.summary(rho_final=[1.0], alpha_final=None, t_final=1.0, wall_s=1.0)
     assert s["max_zeta_tail"] == 3.0  # tick 80 is in the tail
     assert s["coherent_after"] == 0.96 and not s["coherent"]
+
+
+def test_a_network_section_is_refused_with_an_adaptive_step():
+    data = yaml.safe_load(adaptive_text())
+    data["network"] = {"delay": 0.02}
+    with pytest.raises(ScenarioError, match="network: not available with simulation.step: "
+                                            "adaptive"):
+        loads_scenario(yaml.safe_dump(data))
