@@ -2,7 +2,9 @@
 
 The single step function of the project, called by the agent nodes and by the reference engine;
 batch-exact (``linalg``), so both give the same bits. Neighbour samples are held at t_k within a
-step, RK4 with ``substeps`` sub-steps for the rest (docs/architecture.md, the lock-step contract).
+step (``hold`` zero), or extrapolated linearly from their exchanged derivatives (``hold``
+first), RK4 with ``substeps`` sub-steps for the rest (docs/architecture.md, the lock-step
+contract).
 """
 
 from __future__ import annotations
@@ -79,40 +81,59 @@ class AgentState:
         return self.Z.shape[1]
 
 
+HOLDS = ("zero", "first")
+
+
 def _rk4(rhs, Z: np.ndarray, w_nodes: np.ndarray, dt: float, substeps: int,
          first=None) -> np.ndarray:
     """Classical RK4 with ``substeps`` sub-steps; w_nodes is (2 substeps + 1, q, k).
 
-    ``first``, when given, is rhs(Z, w_nodes[0]) already evaluated (by ``advance``).
+    ``rhs(Z, w, tau)`` gets the node's offset tau = j dt / (2 substeps) into the step (node j,
+    as ``step_times``). ``first``, when given, is rhs(Z, w_nodes[0], 0) already evaluated (by
+    ``advance``).
     """
     h = dt / substeps
     half, sixth = 0.5 * h, h / 6.0
     for j in range(substeps):
-        k1 = first if (j == 0 and first is not None) else rhs(Z, w_nodes[2 * j])
-        k2 = rhs(Z + half * k1, w_nodes[2 * j + 1])
-        k3 = rhs(Z + half * k2, w_nodes[2 * j + 1])
-        k4 = rhs(Z + h * k3, w_nodes[2 * j + 2])
+        k1 = first if (j == 0 and first is not None) else rhs(Z, w_nodes[2 * j], 2 * j * half)
+        k2 = rhs(Z + half * k1, w_nodes[2 * j + 1], (2 * j + 1) * half)
+        k3 = rhs(Z + half * k2, w_nodes[2 * j + 1], (2 * j + 1) * half)
+        k4 = rhs(Z + h * k3, w_nodes[2 * j + 2], (2 * j + 2) * half)
         Z = Z + sixth * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
     return Z
 
 
 class _Field:
-    """The right-hand side within one step: ``signals(Z)`` (the linear maps, shared with the
-    telemetry) and ``rates(Z, w, signals)``; ``rhs(Z, w)`` composes them."""
+    """The right-hand side within one step: ``signals(Z, tau)`` (the linear maps, shared with
+    the telemetry; tau is the offset into the step at which the neighbour sums are taken) and
+    ``rates(Z, w, signals)``; ``rhs(Z, w, tau)`` composes them."""
 
     def __init__(self, signals, rates):
         self.signals, self.rates = signals, rates
 
-    def rhs(self, Z, w):
-        return self.rates(Z, w, self.signals(Z))
+    def rhs(self, Z, w, tau=0.0):
+        return self.rates(Z, w, self.signals(Z, tau))
+
+
+def _held(value, slope, tau):
+    """A neighbour term within the step: held (``slope`` None or tau = 0), or extrapolated
+    linearly, value + tau slope (hold first)."""
+    return value if slope is None or tau == 0.0 else value + tau * slope
+
+
+def _sums_T(sums: dict, name: str):
+    return np.ascontiguousarray(np.asarray(sums[name], float).T)
 
 
 class _KernelBase:
     kind = ""
     exchanged = ("y",)
 
-    def __init__(self, model):
+    def __init__(self, model, hold: str = "zero"):
+        if hold not in HOLDS:
+            raise ValueError(f"hold: expected one of {', '.join(HOLDS)}, found {hold!r}")
         self.model = model
+        self.hold = hold
         self.n, self.m, self.p, self.q = model.n, model.m, model.p, model.q
         self.out_C = LinearMap(model.C)
         self.dims = {"y": model.p}
@@ -125,10 +146,56 @@ class _KernelBase:
         """What the agent publishes at t_k: y_i = C x_i (agent-major, (k, p))."""
         return {"y": self.out_C(state.Z[: self.n]).T.copy()}
 
+    def output_rates(self, state: AgentState) -> dict:
+        """The time derivatives of ``outputs`` at t_k that hold first publishes with them.
+
+        y_i' = C x_i' and (collaborative) x_hat_i', from the agent's own right-hand side at
+        t_k = t_k-1 + dt: the field of the step that ended there (its neighbour terms
+        extrapolated to t_k, its w_i(t_k) the last RK4 node), evaluated by ``step`` at the new
+        state. Zero before the first step (nothing is known of the neighbours at t_0 yet).
+        """
+        rates = state.extra.get("rates")
+        if rates is not None:
+            return {name: value.copy() for name, value in rates.items()}
+        return {name: np.zeros((state.k, self.dims[name])) for name in self.exchanged}
+
+    def _check_rates(self, rate_sums):
+        if (rate_sums is None) != (self.hold == "zero"):
+            raise ValueError("rate_sums: expected the neighbour sums of the output rates with "
+                             "hold first, and none with hold zero")
+
+    def _ended(self, state: AgentState, field, Z: np.ndarray, w, dt: float,
+               rebuild) -> AgentState:
+        """The stepped state; with hold first it carries its output rates at t_k+1.
+
+        They come from the step's field at tau = dt (the neighbour terms extrapolated to
+        t_k+1) with w_i(t_k+1), and with the gains refreshed at t_k+1 (``prepare``):
+        ``rebuild(new_state)`` is the field again when the refresh changed them."""
+        if self.hold == "zero":
+            return AgentState(Z, state.extra)
+        new = self.prepare(AgentState(Z, self._base_extra(state.extra)))
+        if new.extra is not state.extra:
+            field = rebuild(new)
+        dZ = field.rhs(Z, w[-1], dt)
+        return AgentState(Z, {**new.extra, **self._own_rates(new, dZ),
+                              "rates": self._rates_of(dZ)})
+
+    def _base_extra(self, extra: dict) -> dict:
+        return extra
+
+    def _own_rates(self, state: AgentState, dZ: np.ndarray) -> dict:
+        """Hold first: the rates of the agent's own held quantities at t_k+1 (none here)."""
+        return {}
+
+    def _rates_of(self, dZ: np.ndarray) -> dict:
+        return {"y": self.out_C(dZ[: self.n]).T.copy()}
+
     def step(
-        self, state: AgentState, degree, sums: dict, w_nodes, dt: float, substeps: int
+        self, state: AgentState, degree, sums: dict, w_nodes, dt: float, substeps: int,
+        rate_sums: dict | None = None,
     ) -> AgentState:
-        """Advance the batch from t_k to t_k+1 with the neighbour sums of t_k held.
+        """Advance the batch from t_k to t_k+1 with the neighbour sums of t_k held (hold zero)
+        or extrapolated linearly, sum_j a_ij (y_j + tau y_j') (hold first).
 
         Parameters
         ----------
@@ -139,25 +206,34 @@ class _KernelBase:
             sum_j a_ij y_j(t_k) (k, p), and sum_j a_ij x_hat_j(t_k) (k, n) when collaborative.
         w_nodes : ndarray (k, 2 substeps + 1, q)
             w_i at ``step_times(k, dt, substeps)``.
+        rate_sums : dict, hold first only
+            The same sums of the neighbours' ``output_rates`` at t_k.
         """
+        self._check_rates(rate_sums)
         state = self.prepare(state)
-        field = self._field(state, np.asarray(degree, float), sums)
-        return AgentState(_rk4(field.rhs, state.Z, self._w(w_nodes), dt, substeps), state.extra)
+        degree = np.asarray(degree, float)
+        field = self._field(state, degree, sums, rate_sums)
+        w = self._w(w_nodes)
+        return self._ended(state, field, _rk4(field.rhs, state.Z, w, dt, substeps), w, dt,
+                           lambda new: self._field(new, degree, sums, rate_sums))
 
     def advance(self, state: AgentState, degree, sums: dict, w_nodes, dt: float,
-                substeps: int):
+                substeps: int, rate_sums: dict | None = None):
         """``(telemetry(state, ...), step(state, ...))`` in one go, bit for bit the same.
 
         The telemetry at t_k and the first RK4 stage share their linear maps, which saves the
         engine a fifth of its work per step.
         """
+        self._check_rates(rate_sums)
         state = self.prepare(state)
-        field = self._field(state, np.asarray(degree, float), sums)
+        degree = np.asarray(degree, float)
+        field = self._field(state, degree, sums, rate_sums)
         w = self._w(w_nodes)
         signals = field.signals(state.Z)
         first = field.rates(state.Z, w[0], signals)
         stepped = _rk4(field.rhs, state.Z, w, dt, substeps, first=first)
-        return self._telemetry(state, signals), AgentState(stepped, state.extra)
+        return self._telemetry(state, signals), self._ended(
+            state, field, stepped, w, dt, lambda new: self._field(new, degree, sums, rate_sums))
 
     def telemetry(self, state: AgentState, degree, sums: dict) -> dict:
         """Signals logged at t_k, agent-major (see the subclasses for the keys)."""
@@ -208,8 +284,8 @@ class NoncollaborativeKernel(_KernelBase):
 
     kind = "noncollaborative"
 
-    def __init__(self, design, rho0: float = 0.0):
-        super().__init__(design.model)
+    def __init__(self, design, rho0: float = 0.0, hold: str = "zero"):
+        super().__init__(design.model, hold)
         self.design = design
         n, m, p = self.n, self.m, self.p
         n1, p1 = design.n1, design.p1
@@ -249,14 +325,15 @@ class NoncollaborativeKernel(_KernelBase):
         Z = np.vstack([x0.T, np.zeros((self.n1, k)), np.full((1, k), self.rho0)])
         return AgentState(np.ascontiguousarray(Z))
 
-    def _field(self, state, degree, sums) -> _Field:
+    def _field(self, state, degree, sums, rate_sums=None) -> _Field:
         n, n1 = self.n, self.n1
-        held = self.Wc(np.ascontiguousarray(np.asarray(sums["y"], float).T))  # once a step
+        held = self.Wc(_sums_T(sums, "y"))  # once a step
+        slope = None if rate_sums is None else self.Wc(_sums_T(rate_sums, "y"))
         rows, W, AB, d = self.rows, self.W, self.AB, self.d
 
-        def signals(Z):
+        def signals(Z, tau=0.0):
             V = np.concatenate([degree * Z[:n], Z[n : n + n1]])
-            L = W(V) - held
+            L = W(V) - _held(held, slope, tau)
             level = colsum(L[rows["xi_hat"]] * L[rows["Pxi"]])  # xi_hat^T P xi_hat
             return L, level
 
@@ -289,8 +366,8 @@ class CollaborativeKernel(_KernelBase):
     kind = "collaborative"
     exchanged = ("y", "xhat")
 
-    def __init__(self, design):
-        super().__init__(design.model)
+    def __init__(self, design, hold: str = "zero"):
+        super().__init__(design.model, hold)
         self.design = design
         model = design.model
         n, p = self.n, self.p
@@ -349,6 +426,31 @@ class CollaborativeKernel(_KernelBase):
     def alpha(self, state: AgentState) -> np.ndarray:
         return state.Z[self.alpha_row].copy()
 
+    def _rates_of(self, dZ: np.ndarray) -> dict:
+        out = super()._rates_of(dZ)
+        out["xhat"] = dZ[self.layout["xhat"]].T.copy()
+        return out
+
+    def _base_extra(self, extra: dict) -> dict:
+        return {name: value for name, value in extra.items() if name != "K_rate"}
+
+    def _own_rates(self, state: AgentState, dZ: np.ndarray) -> dict:
+        """Hold first: K_i' = alpha_i' B^T (P_alpha + alpha dP_alpha/dalpha) at t_k+1, so that
+        the gain is extrapolated over the step like the neighbours' samples (held, the gain
+        alone would leave the scheme first order while alpha_i moves). Differentiating (are)
+        in alpha: F^T P' + P' F = P B B^T P, F = A_eps - alpha B B^T P_alpha, one batched
+        Lyapunov solve for the agents whose alpha_i moves (exact per agent, as ``refine``)."""
+        alpha, alpha_dot = state.Z[self.alpha_row], dZ[self.alpha_row]
+        K_rate = np.zeros_like(state.extra["K"])
+        moving = np.flatnonzero((alpha_dot != 0.0) & (alpha > 0))
+        if moving.size:
+            P = state.extra["P"][moving]
+            a3 = alpha[moving][:, None, None]
+            dP = self.solver.d_alpha(alpha[moving], P)
+            rate = alpha_dot[moving][:, None, None] * batch_matmul(self.Bt, P + a3 * dP)
+            K_rate[:, :, moving] = np.transpose(rate, (1, 2, 0))
+        return {"K_rate": K_rate}
+
     def outputs(self, state: AgentState) -> dict:
         """What the agent publishes at t_k: y_i = C x_i and x_hat_i (agent-major)."""
         out = super().outputs(state)
@@ -396,25 +498,29 @@ class CollaborativeKernel(_KernelBase):
         extra["P"], extra["K"] = P, np.transpose(K, (1, 2, 0)).copy()
         return AgentState(state.Z, extra)
 
-    def _field(self, state, degree, sums) -> _Field:
+    def _field(self, state, degree, sums, rate_sums=None) -> _Field:
         n = self.n
-        s_y = np.ascontiguousarray(np.asarray(sums["y"], float).T)
-        s_x = np.ascontiguousarray(np.asarray(sums["xhat"], float).T)
+        s_y, s_x = _sums_T(sums, "y"), _sums_T(sums, "xhat")
         held_e = self.E_held(np.concatenate([s_y, s_x]))  # once a step
-        K = state.extra["K"]  # (m, n, k), held within the step
+        slope_e = slope_x = None
+        if rate_sums is not None:  # hold first: the same maps of the rates' sums
+            slope_x = _sums_T(rate_sums, "xhat")
+            slope_e = self.E_held(np.concatenate([_sums_T(rate_sums, "y"), slope_x]))
+        K = state.extra["K"]  # (m, n, k), held within the step (hold first: extrapolated)
+        K_rate = state.extra.get("K_rate") if rate_sums is not None else None
         p, d = self.p, self.d
         E_map, QCt, A_map, B_map, AE = self.E_map, self.QCt, self.A_map, self.B_map, self.AE
 
-        def signals(Z):
+        def signals(Z, tau=0.0):
             xhat_s = degree * Z[n : 2 * n]
-            L = E_map(np.concatenate([degree * Z[:n], xhat_s])) - held_e
-            return L, xhat_s
+            L = E_map(np.concatenate([degree * Z[:n], xhat_s])) - _held(held_e, slope_e, tau)
+            return L, xhat_s, _held(s_x, slope_x, tau), _held(K, K_rate, tau)
 
         def rates(Z, w, sig):
-            L, xhat_s = sig
+            L, xhat_s, s_x_tau, K = sig
             x, xhat = Z[:n], Z[n : 2 * n]
             c_zeta_tilde, e_tilde = L[p : 2 * p], L[2 * p :]
-            v = xhat + (xhat_s - s_x)  # x_hat_i + zeta~_i
+            v = xhat + (xhat_s - s_x_tau)  # x_hat_i + zeta~_i
             u = K[:, 0] * v[0]  # K_i v_i, summed over the state components in order
             for j in range(1, n):
                 u = u + K[:, j] * v[j]
@@ -433,7 +539,7 @@ class CollaborativeKernel(_KernelBase):
     def _telemetry(self, state: AgentState, signals) -> dict:
         """Logged at t_k: zeta_i, ||zeta_i||, ||C zeta~_i||, ||e~_i||, rho_i, alpha_i, and the
         precompensator state x_p,i of Theorem 2a when there is one."""
-        L, _ = signals
+        L = signals[0]
         p = self.p
         zeta = L[:p]
         out = {"zeta": zeta.T.copy(), "zeta_norm": colnorm(zeta),
@@ -444,8 +550,8 @@ class CollaborativeKernel(_KernelBase):
         return out
 
 
-def make_kernel(design, rho0: float = 0.0):
-    """The kernel for a synthesized design (either protocol)."""
+def make_kernel(design, rho0: float = 0.0, hold: str = "zero"):
+    """The kernel for a synthesized design (either protocol), with ``simulation.hold``."""
     if design.kind == "noncollaborative":
-        return NoncollaborativeKernel(design, rho0=rho0)
-    return CollaborativeKernel(design)
+        return NoncollaborativeKernel(design, rho0=rho0, hold=hold)
+    return CollaborativeKernel(design, hold=hold)

@@ -55,10 +55,12 @@ DISTURBANCE_KEYS = {
     "random": ("kind", "amplitude", "bandwidth", "seed"),
     "table": ("kind", "file"),
 }
-SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound")
+SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound", "hold")
 SIMULATION_DEFAULTS = MappingProxyType(
-    {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8}
+    {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8,
+     "hold": "zero"}
 )
+HOLDS = ("zero", "first")  # simulation.hold: the neighbour samples within a step (kernel)
 
 
 def horizon_steps(t_final: float, dt: float) -> int:
@@ -230,6 +232,7 @@ class SimulationSpec:
     substeps: int
     divergence_bound: float
     x0: np.ndarray | None = None
+    hold: str = "zero"  # "zero": samples held over the step; "first": extrapolated linearly
 
     @property
     def steps(self) -> int:
@@ -505,7 +508,10 @@ def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
     x0 = None
     if "x0" in section:
         x0 = matrix(section["x0"], "simulation.x0", (n_agents, n))
-    return SimulationSpec(t_final, dt, seed, substeps, bound, x0)
+    hold = values["hold"]
+    if not isinstance(hold, str) or hold not in HOLDS:
+        raise _fail("simulation.hold", f"one of {', '.join(HOLDS)}", hold)
+    return SimulationSpec(t_final, dt, seed, substeps, bound, x0, hold)
 
 
 def parse_scenario(

@@ -108,6 +108,14 @@ class PAlphaSolver:
             raise ValueError(f"P_alpha needs alpha > 0, found {alpha!r}")
         return care(self.A_eps, np.sqrt(alpha) * self.B, self.CtC)
 
+    def d_alpha(self, alpha: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """dP_alpha/dalpha for a batch (k,), (k, n, n) at the P_alpha of each alpha: (are)
+        differentiated in alpha, F^T P' + P' F = P B B^T P with F = A_eps - alpha B B^T P
+        Hurwitz. Exact per agent whatever the batch, as ``refine``."""
+        a3 = np.asarray(alpha, float)[:, None, None]
+        gain = batch_matmul(self.BBt, P)  # B B^T P
+        return _lyapunov_batch(self.A_eps[None] - a3 * gain, -batch_matmul(P, gain))
+
     def refine(self, alpha: np.ndarray, P_start: np.ndarray) -> np.ndarray:
         """Newton-Kleinman for a batch: alpha shape (k,), P_start shape (k, n, n).
 

@@ -315,7 +315,9 @@ class AgentHost:
         self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
         self.hello_period = min(c.hello_period for c in configs)
         self.idle_timeout = max(c.idle_timeout for c in configs)
-        self.kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+        self.kernel = make_kernel(design, rho0=scenario.protocol.rho0, hold=sim.hold)
+        # hold first: every exchanged sample carries its derivative in JointState.velocity
+        self.first_hold = sim.hold == "first"
         # only the hosted agents' rows of x(0) are used
         self.state = self.kernel.initial_state(scenario.initial_states()[np.array(self.ids) - 1])
         count = len(configs)
@@ -338,8 +340,8 @@ class AgentHost:
         self.fields = telemetry_fields(self.kernel,
                                        0 if self.network is None else self.network.slots)
         self.wires = {name: JointStateWire(topics.group_labels(
-            self.ids, topics.component_labels(name, self.kernel.dims[name])))
-            for name in self.kernel.exchanged}
+            self.ids, topics.component_labels(name, self.kernel.dims[name])),
+            velocity=self.first_hold) for name in self.kernel.exchanged}
         self.telemetry_wire = JointStateWire(
             topics.group_labels(self.ids, topics.signal_labels(self.fields)))
         nodes_per_step = 2 * self.substeps + 1
@@ -583,8 +585,10 @@ class AgentHost:
         for fault in self.faults.values():
             if fault[1] == k:
                 repeat = copies_to_publish(fault, k)
+        rates = self.kernel.output_rates(self.state) if self.first_hold else None
         for name, pub in self.out_pubs.items():
-            data = self.wires[name].encode(k, stamp, outputs[name])
+            data = self.wires[name].encode(k, stamp, outputs[name],
+                                           None if rates is None else rates[name])
             for _ in range(repeat):
                 pub.publish(data)
 
@@ -594,16 +598,17 @@ class AgentHost:
                 return False
         return True
 
-    def _sums(self, outputs: dict) -> tuple[dict, dict]:
+    def _sums(self, outputs: dict) -> tuple[dict, dict, dict | None]:
         """sum_j a_ij v_j for each exchanged signal, from the neighbours' step-k samples
         gathered into the padded slots (own outputs for in-neighbours hosted here), in slot
-        order; and those samples by slot (count * width, dim) for the network section's hold."""
+        order; those samples by slot (count * width, dim) for the network section's hold; and
+        (hold first) the same sums of their derivatives (the velocities after the positions)."""
         count, width = self.weights.shape
-        sums, by_slot = {}, {}
+        sums, by_slot, rate_sums = {}, {}, ({} if self.first_hold else None)
         for name in self.kernel.exchanged:
             dim = self.kernel.dims[name]
             blocks = [np.asarray(outputs[name]).reshape(len(self.ids), dim)]
-            blocks += [self.inputs[(name, g)].queue[0].reshape(len(g), dim)
+            blocks += [self.inputs[(name, g)].queue[0][: len(g) * dim].reshape(len(g), dim)
                        for g in self.remote_groups]
             table = np.concatenate(blocks) if len(blocks) > 1 else blocks[0]
             samples = table[self.gather]
@@ -611,9 +616,17 @@ class AgentHost:
                 samples[~self.mask] = 0.0
             sums[name] = weighted_sum(self.weights, samples, self.mask)
             by_slot[name] = samples.reshape(count * width, -1)
+            if self.first_hold:
+                own = self.kernel.output_rates(self.state)[name].reshape(len(self.ids), dim)
+                blocks = [own] + [self.inputs[(name, g)].queue[0][len(g) * dim :]
+                                  .reshape(len(g), dim) for g in self.remote_groups]
+                rates = (np.concatenate(blocks) if len(blocks) > 1 else blocks[0])[self.gather]
+                if self.padded:
+                    rates[~self.mask] = 0.0
+                rate_sums[name] = weighted_sum(self.weights, rates, self.mask)
         for entry in self.inputs.values():
             entry.queue.popleft()
-        return sums, by_slot
+        return sums, by_slot, rate_sums
 
     def run_steps(self) -> None:
         kernel, dt, substeps = self.kernel, self.dt, self.substeps
@@ -626,7 +639,7 @@ class AgentHost:
             # the telemetry of t_k, once every in-neighbour's step-k sample is in
             while not self._inputs_ready():
                 last_heard = self._wait(last_heard)
-            sums, by_slot = self._sums(outputs)
+            sums, by_slot, rate_sums = self._sums(outputs)
             degree = self.degree
             if self.network is None:
                 telemetry = kernel.telemetry(self.state, degree, sums)
@@ -646,7 +659,7 @@ class AgentHost:
             while not w_input.queue:
                 last_heard = self._wait(last_heard)
             w_nodes = w_input.queue.popleft().reshape(self.w_shape)
-            stepped = kernel.step(self.state, degree, sums, w_nodes, dt, substeps)
+            stepped = kernel.step(self.state, degree, sums, w_nodes, dt, substeps, rate_sums)
             bad = kernel.divergence(stepped, self.bound)
             if bad is not None:
                 index, detail = bad

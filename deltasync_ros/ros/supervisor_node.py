@@ -76,7 +76,7 @@ class SupervisorNode(Node):
         self.dt, self.substeps = sim.dt, sim.substeps
         self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
-        self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
+        self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0, hold=sim.hold)
         slots = 0
         if self.scenario.network is not None:
             from deltasync_ros.network import max_in_degree

@@ -98,7 +98,7 @@ class RunSetup:
         sim = scenario.simulation
         horizon = sim.t_final if t_final is None else float(t_final)
         steps = horizon_steps(horizon, sim.dt)
-        kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+        kernel = make_kernel(design, rho0=scenario.protocol.rho0, hold=sim.hold)
         accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
                                          steps=steps, dt=sim.dt, d=design.d, delta=design.delta)
         wiring = Wiring.from_graph(scenario.build_graph())
@@ -164,9 +164,12 @@ def run_lockstep(
         if k < steps:
             times = step_times(k, dt, substeps)
             w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
+            # hold first: the sums of the neighbours' published derivatives too
+            rate_sums = None if sim.hold == "zero" else wiring.sums(kernel.output_rates(state))
             # telemetry at t_k and the step share their first RK4 stage (same bits as
             # kernel.telemetry followed by kernel.step, which the agent node may call)
-            telemetry, stepped = kernel.advance(state, degree, sums, w_nodes, dt, substeps)
+            telemetry, stepped = kernel.advance(state, degree, sums, w_nodes, dt, substeps,
+                                                rate_sums)
         else:
             telemetry = kernel.telemetry(state, degree, sums)
         if network is not None:  # logged and judged: the true zeta_i(t_k), plus what was used

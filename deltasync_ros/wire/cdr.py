@@ -204,9 +204,14 @@ class JointStateWire:
     strings and counts 4-aligned, float64 elements 8-aligned. Everything between the frame_id
     and the values depends only on the frame_id's length, so it is built once per length; a
     reader that knows which step comes next compares one prefix of bytes (``take_step``).
+
+    With ``velocity`` (simulation.hold first) every step sample also carries one velocity per
+    name, the time derivatives of the positions; ``take_step`` and ``decode`` then return the
+    positions followed by the velocities (2 width values).
     """
 
-    def __init__(self, names):
+    def __init__(self, names, velocity: bool = False):
+        self.velocity = bool(velocity)
         self.names = list(names)
         parts, size = [struct.pack("<I", len(self.names))], 4
         for name in self.names:  # one join: a batched topic has thousands of names
@@ -241,12 +246,24 @@ class JointStateWire:
         return b"".join((ENCAPSULATION, struct.pack("<iII", sec, nsec, len(frame)), frame,
                          self._middle_for(len(frame))))
 
-    def encode(self, k: int, stamp: int, values) -> bytes:
-        """The sample of step k: frame_id 'k=<k>', stamp (ns), position = values (float64)."""
+    def encode(self, k: int, stamp: int, values, velocity=None) -> bytes:
+        """The sample of step k: frame_id 'k=<k>', stamp (ns), position = values (float64),
+        and velocity (float64, one per name) on a topic that carries it."""
         data = np.ascontiguousarray(values, dtype="<f8")
         if data.size != self.width:
             raise WireError(f"expected {self.width} values, found {data.size}")
-        return b"".join((self.prefix(k, stamp), data.tobytes(), _TAIL))
+        if (velocity is None) == self.velocity:
+            raise WireError("velocity: expected one per name on this topic" if self.velocity
+                            else "velocity: this topic carries none")
+        if not self.velocity:
+            return b"".join((self.prefix(k, stamp), data.tobytes(), _TAIL))
+        rates = np.ascontiguousarray(velocity, dtype="<f8")
+        if rates.size != self.width:
+            raise WireError(f"expected {self.width} velocities, found {rates.size}")
+        # the positions end 8-aligned: velocity count, 4 bytes of padding, values, no effort
+        return b"".join((self.prefix(k, stamp), data.tobytes(),
+                         struct.pack("<I", self.width), b"\0" * 4, rates.tobytes(),
+                         b"\0" * 4))
 
     def hello(self) -> bytes:
         """A hello sample: frame_id 'hello', stamp 0, the names and no values."""
@@ -255,8 +272,16 @@ class JointStateWire:
     def take_step(self, buf: bytes, k: int, stamp: int):
         """The values of buf if it is exactly the step-k sample stamped ``stamp``, else None."""
         prefix = self.prefix(k, stamp)
-        if buf.startswith(prefix) and len(buf) >= len(prefix) + self.nbytes:
-            return np.frombuffer(buf, dtype="<f8", count=self.width, offset=len(prefix))
+        if not self.velocity:
+            if buf.startswith(prefix) and len(buf) >= len(prefix) + self.nbytes:
+                return np.frombuffer(buf, dtype="<f8", count=self.width, offset=len(prefix))
+            return None
+        at = len(prefix) + self.nbytes
+        if (buf.startswith(prefix) and len(buf) >= at + 8 + self.nbytes
+                and buf[at : at + 4] == struct.pack("<I", self.width)):
+            return np.concatenate([
+                np.frombuffer(buf, dtype="<f8", count=self.width, offset=len(prefix)),
+                np.frombuffer(buf, dtype="<f8", count=self.width, offset=at + 8)])
         return None
 
     def decode(self, buf: bytes):
@@ -282,6 +307,17 @@ class JointStateWire:
         if len(buf) < offset + 8 * count:
             raise WireError(f"{len(buf)} bytes: too short for {count} values")
         values = np.frombuffer(buf, dtype="<f8", count=count, offset=offset)
+        if self.velocity:
+            offset += 8 * count
+            (rates,) = struct.unpack_from("<I", buf, offset) if len(buf) >= offset + 4 else (0,)
+            if rates != self.width:
+                raise WireError(f"{rates} velocities, expected {self.width}")
+            offset += 4
+            offset += _pad(offset - 4, 8)
+            if len(buf) < offset + 8 * count:
+                raise WireError(f"{len(buf)} bytes: too short for {count} velocities")
+            values = np.concatenate(
+                [values, np.frombuffer(buf, dtype="<f8", count=count, offset=offset)])
         return frame, stamp, values
 
 
