@@ -142,6 +142,40 @@ def test_launch_equals_reference(ros_runner, paper, tmp_path, stem, t_final, opt
     assert bag.stored["summary"]["rho_final"] == expected.summary["rho_final"]
 
 
+def _with_first_hold(path: str, tmp_path) -> str:
+    """The scenario with simulation.hold: first (the exchanged samples carry derivatives)."""
+    import yaml
+
+    with open(path, encoding="utf-8") as handle:
+        data = yaml.safe_load(handle)
+    data["simulation"]["hold"] = "first"
+    out = tmp_path / f"{data['name']}_first.yaml"
+    out.write_text(yaml.safe_dump(data), encoding="utf-8")
+    return str(out)
+
+
+@pytest.mark.parametrize("stem, t_final, options", [
+    ("noncollab_vicsek_n5", 1.0, ["--agents-per-process", "1"]),
+    # y and x_hat with their velocities, in-neighbours inside and across processes
+    ("collab_vicsek_n5", 1.0, ["--agents-per-process", "2"]),
+])
+def test_launch_equals_reference_with_first_hold(ros_runner, paper, tmp_path, stem, t_final,
+                                                 options):
+    """hold first: the derivatives travel in JointState.velocity; launch == simulate still."""
+    path = _with_first_hold(paper(stem), tmp_path)
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--t-final", t_final, "--json", "--out", bag_path,
+                               *options)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    expected, recorder = reference(path, t_final)
+    assert_summary_matches(summary, expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    # and the hold made a difference: the zero-hold reference differs
+    zero, _ = reference(paper(stem), t_final)
+    assert zero.summary["rho_final"] != expected.summary["rho_final"]
+
+
 def test_two_roots_weighted_edges(ros_runner, tmp_path):
     """A graph with two roots and weights != 1, grouped 3 + 1 (roots share a process)."""
     path = tmp_path / "two_roots.yaml"

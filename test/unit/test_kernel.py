@@ -106,12 +106,27 @@ def test_collaborative_rhs_is_the_box_with_the_box_sign():
         assert rates[2 * n + 1, i] == pytest.approx(want[3], rel=1e-12, abs=1e-14)
 
 
+def _rate_sums(kernel, wiring, state):
+    return None if kernel.hold == "zero" else wiring.sums(kernel.output_rates(state))
+
+
 def _step_all(kernel, wiring, state, w_nodes, dt, substeps):
     outputs = kernel.outputs(state)
     sums = wiring.sums(outputs)
-    return kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps)
+    return kernel.step(state, wiring.degree, sums, w_nodes, dt, substeps,
+                       _rate_sums(kernel, wiring, state))
 
 
+def _own_row_sums(kernel, row, values, name):
+    """sum_j a_ij v_j from agent i's own row only (values: the agents' outputs or rates)."""
+    weights = np.array([[a for _, a in row]]) if row else np.zeros((1, 0))
+    if not row:
+        return np.zeros((1, kernel.dims[name]))
+    samples = np.array([[values[j - 1][name][0] for j, _ in row]]).reshape(1, len(row), -1)
+    return weighted_sum(weights, samples)
+
+
+@pytest.mark.parametrize("hold", ["zero", "first"])
 @pytest.mark.parametrize(
     "path",
     [
@@ -121,10 +136,10 @@ def _step_all(kernel, wiring, state, w_nodes, dt, substeps):
         "config/paper/collab_circulant_n25.yaml",
     ],
 )
-def test_batch_of_all_agents_equals_each_agent_alone(path):
+def test_batch_of_all_agents_equals_each_agent_alone(path, hold):
     """The reference engine's batched step is bit-identical to N single-agent steps."""
     scenario, design = load_and_design(path, "test")
-    kernel = make_kernel(design)
+    kernel = make_kernel(design, hold=hold)
     graph = scenario.build_graph()
     wiring = Wiring.from_graph(graph)
     disturbance = scenario.build_disturbance()
@@ -138,23 +153,25 @@ def test_batch_of_all_agents_equals_each_agent_alone(path):
         times = step_times(k, dt, substeps)
         w_nodes = np.stack([disturbance.sample_all(t) for t in times], axis=1)
         outputs = [kernel.outputs(s) for s in singles]
+        rates = [kernel.output_rates(s) for s in singles]
         new = []
         for i, single in enumerate(singles):
             row = wiring.rows[i]  # the agent's own row only
             weights = np.array([[a for _, a in row]]) if row else np.zeros((1, 0))
-            sums = {}
-            for name in kernel.exchanged:
-                samples = np.array([[outputs[j - 1][name][0] for j, _ in row]])
-                samples = samples.reshape(1, len(row), -1) if row else np.zeros((1, 0, 1))
-                sums[name] = (
-                    weighted_sum(weights, samples) if row else np.zeros((1, kernel.dims[name]))
-                )
+            sums = {name: _own_row_sums(kernel, row, outputs, name) for name in kernel.exchanged}
+            rate_sums = None if hold == "zero" else {
+                name: _own_row_sums(kernel, row, rates, name) for name in kernel.exchanged}
             degree = in_degree(weights) if row else np.zeros(1)
-            new.append(kernel.step(single, degree, sums, w_nodes[i : i + 1], dt, substeps))
+            new.append(kernel.step(single, degree, sums, w_nodes[i : i + 1], dt, substeps,
+                                   rate_sums))
         singles = new
         batch = _step_all(kernel, wiring, batch, w_nodes, dt, substeps)
         stacked = np.concatenate([s.Z for s in singles], axis=1)
         assert np.array_equal(stacked, batch.Z), f"step {k}"
+        for name, value in kernel.output_rates(batch).items():
+            alone = np.concatenate([kernel.output_rates(s)[name] for s in singles])
+            assert np.array_equal(alone, value), f"step {k}: {name} rates"
+            assert (hold == "first") == bool(np.any(value != 0.0))
     if design.kind == "collaborative":
         assert np.any(batch.Z[kernel.alpha_row] > design.alpha0)  # gains were refreshed
 
@@ -189,11 +206,12 @@ def test_state_container():
     assert state.k == 4
 
 
+@pytest.mark.parametrize("hold", ["zero", "first"])
 @pytest.mark.parametrize("path", [NONCOLLAB, COLLAB])
-def test_advance_is_telemetry_then_step_bit_for_bit(path):
+def test_advance_is_telemetry_then_step_bit_for_bit(path, hold):
     """The engine's fused call equals the agent node's two calls."""
     scenario, design = load_and_design(path, "test")
-    kernel = make_kernel(design)
+    kernel = make_kernel(design, hold=hold)
     wiring = Wiring.from_graph(scenario.build_graph())
     disturbance = scenario.build_disturbance()
     a = kernel.initial_state(scenario.initial_states())
@@ -201,11 +219,36 @@ def test_advance_is_telemetry_then_step_bit_for_bit(path):
     for k in range(20):
         w_nodes = disturbance.sample_nodes(step_times(k, 0.02, 1))
         sums_a = wiring.sums(kernel.outputs(a))
-        tel_a, a = kernel.advance(a, wiring.degree, sums_a, w_nodes, 0.02, 1)
+        tel_a, a = kernel.advance(a, wiring.degree, sums_a, w_nodes, 0.02, 1,
+                                  _rate_sums(kernel, wiring, a))
         sums_b = wiring.sums(kernel.outputs(b))
         tel_b = kernel.telemetry(b, wiring.degree, sums_b)
-        b = kernel.step(b, wiring.degree, sums_b, w_nodes, 0.02, 1)
+        b = kernel.step(b, wiring.degree, sums_b, w_nodes, 0.02, 1,
+                        _rate_sums(kernel, wiring, b))
         assert np.array_equal(a.Z, b.Z)
         assert tel_a.keys() == tel_b.keys()
         for name in tel_a:
             assert np.array_equal(tel_a[name], tel_b[name]), name
+
+
+def test_first_hold_extrapolates_the_neighbour_terms_linearly():
+    """hold first: within a step the neighbour sum is sum_j a_ij (y_j + tau y_j'), so the
+    field at tau equals the zero-hold field with the sums moved to t_k + tau."""
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    first, zero = make_kernel(design, hold="first"), make_kernel(design)
+    rng = np.random.default_rng(5)
+    state = first.initial_state(rng.standard_normal((4, design.model.n)))
+    sums = {"y": rng.standard_normal((4, design.model.p))}
+    slopes = {"y": rng.standard_normal((4, design.model.p))}
+    degree, w = np.ones(4), rng.standard_normal((design.model.q, 4))
+    tau = 0.0037
+    moved = {"y": sums["y"] + tau * slopes["y"]}
+    got = first._field(state, degree, sums, slopes).rhs(state.Z, w, tau)
+    want = zero._field(state, degree, moved).rhs(state.Z, w)
+    assert np.allclose(got, want, rtol=1e-13, atol=1e-13)
+    assert np.array_equal(first._field(state, degree, sums, slopes).rhs(state.Z, w, 0.0),
+                          zero._field(state, degree, sums).rhs(state.Z, w))
+    with pytest.raises(ValueError, match="rate_sums"):
+        first.step(state, degree, sums, np.zeros((4, 3, design.model.q)), 0.01, 1)
+    with pytest.raises(ValueError, match="hold: expected one of zero, first"):
+        make_kernel(design, hold="second")

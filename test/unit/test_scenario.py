@@ -121,6 +121,14 @@ def test_name_defaults_to_the_stem(tmp_path):
             lambda d: d["simulation"].update(seed=True),
             r"^simulation.seed: expected an integer, found boolean",
         ),
+        (
+            lambda d: d["simulation"].update(hold="second"),
+            r"^simulation.hold: expected one of zero, first, found string 'second'$",
+        ),
+        (
+            lambda d: d["simulation"].update(hold=1),
+            r"^simulation.hold: expected one of zero, first, found int 1$",
+        ),
     ],
 )
 def test_bad_input_is_one_line_naming_the_key(mutate, pattern):
