@@ -146,6 +146,57 @@ def blas_kernel(kernel):
     return fast
 
 
+class _FusedNoncollaborative:
+    """The noncollaborative network field in a dozen numpy calls: every agent's linear maps as
+    one dense product over all agents (component-major (dim, N)), the neighbour sums as one
+    sparse product, the gain terms vectorized. The same field as the kernel's up to rounding
+    (``NetworkField(blas=False)`` is the kernel's own)."""
+
+    def __init__(self, kernel, wiring, degree):
+        n, n1 = kernel.n, kernel.n1
+        W, Wc = _dense(kernel.W), _dense(kernel.Wc)
+        rows = kernel.rows
+        keep = [rows["zeta"], rows["xi_hat"], rows["Pxi"], rows["g"], rows["xi1_dot"]]
+        self.Wx, self.W1, self.Wc = W[:, :n].copy(), W[:, n:].copy(), Wc
+        self.C = np.asarray(kernel.model.C, float)
+        # the neighbour sums as one gather over the padded slots (cheaper than scipy.sparse's
+        # per-call overhead at these sizes): sum_s a_i,s y_index(i,s)
+        self.index = wiring.index
+        self.slot_weights = np.where(wiring.mask, wiring.weights, 0.0)
+        self.degree = degree
+        self.rows = dict(zip(("zeta", "xi_hat", "Pxi", "g", "xi1_dot"), keep, strict=True))
+        AB = _dense(kernel.AB)
+        m, q = kernel.m, kernel.q
+        self.A, self.B, self.E = AB[:, :n], AB[:, n : n + m], AB[:, n + m : n + m + q]
+        self.n, self.n1, self.d = n, n1, kernel.d
+
+    def signals(self, Z):
+        n, n1 = self.n, self.n1
+        y = self.C @ Z[:n]
+        s = np.einsum("pis,is->pi", y[:, self.index], self.slot_weights)  # sum_j a_ij y_j
+        L = (self.Wx @ Z[:n]) * self.degree + self.W1 @ Z[n : n + n1] - self.Wc @ s
+        r = self.rows
+        return L, np.einsum("ij,ij->j", L[r["xi_hat"]], L[r["Pxi"]])
+
+    def rates(self, Z, w, signals, modes=None):
+        L, level = signals
+        n, n1 = self.n, self.n1
+        g = L[self.rows["g"]]
+        on = (level >= self.d) if modes is None else (modes["rho"] > 0)
+        out = np.empty_like(Z)
+        out[:n] = self.A @ Z[:n] - self.B @ (Z[n + n1] * g) + self.E @ w
+        out[n : n + n1] = L[self.rows["xi1_dot"]]
+        out[n + n1] = np.where(on, np.einsum("ij,ij->j", g, g), 0.0)
+        return out
+
+
+def _dense(linear_map) -> np.ndarray:
+    M = np.zeros(linear_map.shape)
+    for j, column in linear_map.columns:
+        M[:, j] = column[:, 0]
+    return M
+
+
 class NetworkField:
     """The coupled network's right-hand side, with every agent's switching mode frozen.
 
@@ -168,6 +219,10 @@ class NetworkField:
         data = [a for row in wiring.rows for _, a in row]
         self.adjacency = sparse.csr_matrix((data, (rows, cols)), shape=(shape[1], shape[1]))
         self.degree = np.asarray(wiring.degree, float)
+        self.fused = None
+        if blas and kernel.kind == "noncollaborative":
+            self.fused = _FusedNoncollaborative(self.exact_kernel, wiring, self.degree)
+        self._agents = np.arange(1, shape[1] + 1, dtype=np.int64)
         self.shape = shape
         self.n_agents = shape[1]
         self.collaborative = kernel.kind == "collaborative"
@@ -203,6 +258,8 @@ class NetworkField:
         return {name: self.adjacency @ v for name, v in outputs.items()}
 
     def _field(self, Z):
+        if self.fused is not None:
+            return None, self.fused, self.fused.signals(Z)
         state = self.state(Z)
         sums = self._sums(self.kernel.outputs(state))
         field = self.kernel._field(state, self.degree, sums)
@@ -248,7 +305,9 @@ class NetworkField:
         """dZ/dt with the given modes (None: the modes the state implies, the kernel's field)."""
         self.evaluations += 1
         _, field, signals = self._field(Z)
-        w = np.ascontiguousarray(np.asarray(self.disturbance.sample_all(t), float).T)
+        w = self._w(t)
+        if self.fused is not None:
+            return field.rates(Z, w, signals, modes)
         rates = field.rates(Z, w, signals)
         kernel = self.kernel
         if modes is None:
@@ -262,6 +321,15 @@ class NetworkField:
         a = modes["alpha"]
         rates[kernel.alpha_row] = np.where(a == 2, 1.0, np.where(a == 1, values["alpha"], 0.0))
         return rates
+
+    def _w(self, t: float) -> np.ndarray:
+        """w_i(t) of every agent, (q, N): sample_all's values without its per-call bookkeeping
+        (a non-finite sample still raises, from sample_all)."""
+        with np.errstate(all="ignore"):
+            values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
+        if not np.isfinite(values).all():
+            self.disturbance.sample_all(t)
+        return np.asarray(values, float).T
 
     def sparsity(self) -> sparse.csc_matrix:
         """Jacobian pattern of the raveled component-major state (index c N + i): agent i's

@@ -63,6 +63,30 @@ def test_the_field_with_its_own_modes_is_the_kernels_field(path):
     assert not np.array_equal(field.rates(0.3, Z, flipped), expected)
 
 
+def test_the_fused_noncollaborative_field_is_the_kernels_up_to_rounding():
+    """blas=True builds the noncollaborative network field as a dozen whole-network products:
+    the same rates and switching values as the kernel's field, to rounding, for any modes."""
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    rng = np.random.default_rng(4)
+    Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
+    Z[:, :3] *= 1e-3
+    Z[run.kernel.rho_row] = 5 * np.abs(Z[run.kernel.rho_row])
+    exact = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape)
+    fused = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape, blas=True)
+    assert fused.fused is not None
+    modes = exact.natural_modes(Z)
+    assert np.array_equal(fused.natural_modes(Z)["rho"], modes["rho"])
+    assert 0 < modes["rho"].sum() < Z.shape[1]
+    flipped = {"rho": 1 - modes["rho"]}
+    for m in (None, modes, flipped):
+        want = exact.rates(0.7, Z, m)
+        np.testing.assert_allclose(fused.rates(0.7, Z, m), want, rtol=0,
+                                   atol=1e-13 * np.max(np.abs(want)))
+    np.testing.assert_allclose(fused.switching(Z)["rho"], exact.switching(Z)["rho"],
+                               rtol=1e-13)
+
+
 @pytest.mark.parametrize("path", [NONCOLLAB, COLLAB])
 def test_located_switches_and_the_table_agree_with_the_first_version(path):
     """New engine (switches located, P_alpha table) vs DOP853 on the kernel's field."""
