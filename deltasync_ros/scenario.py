@@ -548,6 +548,10 @@ def parse_scenario(
         network = parse_network(data["network"] if data["network"] is not None else {},
                                 graph=built, dt=simulation.dt, seed=simulation.seed,
                                 steps=simulation.steps, width=model.p + model.n)
+        if network is not None and simulation.hold == "first":
+            # a delayed or lost sample would have to be extrapolated from its own time
+            raise ScenarioError("simulation.hold: first is not available with a network "
+                                "section; use hold: zero")
     return Scenario(
         name=name,
         model=model,

@@ -67,3 +67,15 @@ def test_hold_defaults_to_zero_and_reads_first():
     data["simulation"]["hold"] = "first"
     assert loads_scenario(yaml.safe_dump(data), name="x").simulation.hold == "first"
     assert scenario.simulation.hold == "zero"
+
+
+def test_first_hold_with_a_network_section_is_refused():
+    from deltasync_ros.errors import ScenarioError
+
+    with open(os.path.join(PAPER, "noncollab_vicsek_n5.yaml"), encoding="utf-8") as handle:
+        data = yaml.safe_load(handle)
+    data["simulation"]["hold"] = "first"
+    data["network"] = {"delay": 0.02}
+    with pytest.raises(ScenarioError, match="^simulation.hold: first is not available with a "
+                       "network section; use hold: zero$"):
+        loads_scenario(yaml.safe_dump(data), name="x")
