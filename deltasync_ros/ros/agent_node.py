@@ -423,7 +423,8 @@ class AgentHost:
             dim = self.kernel.dims[name]
             for group in self.remote_groups:
                 wire = JointStateWire(topics.group_labels(group,
-                                                          topics.component_labels(name, dim)))
+                                                          topics.component_labels(name, dim)),
+                                      velocity=self.first_hold)
                 entry = _Input([c.agent_id for c in self.configs
                                 if any(self.group_of[j] == group for j in c.neighbours)],
                                topic_of[name](group), wire)
