@@ -55,15 +55,17 @@ DISTURBANCE_KEYS = {
     "random": ("kind", "amplitude", "bandwidth", "seed"),
     "table": ("kind", "file"),
 }
-SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound", "step",
+SIMULATION_KEYS = ("t_final", "dt", "seed", "x0", "substeps", "divergence_bound", "hold", "step",
                    "dt_max", "dt_min", "tolerance")
 STEP_KINDS = ("fixed", "adaptive")
 ADAPTIVE_KEYS = ("dt_max", "dt_min", "tolerance")
 DT_MIN_RATIO = 512  # step: adaptive: dt_min defaults to dt_max / 512
 DEFAULT_TOLERANCE = 2.5e-3  # step: adaptive: the hold error per step, relative (docs)
 SIMULATION_DEFAULTS = MappingProxyType(
-    {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8}
+    {"t_final": 100.0, "dt": 0.01, "seed": 0, "substeps": 1, "divergence_bound": 1e8,
+     "hold": "zero"}
 )
+HOLDS = ("zero", "first")  # simulation.hold: the neighbour samples within a step (kernel)
 
 
 def horizon_steps(t_final: float, dt: float) -> int:
@@ -238,6 +240,7 @@ class SimulationSpec:
     step: str = "fixed"  # or "adaptive": dt is then dt_max, the largest step
     dt_min: float | None = None  # adaptive only
     tolerance: float | None = None  # adaptive only
+    hold: str = "zero"  # "zero": samples held over the step; "first": extrapolated linearly
 
     @property
     def steps(self) -> int:
@@ -544,7 +547,13 @@ def _parse_simulation(section: Any, n_agents: int, n: int) -> SimulationSpec:
     x0 = None
     if "x0" in section:
         x0 = matrix(section["x0"], "simulation.x0", (n_agents, n))
-    return SimulationSpec(t_final, dt, seed, substeps, bound, x0, step, dt_min, tolerance)
+    hold = values["hold"]
+    if not isinstance(hold, str) or hold not in HOLDS:
+        raise _fail("simulation.hold", f"one of {', '.join(HOLDS)}", hold)
+    if hold == "first" and step == "adaptive":  # the pair has no launch == simulate test yet
+        raise ScenarioError("simulation.hold: first is not available with step: adaptive yet; "
+                            "use hold: zero")
+    return SimulationSpec(t_final, dt, seed, substeps, bound, x0, step, dt_min, tolerance, hold)
 
 
 def parse_scenario(
@@ -585,6 +594,10 @@ def parse_scenario(
         network = parse_network(data["network"] if data["network"] is not None else {},
                                 graph=built, dt=simulation.dt, seed=simulation.seed,
                                 steps=simulation.steps, width=model.p + model.n)
+        if network is not None and simulation.hold == "first":
+            # a delayed or lost sample would have to be extrapolated from its own time
+            raise ScenarioError("simulation.hold: first is not available with a network "
+                                "section; use hold: zero")
     return Scenario(
         name=name,
         model=model,

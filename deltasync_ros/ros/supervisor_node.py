@@ -78,7 +78,7 @@ class SupervisorNode(Node):
         self.dt, self.substeps = sim.dt, sim.substeps
         self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
-        self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0)
+        self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0, hold=sim.hold)
         # the run's clock: t_k and dt_k (simulation.step: adaptive chooses dt_k from the
         # telemetry, the rule of the reference engine on the same data)
         self.wiring = Wiring.from_graph(self.scenario.build_graph())

@@ -97,7 +97,7 @@ class RunSetup:
     def build(cls, scenario, design, t_final: float | None) -> RunSetup:
         """The run of ``scenario``; t_final (or simulation.t_final) rounded to whole steps."""
         sim = scenario.simulation
-        kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+        kernel = make_kernel(design, rho0=scenario.protocol.rho0, hold=sim.hold)
         wiring = Wiring.from_graph(scenario.build_graph())
         clock = StepClock(sim, kernel, wiring.degree, delta=design.delta, t_final=t_final)
         steps = clock.max_steps
@@ -170,9 +170,12 @@ def run_lockstep(
             dt = clock.dt(k)
             times = node_times(t, dt, substeps)
             w_nodes = disturbance.sample_nodes(times)  # (N, nodes, q)
+            # hold first: the sums of the neighbours' published derivatives too
+            rate_sums = None if sim.hold == "zero" else wiring.sums(kernel.output_rates(state))
             # telemetry at t_k and the step share their first RK4 stage (same bits as
             # kernel.telemetry followed by kernel.step, which the agent node may call)
-            telemetry, stepped = kernel.advance(state, degree, sums, w_nodes, dt, substeps)
+            telemetry, stepped = kernel.advance(state, degree, sums, w_nodes, dt, substeps,
+                                                rate_sums)
         else:
             telemetry = kernel.telemetry(state, degree, sums)
         if network is not None:  # logged and judged: the true zeta_i(t_k), plus what was used
