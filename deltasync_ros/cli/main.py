@@ -39,7 +39,7 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     from deltasync_ros import __version__
-    from deltasync_ros.cli import cleanup, design, host, inspect, launch, simulate, watch
+    from deltasync_ros.cli import cleanup, design, host, inspect, launch, simulate, sweep, watch
 
     parser = _Parser(
         prog="deltasync",
@@ -47,7 +47,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"deltasync {__version__}")
     verbs = parser.add_subparsers(dest="verb", metavar="VERB", required=True)
-    for module in (design, simulate, launch, host, inspect, watch, cleanup):  # rclpy only when run
+    # rclpy only when run
+    for module in (design, simulate, launch, host, inspect, watch, cleanup, sweep):
         module.add_parser(verbs)
     return parser
 
