@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import shutil
 import sys
@@ -69,6 +70,13 @@ def add_parser(verbs) -> None:
     parser.add_argument("--emulate-hosts", type=int, default=None, metavar="K",
                         help="run across K emulated hosts: network namespaces on a bridge "
                              "(needs root or CAP_NET_ADMIN; with --hosts, its K hosts)")
+    parser.add_argument("--realtime", action="store_true",
+                        help="free-running against the wall clock: every agent process steps "
+                             "on its own timer and uses the newest samples that have arrived "
+                             "(no lock-step, no flow control)")
+    parser.add_argument("--rtf", type=float, default=None, metavar="R",
+                        help="with --realtime: the real-time factor, sim seconds per wall "
+                             "second (default 1; 0.5 is half speed)")
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep the processes' logs (their folder is printed on stderr)")
     parser.add_argument("--inject-fault", action="append", default=[], metavar="I:KIND@K",
@@ -111,6 +119,10 @@ def run(args) -> int:
         why = unavailable()
         if why:
             raise InputError(why)
+    if args.rtf is not None and not args.realtime:
+        raise InputError("--rtf: only with --realtime")
+    if args.rtf is not None and not (math.isfinite(args.rtf) and args.rtf > 0):
+        raise InputError(f"--rtf: expected a number > 0, found {args.rtf}")
     scenario, design = load_and_design(args.scenario, "launch")
     check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
@@ -129,7 +141,8 @@ def run(args) -> int:
                         faults=_faults(args.inject_fault), keep_logs=args.keep_logs,
                         transport=args.transport, run_id=args.run_id,
                         foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,
-                        design=design, hosts=hosts, emulate_hosts=args.emulate_hosts)
+                        design=design, hosts=hosts, emulate_hosts=args.emulate_hosts,
+                        realtime=args.realtime, rtf=1.0 if args.rtf is None else args.rtf)
         bag = "none" if not args.out else os.path.abspath(args.out)
         print(f"deltasync launch: run {launch.run_id}: domain {launch.domain.domain_id}, "
               f"namespace {launch.namespace}, bag {bag}", file=sys.stderr)
@@ -200,6 +213,8 @@ def _report(args, scenario, result) -> None:
                          "ros": result.runtime()}))
         return
     print(human_summary(result.summary, scenario.name))
+    if result.summary.get("realtime") is not None:
+        print(realtime_line(result.summary["realtime"]))
     comps = graph_info["basic_bicomponents"]
     tree = "yes" if graph_info["has_directed_spanning_tree"] else "no"
     print(f"  graph: {graph_info['edges']} edges, directed spanning tree: {tree}, "
@@ -220,3 +235,14 @@ def _plot(args, bag_path: str, summary: dict, scenario) -> None:
     if bag.complete_step < 0:
         return
     write_plot(args, bag.arrays(), summary, scenario.name, scenario.build_graph())
+
+
+def realtime_line(rt: dict) -> str:
+    """The real-time figures in one line: R, sample ages and overruns."""
+    def ms(value):
+        return "n/a" if value is None else f"{1e3 * value:.3g} ms"
+
+    return (f"  real time: R = {rt['rtf']:g}; age of the samples used (sim time) p50 "
+            f"{ms(rt['age_p50_s'])}, p99 {ms(rt['age_p99_s'])}, max {ms(rt['age_max_s'])}; "
+            f"overruns {rt['overruns']} of {rt['agent_steps']} agent steps; inputs taken late "
+            f"by up to {ms(rt['late_max_s'])} (wall)")

@@ -67,12 +67,15 @@ class AgentConfig:
     hello_period: float
     idle_timeout: float
     fault: tuple | None  # (kind, step)
+    realtime: bool = False  # free-running on the wall clock (ros/realtime.py)
+    rtf: float = 1.0  # real-time factor: sim seconds per wall second
 
 
 AGENT_PARAMETERS = ("agent_id", "neighbours", "weights", "scenario", "steps", "hello_period",
-                    "idle_timeout", "fault", "groups")
+                    "idle_timeout", "fault", "groups", "realtime", "rtf")
 _DEFAULTS = {"agent_id": 0, "neighbours": None, "weights": None, "scenario": "", "steps": 0,
-             "hello_period": 0.2, "idle_timeout": 60.0, "fault": ""}
+             "hello_period": 0.2, "idle_timeout": 60.0, "fault": "",
+             "realtime": False, "rtf": 1.0}
 
 
 def agent_config(values: dict, name: str, expected_id) -> AgentConfig:
@@ -119,8 +122,14 @@ def agent_config(values: dict, name: str, expected_id) -> AgentConfig:
         periods.append(float(value))
     if not isinstance(fault, str):
         raise ParameterError(f"{name}: fault: expected KIND@STEP, found {fault!r}")
+    realtime, rtf = values["realtime"], values["rtf"]
+    if not isinstance(realtime, bool):
+        raise ParameterError(f"{name}: realtime: expected true or false, found {realtime!r}")
+    if not (isinstance(rtf, (int, float)) and not isinstance(rtf, bool) and math.isfinite(rtf)
+            and rtf > 0):
+        raise ParameterError(f"{name}: rtf: expected a number > 0, found {rtf!r}")
     return AgentConfig(agent_id, tuple(neighbours), tuple(weights), scenario, steps, *periods,
-                       parse_fault(fault, name))
+                       parse_fault(fault, name), realtime, float(rtf))
 
 
 class AgentNode(Node):
@@ -141,6 +150,8 @@ class AgentNode(Node):
                 "hello_period": declare(self, "hello_period", P.PARAMETER_DOUBLE, 0.2),
                 "idle_timeout": declare(self, "idle_timeout", P.PARAMETER_DOUBLE, 60.0),
                 "fault": declare(self, "fault", P.PARAMETER_STRING, ""),
+                "realtime": declare(self, "realtime", P.PARAMETER_BOOL, False),
+                "rtf": declare(self, "rtf", P.PARAMETER_DOUBLE, 1.0),
             }
             self.groups_text = declare(self, "groups", P.PARAMETER_STRING, "")
         except Exception as exc:  # rclpy's type errors: keep them one line
@@ -362,6 +373,8 @@ class AgentHost:
         self.control_hello = False
         self._next_stall_report = 0.0
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
+        self.realtime, self.rtf = first.realtime, first.rtf
+        self.epoch = None  # real time: the wall time of t = 0, from "start"
         CLOCK.mark("designed")
         self._open_endpoints()
         CLOCK.mark("endpoints")
@@ -389,8 +402,13 @@ class AgentHost:
         node = self.node
         topic_of = {"y": topics.group_output_topic, "xhat": topics.group_xhat_topic}
         own = tuple(self.ids)
+        exchange = EXCHANGE
+        if self.realtime:  # the newest samples, best effort: no flow control
+            from deltasync_ros.ros import realtime
+
+            exchange = realtime.exchange_qos()
         self.inbox = Inbox(self.context)
-        self.out_pubs = {name: node.create_publisher(JointState, topic_of[name](own), EXCHANGE)
+        self.out_pubs = {name: node.create_publisher(JointState, topic_of[name](own), exchange)
                          for name in self.kernel.exchanged}
         self.telemetry_pub = node.create_publisher(
             JointState, topics.group_telemetry_topic(own), EXCHANGE)
@@ -400,6 +418,13 @@ class AgentHost:
                         for name, pub in self.out_pubs.items()}
         self.writers[topics.group_telemetry_topic(own)] = own_writer_gid(node,
                                                                          self.telemetry_pub)
+        self.timing_pub = None
+        if self.realtime:  # the age of every sample used, lateness and overruns
+            self.timing_pub = node.create_publisher(JointState, realtime.timing_topic(own),
+                                                    EXCHANGE)
+            self.timing_wire = JointStateWire(topics.group_labels(
+                self.ids, realtime.timing_labels(self.weights.shape[1])))
+            self.writers[realtime.timing_topic(own)] = own_writer_gid(node, self.timing_pub)
         self.writers = {label: gid for label, gid in self.writers.items() if gid is not None}
         self.status_pub = node.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
         # the rows of the neighbour table of a step: this process's own outputs first, then
@@ -433,7 +458,7 @@ class AgentHost:
                 entry = _Input([c.agent_id for c in self.configs
                                 if any(self.group_of[j] == group for j in c.neighbours)],
                                topic_of[name](group), wire)
-                sub = node.create_subscription(JointState, entry.label, unused, EXCHANGE,
+                sub = node.create_subscription(JointState, entry.label, unused, exchange,
                                                raw=True)
                 self.inbox.add(sub, self._sample_handler(entry), raw=True, with_info=True)
                 self.inputs[(name, group)] = entry
@@ -449,6 +474,10 @@ class AgentHost:
         return k * self.dt if not self.adaptive else self.ticks[k] * self.tick
 
     def _sample_handler(self, entry: _Input):
+        if self.realtime and entry is not getattr(self, "w_input", None):
+            from deltasync_ros.ros.realtime import sample_handler
+
+            return sample_handler(self, entry)
         wire = entry.wire
         is_w = entry is getattr(self, "w_input", None)
 
@@ -559,6 +588,12 @@ class AgentHost:
                 raise AgentFault(self.ids[0], "config", f"agents {self._id_text()}: the "
                                  f"supervisor runs {data['steps']} steps, these {self.steps}")
             if not self.started:
+                if self.realtime:
+                    epoch = data.get("epoch")
+                    if isinstance(epoch, bool) or not isinstance(epoch, (int, float)):
+                        raise AgentFault(self.ids[0], "config", f"agents {self._id_text()}: "
+                                         f"real time, but the supervisor's start has no epoch")
+                    self.epoch = float(epoch)
                 self._set_writers(data.get("writers") or {})
             self.started = True
         elif kind == "stop":
@@ -581,6 +616,8 @@ class AgentHost:
         for name, pub in self.out_pubs.items():
             pub.publish(self.wires[name].hello())
         self.telemetry_pub.publish(self.telemetry_wire.hello())
+        if self.timing_pub is not None:
+            self.timing_pub.publish(self.timing_wire.hello())
 
     def handshake(self) -> None:
         """Hello on every writer until "start"; "ready" once every input said hello."""
@@ -764,7 +801,12 @@ class AgentHost:
         try:
             self.handshake()
             if self.stopped is None:
-                self.run_steps()
+                if self.realtime:
+                    from deltasync_ros.ros.realtime import AgentLoop
+
+                    AgentLoop(self, self.epoch).run()
+                else:
+                    self.run_steps()
                 self.wait_for_stop()
             return EXIT_OK
         except _Stopped:

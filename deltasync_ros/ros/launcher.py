@@ -35,6 +35,7 @@ MAX_AGENT_PROCESSES = 32
 # Larger runs are grouped onto one process per core.
 ONE_PROCESS_PER_AGENT_MAX = 6
 TRANSPORTS = ("udp", "shm")
+MAX_RTF = 1000.0  # --rtf: sim seconds per wall second, at most
 MAX_PARTICIPANTS = 64  # Fast DDS gives up at ~100 participants on one host
 DOMAIN_RANGE = range(1, 102)  # 0 is everyone's default; > 101 collides with ephemeral ports
 DOMAIN_LOCK_DIR = "/tmp/deltasync-domains"
@@ -341,7 +342,7 @@ class Launch:
                  keep_logs: bool = False, python: str | None = None, transport: str = "udp",
                  run_id: str | None = None, foxglove_port: int | None = None,
                  foxglove_rate: float = 20.0, design=None, hosts=None,
-                 emulate_hosts: int | None = None):
+                 emulate_hosts: int | None = None, realtime: bool = False, rtf: float = 1.0):
         if discovery not in ("localhost", "subnet"):
             raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
         if transport not in TRANSPORTS:
@@ -388,6 +389,9 @@ class Launch:
         if not (foxglove_rate > 0 and math.isfinite(foxglove_rate)):
             raise InputError(f"--foxglove-rate: expected a number > 0, found {foxglove_rate}")
         self.foxglove_port, self.foxglove_rate = foxglove_port, float(foxglove_rate)
+        if not (math.isfinite(rtf) and 0 < rtf <= MAX_RTF):
+            raise InputError(f"--rtf: expected a number in (0, {MAX_RTF:g}], found {rtf}")
+        self.realtime, self.rtf = bool(realtime), float(rtf)
         if foxglove_port:  # refuse a busy port before anything starts
             import socket
 
@@ -504,6 +508,8 @@ class Launch:
                     params["fault"] = self.faults[i]
                 if len(agents) == 1:
                     params["groups"] = groups
+                if self.realtime:
+                    params.update(realtime=True, rtf=self.rtf)
                 sections[f"{self.namespace}/{topics.agent_prefix(i)}"] = params
             path = os.path.join(run_dir, f"host_{h}.yaml")
             write_params(path, sections)
@@ -519,7 +525,8 @@ class Launch:
             "foxglove_rate": self.foxglove_rate,
             **({} if self.plan is None else {"hosts": ";".join(
                 f"{h['name']}=" + ",".join(str(i) for p in h["processes"] for i in p["agents"])
-                for h in self.plan["hosts"])})}})
+                for h in self.plan["hosts"])}),
+            **({"realtime": True, "rtf": self.rtf} if self.realtime else {})}})
         return supervisor, files
 
     def _spawn(self, name: str, module: str, extra: list, params: str, run_dir: str, env,

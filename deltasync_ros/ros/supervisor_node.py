@@ -49,7 +49,8 @@ DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same st
 PROGRESS_INTERVAL_S = 0.2
 SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
                          "startup_timeout", "hello_period", "out", "run_id", "report",
-                         "watch_stdin", "foxglove_port", "foxglove_rate", "hosts")
+                         "watch_stdin", "foxglove_port", "foxglove_rate", "hosts", "realtime",
+                         "rtf")
 HOST_CHECK_AFTER_S = 1.0  # a run across hosts: stalled this long, ask the graph who is gone
 HOST_CHECK_EVERY_S = 0.5
 
@@ -108,6 +109,7 @@ class SupervisorNode(Node):
         self.host_agents = parse_hosts(self.hosts_text, self.N)
         self.host_of = {i: h for h, agents in self.host_agents.items() for i in agents}
         self.interrupted = False
+        self.w_sent_late = 0  # real time: w samples sent after their step was due
         self._notes = queue.Queue()
         CLOCK.mark("designed")
         self._open_endpoints()
@@ -131,6 +133,8 @@ class SupervisorNode(Node):
             self.foxglove_port = declare(self, "foxglove_port", I, -1)  # -1: no live view
             self.foxglove_rate = declare(self, "foxglove_rate", D, 20.0)
             self.hosts_text = declare(self, "hosts", S, "")  # "name=1,2;name2=3" (across hosts)
+            self.realtime = declare(self, "realtime", B, False)
+            self.rtf = declare(self, "rtf", D, 1.0)
         except Exception as exc:
             raise ParameterError(f"supervisor: {exc}") from None
         check_overrides(self, SUPERVISOR_PARAMETERS)
@@ -143,7 +147,8 @@ class SupervisorNode(Node):
         if not -1 <= self.foxglove_port <= 65535:
             raise ParameterError(f"supervisor: foxglove_port: expected -1 (off) or 0..65535, "
                                  f"found {self.foxglove_port}")
-        for key in ("progress_timeout", "startup_timeout", "hello_period", "foxglove_rate"):
+        for key in ("progress_timeout", "startup_timeout", "hello_period", "foxglove_rate",
+                    "rtf"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ParameterError(f"supervisor: {key}: expected a number > 0, found {value}")
@@ -177,6 +182,16 @@ class SupervisorNode(Node):
             sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
                                            unused, EXCHANGE, raw=True)
             self.inbox.add(sub, self._telemetry_handler(h), raw=True, with_info=True)
+        self.timing = None
+        if self.realtime:  # the agents' timing: ages, lateness, overruns (ros/realtime.py)
+            from deltasync_ros.ros.realtime import TimingRecord, timing_topic
+
+            log = os.path.splitext(self.out)[0] + ".realtime.csv" if self.out else None
+            self.timing = TimingRecord(self, log)
+            for h, group in enumerate(self.groups):
+                sub = self.create_subscription(JointState, timing_topic(group), unused, EXCHANGE,
+                                               raw=True)
+                self.inbox.add(sub, self.timing.handler(h), raw=True, with_info=True)
         status = self.create_subscription(String, topics.STATUS_TOPIC, unused, LATCHED_READER)
         self.inbox.add(status, self._on_status, raw=False)
         self.ready = [False] * self.N
@@ -409,12 +424,15 @@ class SupervisorNode(Node):
         """Hellos until every agent is ready and every telemetry topic said hello."""
         start = time.monotonic()
         next_hello = 0.0
-        while not (all(self.ready) and all(self.tel_hello)):
+        def heard(h: int) -> bool:  # telemetry (and, real time, timing) said hello
+            return self.tel_hello[h] and (self.timing is None or self.timing.hello[h])
+
+        while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))):
             self._check_notes(0)
             now = time.monotonic()
             if now - start > self.startup_timeout:
                 missing = [i + 1 for i in range(self.N) if not self.ready[i]]
-                silent = [g[0] for h, g in enumerate(self.groups) if not self.tel_hello[h]]
+                silent = [g[0] for h, g in enumerate(self.groups) if not heard(h)]
                 what = (f"no 'ready' from agents {_ids(missing)}" if missing else
                         f"no telemetry hello from agents {_ids(silent)}")
                 host = next((g for g in self.groups if missing and missing[0] in g), None)
@@ -457,6 +475,8 @@ class SupervisorNode(Node):
                               wall_s=time.perf_counter() - wall0[0])
             if self.adaptive:
                 out.update(self.clock.describe(), t_reached=acc.last_t)
+            if self.timing is not None:
+                out["realtime"] = self.timing.summary(self.rtf, self.w_sent_late)
             return out
 
         live = None
@@ -467,9 +487,11 @@ class SupervisorNode(Node):
             if self.out:
                 from deltasync_ros.bag import BagWriter
 
+                extra = {"run_id": self.run_id}
+                if self.realtime:
+                    extra.update(clock="realtime", rtf=repr(self.rtf))
                 bag = BagWriter.for_run(self.out, self.scenario, self.design, engine="ros2",
-                                        t_final=self.steps * self.dt,
-                                        extra_metadata={"run_id": self.run_id})
+                                        t_final=self.steps * self.dt, extra_metadata=extra)
             if self.watch_stdin:
                 threading.Thread(target=self._stdin_reader, daemon=True).start()
             self.bag = bag
@@ -477,12 +499,22 @@ class SupervisorNode(Node):
             for h, group in enumerate(self.groups):
                 gid = self.writers.get(topics.group_telemetry_topic(group))
                 self.tel_gids[h] = bytes.fromhex(gid) if gid else b""
-            self._control("start", steps=self.steps, writers=self.writers)
+            if self.realtime:
+                from deltasync_ros.ros import realtime
+
+                self.epoch = time.time() + realtime.START_LEAD_S
+                self._control("start", steps=self.steps, writers=self.writers,
+                              epoch=self.epoch, rtf=self.rtf)
+            else:
+                self._control("start", steps=self.steps, writers=self.writers)
             wall0[0] = time.perf_counter()
             CLOCK.mark("ready")
             self.emit("started", handshake_s=startup, steps=self.steps,
                       startup={"supervisor": CLOCK.marks, "agents": self.startups})
-            self._lockstep(bag, acc, last, wall0[0], live)
+            if self.realtime:
+                realtime.run_supervisor(self, bag, acc, last, wall0[0], live)
+            else:
+                self._lockstep(bag, acc, last, wall0[0], live)
         except RunFailure as failure:
             status, reason, code = "failed", str(failure), EXIT_FAILED
             if failure.kind == "input":
@@ -497,6 +529,8 @@ class SupervisorNode(Node):
         except Exception as exc:  # a bug: still finalize the bag, say what happened
             status, reason, code = "failed", f"supervisor: {type(exc).__name__}: {exc}", 1
         result = summary()
+        if self.timing is not None:
+            self.timing.close()
         self.bag = None
         if live is not None:
             live.close()
