@@ -1,0 +1,52 @@
+"""The pure parts of ``launch --realtime``: the clock, and the true zeta the supervisor judges."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from deltasync_ros.ros.realtime import PHASE, Clock, timing_labels, true_signals
+from deltasync_ros.run.lockstep import run_lockstep
+from deltasync_ros.run.wiring import Wiring
+
+
+def test_clock_maps_sim_time_to_wall_time():
+    clock = Clock(epoch=1000.0, rtf=0.25, dt=0.01)
+    assert clock.due(0) == 1000.0
+    assert clock.due(100) == pytest.approx(1004.0)  # 1 s of sim time is 4 s of wall time
+    # a sample of t_m = 0.5 s used half a period after t_k = 0.5 s is PHASE dt old (sim s)
+    used = clock.due(50) + PHASE * clock.dt / clock.rtf
+    assert clock.sim_age(used, 0.5) == pytest.approx(PHASE * 0.01)
+    assert timing_labels(2) == ["late_s", "zeta_used_norm", "overrun", "stale", "missing",
+                                "age_1", "age_2"]
+
+
+class Keep:
+    def __init__(self):
+        self.samples = []
+
+    def sample(self, k, t, outputs, telemetry):
+        self.samples.append(({n: np.array(v) for n, v in outputs.items()},
+                             {n: np.array(v) for n, v in telemetry.items()}))
+
+    def disturbance(self, *args):
+        pass
+
+
+@pytest.mark.parametrize("stem", ["noncollab_vicsek_n25", "collab_vicsek_n5",
+                                  "collab_circulant_n25"])
+def test_true_zeta_from_the_outputs_is_the_kernels(load_paper, stem):
+    # in lock-step every agent uses y_j(t_k): the zeta the supervisor forms from the outputs
+    # must then be the zeta the kernel computed (to rounding: another order of the sums)
+    scenario, design = load_paper(stem)
+    keep = Keep()
+    run_lockstep(scenario, design, t_final=0.2, keep_trajectory=False, sink=keep)
+    wiring = Wiring.from_graph(scenario.build_graph())
+    for outputs, telemetry in keep.samples[::5]:
+        true = true_signals(wiring, design.model.C, outputs)
+        scale = 1.0 + np.max(np.abs(telemetry["zeta"]))
+        assert np.max(np.abs(true["zeta"] - telemetry["zeta"])) <= 1e-12 * scale
+        assert np.allclose(true["zeta_norm"], telemetry["zeta_norm"], rtol=1e-12, atol=1e-12)
+        if "czeta_tilde_norm" in telemetry:
+            assert np.allclose(true["czeta_tilde_norm"], telemetry["czeta_tilde_norm"],
+                               rtol=1e-10, atol=1e-12)
