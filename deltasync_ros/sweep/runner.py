@@ -254,10 +254,12 @@ class Outcome:
 
 
 def _executor(workers: int, dask: str | None):
-    """(submit(fn, *args) -> future, as_completed(futures), close()) of the chosen backend."""
+    """(submit(fn, *args) -> future, wait(pending, timeout) -> (done, pending), close(now)) of
+    the chosen backend; close(now=True) drops the running cells (Ctrl-C)."""
     if dask is not None:
         try:
-            from distributed import Client, LocalCluster, as_completed
+            from distributed import Client, LocalCluster
+            from distributed import wait as dask_wait
         except ImportError as exc:  # pragma: no cover - distributed is pinned
             raise InputError(f"--dask: dask.distributed is not installed ({exc})") from None
         cluster = None
@@ -273,14 +275,22 @@ def _executor(workers: int, dask: str | None):
                 cluster.close()
             raise InputError(f"--dask {dask}: cannot connect: {one_line(exc, 200)}") from None
 
-        def close():
+        def wait(pending, timeout):
+            try:
+                done, rest = dask_wait(list(pending), timeout=timeout,
+                                       return_when="FIRST_COMPLETED")
+            except TimeoutError:
+                return set(), set(pending)
+            return set(done), set(rest)
+
+        def close(now=False):
             client.close()
             if cluster is not None:
                 cluster.close()
 
-        return (lambda fn, *a: client.submit(fn, *a, pure=False)), as_completed, close
+        return (lambda fn, *a: client.submit(fn, *a, pure=False)), wait, close
     if workers <= 1:
-        class Done:  # in-process: no pool to start
+        class Done:  # in-process: each cell runs when it is waited for
             def __init__(self, fn, args):
                 self.fn, self.args = fn, args
 
@@ -290,23 +300,42 @@ def _executor(workers: int, dask: str | None):
             def cancel(self):
                 return True
 
-        return (lambda fn, *a: Done(fn, a)), (lambda futures: list(futures)), (lambda: None)
+        def wait(pending, timeout):
+            first = min(pending, key=lambda future: future.order)
+            return {first}, set(pending) - {first}
+
+        count = iter(range(1 << 62))
+
+        def submit(fn, *args):
+            future = Done(fn, args)
+            future.order = next(count)
+            return future
+
+        return submit, wait, (lambda now=False: None)
     import concurrent.futures as cf
     import multiprocessing
 
     pool = cf.ProcessPoolExecutor(max_workers=workers, initializer=_worker_signals,
                                   mp_context=multiprocessing.get_context("spawn"))
 
-    def close():
+    def wait(pending, timeout):
+        done, rest = cf.wait(pending, timeout=timeout, return_when=cf.FIRST_COMPLETED)
+        return set(done), set(rest)
+
+    def close(now=False):
+        if now:  # our own workers: the cells they run are dropped, a rerun resumes them
+            for process in list(getattr(pool, "_processes", {}).values()):
+                process.terminate()
         pool.shutdown(wait=True, cancel_futures=True)
 
-    return pool.submit, cf.as_completed, close
+    return pool.submit, wait, close
 
 
 def run_sweep(spec, *, workers: int | None = None, dask: str | None = None, progress=None,
               stop=None, figures: bool = True) -> Outcome:
     """Run every cell of ``spec`` not yet in OUT/cells.jsonl, then write results.csv and the
-    figures. ``stop`` (an Event-like) ends it early: no new cell starts, finished ones stay."""
+    figures. ``stop`` (an Event-like) ends it early: running cells are dropped, finished
+    ones stay (a rerun resumes)."""
     os.makedirs(spec.out, exist_ok=True)
     store = Store(spec.out)
     outcome = Outcome()
@@ -325,33 +354,41 @@ def run_sweep(spec, *, workers: int | None = None, dask: str | None = None, prog
             progress.total = len(todo)
         if todo:
             count = default_workers(len(todo)) if workers is None else max(1, int(workers))
-            submit, as_completed, close = _executor(count, dask)
+            submit, wait, close = _executor(count, dask)
             futures = {}
+            interrupted = False
             try:
                 for cell in todo:
                     futures[submit(run_cell, cell.text, spec.base_dir, spec.engine)] = cell
-                for done, future in enumerate(as_completed(list(futures)), start=1):
-                    cell = futures[future]
-                    result = future.result()
-                    record = {"cell": cell.key, "axes": dict(zip(spec.axis_names, cell.values,
-                                                                 strict=True)), **result}
-                    store.append(record)
-                    if result["status"] == "error":
-                        errors[cell.key] = record
-                    outcome.ran += 1
-                    outcome.failed += result["status"] == "failed"
-                    outcome.errors += result["status"] == "error"
-                    if progress is not None:
-                        progress(done, len(todo), time.perf_counter() - start)
+                pending = set(futures)
+                done_count = 0
+                while pending:
                     if stop is not None and stop.is_set():
-                        outcome.interrupted = True
+                        interrupted = True
                         break
+                    done, pending = wait(pending, 0.5)
+                    for future in done:
+                        cell = futures[future]
+                        result = future.result()
+                        record = {"cell": cell.key, "axes": dict(zip(spec.axis_names,
+                                                                     cell.values, strict=True)),
+                                  **result}
+                        store.append(record)
+                        if result["status"] == "error":
+                            errors[cell.key] = record
+                        outcome.ran += 1
+                        outcome.failed += result["status"] == "failed"
+                        outcome.errors += result["status"] == "error"
+                        done_count += 1
+                        if progress is not None:
+                            progress(done_count, len(todo), time.perf_counter() - start)
             except KeyboardInterrupt:
-                outcome.interrupted = True
+                interrupted = True
             finally:
                 for future in futures:
                     future.cancel()
-                close()
+                close(now=interrupted)
+            outcome.interrupted = interrupted
         outcome.rows = write_csv(spec, {**errors, **store.records},
                                  os.path.join(spec.out, RESULTS))
         if figures and outcome.rows:

@@ -178,6 +178,23 @@ def test_bad_spec_files_and_options(tmp_path, paper):
     assert code == 2 and "--workers" in stderr
 
 
+def test_a_stopped_sweep_keeps_its_finished_cells(tmp_path, paper):
+    import threading
+
+    out = tmp_path / "out"
+    spec = load_spec(_spec(tmp_path, paper, GRID.format(out=out)))
+    stop = threading.Event()
+
+    def progress(done, total, wall):
+        stop.set()  # Ctrl-C after the first cell
+
+    outcome = run_sweep(spec, workers=1, progress=progress, stop=stop, figures=False)
+    assert outcome.interrupted and outcome.ran == 1
+    assert len(_table(out / RESULTS)) == 1
+    outcome = run_sweep(spec, workers=1, figures=False)
+    assert (outcome.ran, outcome.reused) == (3, 1)
+
+
 def test_one_sweep_per_out_folder(tmp_path):
     first = Store(str(tmp_path))
     try:
