@@ -120,7 +120,14 @@ def sample_handler(host, entry):
 
 
 class AgentLoop:
-    """The free-running loop of one agent process (``AgentHost.run_steps`` in real time)."""
+    """The free-running loop of one agent process (``AgentHost.run_steps`` in real time).
+
+    Per neighbour slot it holds the newest sample it may use. Without a network section that
+    is the newest arrived sample of a step m <= k; with one, the section acts on top of DDS: a
+    sample that arrived at wall time r is usable from r + delay / R on, it is lost by the
+    section's pattern (the same pure function of (seed, edge, m) as in lock-step), and only
+    the samples of the period's steps count. y and x_hat of an edge are used from one step m.
+    """
 
     def __init__(self, host, epoch: float):
         self.host = host
@@ -158,6 +165,7 @@ class AgentLoop:
                     group, r = block[row]
                     self.source[(a, s)] = (group, r)
                     self.listeners.setdefault(group, []).append((a, s))
+        self.local = {}  # step m -> this process's own outputs of t_m (for hosted neighbours)
 
     def _usable(self, a: int, s: int, m: int, arrived: float, k: int, now: float) -> bool:
         if m > k or m <= self.held_m[a, s]:
@@ -168,9 +176,9 @@ class AgentLoop:
             return False
         return not bool(self.net.lost(np.full(self.net.mask.shape, m))[a, s])
 
-    def _select(self, k: int, now: float, outputs: dict, taken: dict) -> None:
+    def _select(self, k: int, now: float, taken: dict) -> None:
         """Update the held sample of every slot at step k (wall time ``now``); ``taken``: the
-        wall time at which this process's own samples of steps m were taken (published)."""
+        wall time at which this process's own samples of step m were taken (published)."""
         host = self.host
         names = host.kernel.exchanged
         for (a, s), (group, r) in self.source.items():
@@ -188,10 +196,10 @@ class AgentLoop:
                 continue
             m = max(found)
             for name in names:
-                dim = host.kernel.dims[name]
                 if group == "local":
                     values = self.local[m][name][r]
                 else:
+                    dim = host.kernel.dims[name]
                     values = next(v for mm, v, _w in queues[name] if mm == m)
                     values = np.asarray(values).reshape(len(group), dim)[r]
                 self.held[name][a, s] = values
@@ -225,12 +233,9 @@ class AgentLoop:
         host, clock = self.host, self.clock
         kernel, dt, substeps = host.kernel, host.dt, host.substeps
         weights, mask = host.weights, host.mask
-        count, width = self.count, self.width
-        dims = kernel.dims
         last_heard = time.monotonic()
         outputs = kernel.outputs(host.state)
-        self.local = {}  # step m -> this process's own outputs of t_m (for hosted neighbours)
-        taken = {}  # step m -> the wall time they were taken
+        taken = {}  # step m -> the wall time this process's own samples of t_m were taken
         keep = 1 + (0 if self.net is None else int(self.net.delay.max(initial=0))
                     + int(self.net.period))
         k = 0
@@ -244,27 +249,17 @@ class AgentLoop:
             last_heard = self._wait_until(clock.due(k) + PHASE * dt / clock.rtf, last_heard)
             host.inbox.drain()
             used_at = time.time()
-            live = mask.copy()  # an edge counts once each exchanged signal has a sample
-            stale = np.zeros(count)
-            ages = np.full((count, width), math.nan)
-            samples = {name: np.zeros((count, width, dims[name])) for name in kernel.exchanged}
-            for name in kernel.exchanged:
-                arrived = np.zeros((count, width), dtype=bool)
-                for a, row in enumerate(host.slots[name]):
-                    for s, entry in enumerate(row):
-                        newest = self._newest(entry, k)
-                        if newest is None:
-                            continue
-                        samples[name][a, s] = newest[1]
-                        arrived[a, s] = True
-                        if name == "y":  # the age of an edge's information: its y sample
-                            stale[a] += newest[0] < k
-                            ages[a, s] = clock.sim_age(used_at, step_time(newest[0], dt))
-                live &= arrived
+            self._select(k, used_at, taken)
+            live = mask & (self.held_m >= 0)
+            stale = np.count_nonzero(live & (self.held_m < k), axis=1)
+            ages = np.where(live, clock.sim_age(used_at, self.held_m * dt), np.nan)
+            samples = self.held
             self._counts = np.stack([stale, np.count_nonzero(mask & ~live, axis=1)], axis=1)
             degree = in_degree(weights, live)
             sums = {name: weighted_sum(weights, samples[name], live) for name in kernel.exchanged}
             telemetry = kernel.telemetry(host.state, degree, sums)
+            if self.net is not None:  # what the bag's network topics record
+                telemetry = dict(telemetry, **self._network_fields(k, telemetry, live))
             rows = pack_telemetry(host.fields, telemetry, outputs)
             stamp = stamp_ns(step_time(k, dt))
             host.telemetry_pub.publish(host.telemetry_wire.encode(k, stamp, rows))
@@ -290,6 +285,17 @@ class AgentLoop:
             k += 1
             host.k = k
             outputs = kernel.outputs(host.state)
+
+    def _network_fields(self, k: int, telemetry: dict, live) -> dict:
+        """zeta_used, sample_age (k - m in steps, -1 none, NaN padding) and lost (the pattern
+        of the samples taken at t_k), padded to the network topics' width."""
+        net, width = self.net, self.width
+        age = np.full(net.mask.shape, math.nan)
+        age[:, :width] = np.where(live, k - self.held_m, -1)
+        age[~net.mask] = math.nan
+        lost = net.lost(k).astype(np.float64)
+        lost[~(net.mask & net.publishes(k))] = math.nan
+        return {"zeta_used": telemetry["zeta"], "sample_age": age, "lost": lost}
 
     def _timing(self, k: int, stamp: int, late: float, telemetry: dict, ages, overrun) -> None:
         count = self.count

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import json
+import subprocess
 
 import numpy as np
 import pytest
@@ -25,7 +26,7 @@ from deltasync_ros.kernel import step_times
 from deltasync_ros.ros.realtime import PHASE
 from deltasync_ros.run.lockstep import RunSetup, run_lockstep
 
-RTF = 0.25  # a quarter of real time: 7 engineers share 2 cores (README, "Real time")
+RTF = 0.1  # a tenth of real time: 7 engineers share 2 cores (README, "Real time")
 MAX_AGE_S = 0.5  # sim seconds: 50 steps of dt = 0.01
 STALE_STEPS = 2
 REALTIME_KEYS = {"rtf", "phase", "age_p50_s", "age_p99_s", "age_max_s", "age_min_s",
@@ -91,7 +92,7 @@ def test_realtime_against_lockstep(ros_runner, tmp_path, stem, t_final, extra):
     if rt["samples_stale"] == 0 and rt["samples_missing"] == 0:
         assert summary["rho_final"] == reference["rho_final"]  # the lock-step run itself
     assert rt["age_p99_s"] <= (STALE_STEPS + PHASE) * dt + 0.01, \
-        "this machine is too loaded for R = 0.25: the samples were older than the bound assumes"
+        "this machine is too loaded for R = 0.1: the samples were older than the bound assumes"
     bound = _relative(_held_rho(scenario, design, t_final, STALE_STEPS),
                       reference["rho_final"]).max()
     print(f"{stem}: rho_final change {change.max():.3g}, bound {bound:.3g} (every sample "
@@ -108,3 +109,29 @@ def test_bad_realtime_options_exit_2(ros_runner, args, message):
     result = ros_runner.launch(f"{PAPER}/noncollab_vicsek_n5.yaml", *args)
     assert result.returncode == 2
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+
+
+def test_realtime_with_a_network_section(ros_runner, tmp_path):
+    # the section's delay comes on top of the real one: every sample is at least that old when
+    # used; its loss pattern is the seed's (the bag records it); period: only its steps count
+    text = open(f"{PAPER}/noncollab_vicsek_n5.yaml", encoding="utf-8").read()
+    scenario = tmp_path / "net.yaml"
+    scenario.write_text(text + "\nnetwork: {delay: 0.05, loss: 0.2, period: 0.02, seed: 4}\n")
+    bag = tmp_path / "net.mcap"
+    result = ros_runner.launch(scenario, "--t-final", 2, "--realtime", "--rtf", RTF, "--out",
+                               bag, "--json", "--quiet", timeout=240)
+    assert result.returncode == 0, result.stderr
+    rt = json.loads(result.stdout)["realtime"]
+    dt = 0.01
+    print(f"network: realtime {json.dumps(rt)}")
+    assert rt["age_min_s"] >= 0.05 + PHASE * dt - 1e-3
+    assert rt["samples_stale"] == rt["samples_used"]  # a delay of 5 steps: all are older
+    assert rt["age_max_s"] < MAX_AGE_S
+    inspected = subprocess.run(ros_runner.command("inspect", bag, "--json"), env=ros_runner.env,
+                               capture_output=True, text=True, timeout=120)
+    assert inspected.returncode == 0, inspected.stderr
+    network = json.loads(inspected.stdout)["network"]
+    assert network["pattern_matches_seed"] is True
+    assert 0 < network["lost"] < network["samples"]
+    # only the period's steps publish: half of the steps, 4 edges each
+    assert network["samples"] == 4 * 101
