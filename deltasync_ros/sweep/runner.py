@@ -219,7 +219,10 @@ def write_csv(spec, records: dict, path: str) -> list:
         for key in row["summary"]:
             if key not in summary_keys:
                 summary_keys.append(key)
-    columns = [*spec.axis_names, *FIXED_COLUMNS, *summary_keys, *DERIVED_COLUMNS]
+    # a summary key spelled like an axis (both dotted) gets a prefix: column names are unique
+    shown_keys = [f"summary.{k}" if k in spec.axis_names or k in FIXED_COLUMNS else k
+                  for k in summary_keys]
+    columns = [*spec.axis_names, *FIXED_COLUMNS, *shown_keys, *DERIVED_COLUMNS]
     buffer = io.StringIO()
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(columns)

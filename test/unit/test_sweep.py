@@ -178,6 +178,31 @@ def test_bad_spec_files_and_options(tmp_path, paper):
     assert code == 2 and "--workers" in stderr
 
 
+def test_the_issue_spec_network_delay_by_loss(tmp_path, paper):
+    # the minimal spec of the README: network keys on a scenario without a network section
+    out = tmp_path / "out"
+    path = _spec(tmp_path, paper, f"""\
+t_final: 1
+axes:
+  network.delay: [0, 0.1]
+  network.loss: [0, 0.5]
+out: {out}
+""")
+    code, stdout, stderr = _cli("sweep", path, "--workers", "1", "--quiet", "--no-figures")
+    assert code == 0, stderr
+    rows = _table(out / RESULTS)
+    assert [(r["network.delay"], r["network.loss"]) for r in rows] == [
+        ("0", "0"), ("0", "0.5"), ("0.1", "0"), ("0.1", "0.5")]
+    for row in rows:
+        lost = float(row["network.lost_fraction"])
+        if row["network.loss"] == "0":
+            assert lost == 0.0
+        else:
+            assert 0.4 < lost < 0.6  # 400 samples of p = 0.5
+        age = int(row["network.max_sample_age"])
+        assert age >= (10 if row["network.delay"] == "0.1" else 0)
+
+
 def test_a_stopped_sweep_keeps_its_finished_cells(tmp_path, paper):
     import threading
 
