@@ -124,6 +124,9 @@ def run(args) -> int:
     if args.rtf is not None and not (math.isfinite(args.rtf) and args.rtf > 0):
         raise InputError(f"--rtf: expected a number > 0, found {args.rtf}")
     scenario, design = load_and_design(args.scenario, "launch")
+    if args.realtime and getattr(scenario.simulation, "step", "fixed") != "fixed":
+        raise InputError("--realtime: needs simulation.step: fixed (each agent's timer ticks "
+                         "at the communication step dt)")
     check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
 

@@ -469,7 +469,7 @@ def run_supervisor(sup, bag, acc, last, wall0, live=None) -> None:
             if live is not None:
                 live.sample(next_k, t, outputs, telemetry)
             if next_k < steps:
-                times, w_nodes = sent.pop(next_k)
+                times, w_nodes = sent.pop(next_k)[:2]  # (times, w_nodes, dt_k)
                 if bag is not None:
                     bag.disturbance(next_k, times, w_nodes)
                 if live is not None:
