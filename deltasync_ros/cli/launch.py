@@ -127,6 +127,9 @@ def run(args) -> int:
     if args.realtime and getattr(scenario.simulation, "step", "fixed") != "fixed":
         raise InputError("--realtime: needs simulation.step: fixed (each agent's timer ticks "
                          "at the communication step dt)")
+    if args.realtime and scenario.simulation.hold != "zero":
+        raise InputError("--realtime: needs simulation.hold: zero (the real-time exchange "
+                         "carries no derivatives)")
     check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
 

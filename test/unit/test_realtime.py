@@ -50,3 +50,26 @@ def test_true_zeta_from_the_outputs_is_the_kernels(load_paper, stem):
         if "czeta_tilde_norm" in telemetry:
             assert np.allclose(true["czeta_tilde_norm"], telemetry["czeta_tilde_norm"],
                                rtol=1e-10, atol=1e-12)
+
+
+@pytest.mark.parametrize("key, value, pattern", [
+    ("step", "adaptive", r"^deltasync launch: error: --realtime: needs simulation\.step: fixed"),
+    ("hold", "first", r"^deltasync launch: error: --realtime: needs simulation\.hold: zero"),
+])
+def test_realtime_refuses_what_its_timers_cannot_run(tmp_path, paper, key, value, pattern):
+    """Each agent's timer ticks at a fixed dt and the real-time exchange carries positions only,
+    so an adaptive step or the first-order hold is refused in one line (exit 2), before any
+    process starts."""
+    import re
+
+    import yaml
+    from contract import run_cli
+
+    data = yaml.safe_load(open(paper("noncollab_vicsek_n5")))
+    data.setdefault("simulation", {})[key] = value
+    path = tmp_path / "s.yaml"
+    path.write_text(yaml.safe_dump(data))
+    outcome = run_cli(["launch", str(path), "--realtime", "--t-final", "0.1"])
+    assert outcome.code == 2, outcome.stderr
+    errors = [line for line in outcome.stderr.splitlines() if line.strip()]
+    assert len(errors) == 1 and re.match(pattern, errors[0]), outcome.stderr
