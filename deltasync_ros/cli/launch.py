@@ -105,6 +105,10 @@ def run(args) -> int:
     if args.agents_per_process is not None and args.agents_per_process < 1:
         raise InputError(f"--agents-per-process: expected an integer >= 1, found "
                          f"{args.agents_per_process}")
+    if args.realtime and (args.hosts is not None or args.emulate_hosts is not None):
+        # the hosts' plan carries no real-time parameters: its agents would run lock-step
+        raise InputError("--realtime: not available with --hosts or --emulate-hosts yet "
+                         "(one host only)")
     hosts = None
     if args.hosts is not None:
         from deltasync_ros.ros.hosts import load_hosts

@@ -73,3 +73,17 @@ def test_realtime_refuses_what_its_timers_cannot_run(tmp_path, paper, key, value
     assert outcome.code == 2, outcome.stderr
     errors = [line for line in outcome.stderr.splitlines() if line.strip()]
     assert len(errors) == 1 and re.match(pattern, errors[0]), outcome.stderr
+
+
+@pytest.mark.parametrize("option", [["--hosts", "hosts.yaml"], ["--emulate-hosts", "2"]])
+def test_realtime_refuses_a_run_across_hosts(tmp_path, paper, option):
+    """The plan of a run across hosts carries no real-time parameters (its agent processes
+    would run lock-step against a real-time supervisor): refused in one line, exit 2."""
+    from contract import run_cli
+
+    outcome = run_cli(["launch", paper("noncollab_vicsek_n5"), "--realtime", *option,
+                       "--t-final", "0.1"])
+    assert outcome.code == 2, outcome.stderr
+    errors = [line for line in outcome.stderr.splitlines() if line.strip()]
+    assert errors == ["deltasync launch: error: --realtime: not available with --hosts or "
+                      "--emulate-hosts yet (one host only)"], outcome.stderr
