@@ -262,6 +262,10 @@ def _build_cells(base, axes, t_final, engine, scenario_path, parse_scenario, che
                                       base_dir=os.path.dirname(scenario_path))
         except InputError as exc:
             raise SpecError(f"cell ({label}): {one_line(exc, 300)}") from None
+        if engine == "continuous" and scenario.network is not None:  # run_continuous refuses it
+            raise SpecError(f"cell ({label}): engine: continuous refuses a network section "
+                            f"(delay, loss and period act on the lock-step engines' samples); "
+                            f"use engine: lockstep")
         if check_designs:
             marker = json.dumps({"model": document.get("model"),
                                  "protocol": document.get("protocol")}, sort_keys=True)

@@ -150,6 +150,8 @@ out: {out}
     ("axes: {simulation.dt: [0.01]}\nout: x\nengine: ros\n", "engine: expected one of"),
     ("axes: {simulation.dt: [0.01]}\nout: x\ncolour: red\n", "colour: unknown key"),
     ("axes: {protocol.d: [.nan]}\nout: x\n", "expected finite values"),
+    ("axes: {network.delay: [0, 0.1]}\nout: x\nengine: continuous\n",
+     "cell (network.delay=0): engine: continuous refuses a network section"),
 ])
 def test_bad_specs_are_one_line_and_write_nothing(tmp_path, paper, body, message):
     path = _spec(tmp_path, paper, body)
