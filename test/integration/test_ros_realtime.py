@@ -26,7 +26,7 @@ from deltasync_ros.kernel import step_times
 from deltasync_ros.ros.realtime import PHASE
 from deltasync_ros.run.lockstep import RunSetup, run_lockstep
 
-RTF = 0.1  # a tenth of real time: 7 engineers share 2 cores (README, "Real time")
+RTF = 0.1  # a tenth of real time, so that a loaded 2-core CI machine keeps up ("Real time")
 MAX_AGE_S = 0.5  # sim seconds: 50 steps of dt = 0.01
 STALE_STEPS = 2
 REALTIME_KEYS = {"rtf", "phase", "age_p50_s", "age_p99_s", "age_max_s", "age_min_s",
