@@ -166,15 +166,28 @@ class AgentLoop:
                     self.source[(a, s)] = (group, r)
                     self.listeners.setdefault(group, []).append((a, s))
         self.local = {}  # step m -> this process's own outputs of t_m (for hosted neighbours)
+        # the loss flags of every slot for the samples of step m (``net.lost(m)``), hashed once
+        # per step m rather than once per sample and slot; older steps are dropped (and
+        # hashed again should a sample of theirs still arrive: a pure function of m)
+        self._lost = {}
+        self._lost_keep = 0 if self.net is None else (
+            int(self.net.delay.max(initial=0)) + int(self.net.period)
+            + REALTIME_EXCHANGE["depth"])
+
+    def _lost_at(self, m: int) -> np.ndarray:
+        flags = self._lost.get(m)
+        if flags is None:
+            flags = self._lost[m] = self.net.lost(m)
+        return flags
 
     def _usable(self, a: int, s: int, m: int, arrived: float, k: int, now: float) -> bool:
         if m > k or m <= self.held_m[a, s]:
             return False
         if self.net is None:
             return True
-        if arrived + self.delay_wall[a, s] > now or not self.net.publishes(m):
+        if arrived + self.delay_wall[a, s] > now or m % self.net.period:
             return False
-        return not bool(self.net.lost(np.full(self.net.mask.shape, m))[a, s])
+        return not self._lost_at(m)[a, s]
 
     def _select(self, k: int, now: float, taken: dict) -> None:
         """Update the held sample of every slot at step k (wall time ``now``); ``taken``: the
@@ -211,6 +224,8 @@ class AgentLoop:
                 kept = [item for item in entry.queue if item[0] > floor]
                 entry.queue.clear()
                 entry.queue.extend(kept)
+        for m in [m for m in self._lost if m < k - self._lost_keep]:
+            del self._lost[m]
 
     def _wait_until(self, wall: float, last_heard: float) -> float:
         host = self.host

@@ -87,3 +87,66 @@ def test_realtime_refuses_a_run_across_hosts(tmp_path, paper, option):
     errors = [line for line in outcome.stderr.splitlines() if line.strip()]
     assert errors == ["deltasync launch: error: --realtime: not available with --hosts or "
                       "--emulate-hosts yet (one host only)"], outcome.stderr
+
+
+# -- the agents' hold of neighbour samples with a network section (AgentLoop, no rclpy) ----------
+def _loop(spec, rows, ids=(1, 2), group=(3, 4)):
+    """An AgentLoop on a stand-in host: agents ``ids`` listen (``rows``) to the agents of one
+    remote process ``group``, exchanging y only (p = 1)."""
+    from collections import deque
+    from types import SimpleNamespace
+
+    from deltasync_ros.kernel import neighbour_slots
+    from deltasync_ros.network import NetworkHold
+    from deltasync_ros.ros.realtime import AgentLoop
+
+    dims = {"y": 1}
+    index, weights, mask = neighbour_slots(rows)
+    row_of = {j: len(ids) + r for r, j in enumerate(group)}
+    gather = np.zeros(weights.shape, np.int64)
+    for a, row in enumerate(rows):
+        for s, (j, _w) in enumerate(row):
+            gather[a, s] = row_of[j]
+    host = SimpleNamespace(
+        rtf=1.0, dt=0.01, weights=weights, mask=mask, ids=list(ids), remote_groups=[group],
+        gather=gather, kernel=SimpleNamespace(exchanged=("y",), dims=dims),
+        network=NetworkHold(spec, list(ids), rows, dims, 0.01, 10_000),
+        inputs={("y", group): SimpleNamespace(queue=deque())})
+    return AgentLoop(host, epoch=0.0), host.inputs[("y", group)].queue
+
+
+def _feed(loop, queue, k, group=(3, 4)):
+    """The sample of step k of every agent of ``group`` arrives (long before it is used)."""
+    queue.append((k, np.arange(len(group), dtype=float) + k, -1e9))
+    loop._select(k, 1e9, {})
+
+
+ROWS = [[(3, 1.0), (4, 1.0)], [(3, 1.0), (4, 1.0)]]
+
+
+def test_realtime_hold_hashes_each_step_once_and_keeps_the_pattern(monkeypatch):
+    """The loss flags of the samples of step m are hashed once for every slot (not once per
+    sample, slot and step looked at), and the sample each slot holds is the newest one the
+    loss pattern of the lock-step engine and the bag (``NetworkHold.lost``) delivers."""
+    from deltasync_ros import network
+    from deltasync_ros.network import NetworkSpec
+
+    spec = NetworkSpec(loss=0.5, seed=11)
+    loop, queue = _loop(spec, ROWS)
+    reference = loop.net
+    lost = np.array([reference.lost(np.full(reference.mask.shape, m)) for m in range(120)])
+    hashed = []
+    uniform = network._uniform
+
+    def counted(key, step):
+        hashed.append(int(np.max(step)))
+        return uniform(key, step)
+
+    monkeypatch.setattr(network, "_uniform", counted)
+    for k in range(0, 120, 3):  # three samples arrive per step: each looked at by every slot
+        for m in range(k, k + 3):
+            queue.append((m, np.zeros(2) + m, -1e9))
+        loop._select(k + 2, 1e9, {})
+        delivered = np.where(~lost[: k + 3], np.arange(k + 3)[:, None, None], -1)
+        assert np.array_equal(loop.held_m, delivered.max(axis=0)), k
+    assert len(hashed) == len(set(hashed)) <= 120
