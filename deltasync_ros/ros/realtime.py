@@ -165,6 +165,9 @@ class AgentLoop:
                     group, r = block[row]
                     self.source[(a, s)] = (group, r)
                     self.listeners.setdefault(group, []).append((a, s))
+        self._slots = {group: tuple(np.array(index, np.int64) for index in zip(*slots,
+                                                                               strict=True))
+                       for group, slots in self.listeners.items()}  # (rows, cols) per group
         self.local = {}  # step m -> this process's own outputs of t_m (for hosted neighbours)
         # the loss flags of every slot for the samples of step m (``net.lost(m)``), hashed once
         # per step m rather than once per sample and slot; older steps are dropped (and
@@ -188,6 +191,17 @@ class AgentLoop:
         if arrived + self.delay_wall[a, s] > now or m % self.net.period:
             return False
         return not self._lost_at(m)[a, s]
+
+    def _wanted(self, m: int, rows, cols, held) -> bool:
+        """Whether a sample of step m may still be used by one of the slots (rows, cols) it
+        feeds, which hold the samples of steps ``held``: it is newer, and with a network
+        section also of a publishing step and not lost on that slot (so that an edge that
+        never delivers does not keep every sample)."""
+        if self.net is None:
+            return m > held.min()
+        if m % self.net.period:
+            return False
+        return bool(np.any((m > held) & ~self._lost_at(m)[rows, cols]))
 
     def _select(self, k: int, now: float, taken: dict) -> None:
         """Update the held sample of every slot at step k (wall time ``now``); ``taken``: the
@@ -217,11 +231,11 @@ class AgentLoop:
                     values = np.asarray(values).reshape(len(group), dim)[r]
                 self.held[name][a, s] = values
             self.held_m[a, s] = m
-        for group, slots in self.listeners.items():  # forget what no slot can use any more
-            floor = min(self.held_m[a, s] for a, s in slots)
+        for group, (rows, cols) in self._slots.items():  # forget what no slot can use any more
+            held = self.held_m[rows, cols]
             for name in names:
                 entry = host.inputs[(name, group)]
-                kept = [item for item in entry.queue if item[0] > floor]
+                kept = [item for item in entry.queue if self._wanted(item[0], rows, cols, held)]
                 entry.queue.clear()
                 entry.queue.extend(kept)
         for m in [m for m in self._lost if m < k - self._lost_keep]:

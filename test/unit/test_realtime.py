@@ -124,6 +124,28 @@ def _feed(loop, queue, k, group=(3, 4)):
 ROWS = [[(3, 1.0), (4, 1.0)], [(3, 1.0), (4, 1.0)]]
 
 
+@pytest.mark.parametrize("overrides", [
+    dict(loss=1.0),  # no edge ever delivers
+    dict(edges=((4, 1, 1.0),)),  # one edge never delivers, the others always do
+])
+def test_realtime_queue_keeps_only_what_a_slot_can_still_use(overrides):
+    """An edge that never delivers holds no sample (held step -1); the remote queue must not
+    keep every sample for it: with delay 0 every sample is used (or lost) the step it arrives,
+    so at most the newest one stays."""
+    from deltasync_ros.network import EdgeOverride, NetworkSpec
+
+    overrides = dict(overrides)
+    edges = tuple(EdgeOverride(j, i, loss=loss) for j, i, loss in overrides.pop("edges", ()))
+    loop, queue = _loop(NetworkSpec(edges=edges, seed=7, **overrides), ROWS)
+    for k in range(200):
+        _feed(loop, queue, k)
+        assert len(queue) <= 1, (k, len(queue))
+    expected = np.full((2, 2), -1 if overrides else 199)
+    if not overrides:
+        expected[0, 1] = -1  # edge 4->1 never delivers
+    assert np.array_equal(loop.held_m, expected)
+
+
 def test_realtime_hold_hashes_each_step_once_and_keeps_the_pattern(monkeypatch):
     """The loss flags of the samples of step m are hashed once for every slot (not once per
     sample, slot and step looked at), and the sample each slot holds is the newest one the
