@@ -458,12 +458,11 @@ def run_supervisor(sup, bag, acc, last, wall0, live=None) -> None:
         _ids,
     )
     from deltasync_ros.run.lockstep import DIVERGENCE_HINT
-    from deltasync_ros.run.wiring import Wiring
     from deltasync_ros.wire.telemetry import unpack_telemetry
 
     steps, dt, window = sup.steps, sup.dt, sup.window
     clock = Clock(sup.epoch, sup.rtf, dt)
-    wiring = Wiring.from_graph(sup.scenario.build_graph())
+    wiring = sup.wiring  # the supervisor's (built once, on first use)
     C = sup.design.model.C
     sent = {}
     next_w = 0

@@ -63,6 +63,23 @@ class RunFailure(Exception):
         self.kind, self.fields = kind, fields
 
 
+def run_clock(scenario, design, kernel, steps: int):
+    """The run's clock (t_k and dt_k) and the wiring it was built from, or None.
+
+    simulation.step: adaptive chooses dt_k from the telemetry, the rule of the reference
+    engine on the same data, and needs the in-degrees (and later the neighbour sums); a fixed
+    step needs neither, so the graph (O(N + edges) at start-up) is not built for it here."""
+    sim = scenario.simulation
+    wiring = None
+    if sim.step == "adaptive":
+        wiring = Wiring.from_graph(scenario.build_graph())
+        degree = wiring.degree
+    else:  # unused by a fixed step's clock
+        degree = np.zeros(scenario.n_agents)
+    clock = StepClock(sim, kernel, degree, delta=design.delta, t_final=steps * sim.dt)
+    return clock, wiring
+
+
 class SupervisorNode(Node):
     """The supervisor: parameters and endpoints; ``run()`` is the whole run."""
 
@@ -80,11 +97,8 @@ class SupervisorNode(Node):
         self.steps = self.steps or horizon_steps(sim.t_final, sim.dt)
         self.disturbance = self.scenario.build_disturbance()
         self.kernel = make_kernel(self.design, rho0=self.scenario.protocol.rho0, hold=sim.hold)
-        # the run's clock: t_k and dt_k (simulation.step: adaptive chooses dt_k from the
-        # telemetry, the rule of the reference engine on the same data)
-        self.wiring = Wiring.from_graph(self.scenario.build_graph())
-        self.clock = StepClock(sim, self.kernel, self.wiring.degree, delta=self.design.delta,
-                               t_final=self.steps * sim.dt)
+        self.clock, self._wiring = run_clock(self.scenario, self.design, self.kernel,
+                                             self.steps)
         self.adaptive = self.clock.adaptive
         if self.adaptive:
             self.window = min(self.window, STEP_LAG)  # dt_k needs the telemetry of k - lag
@@ -114,6 +128,14 @@ class SupervisorNode(Node):
         CLOCK.mark("designed")
         self._open_endpoints()
         CLOCK.mark("endpoints")
+
+    @property
+    def wiring(self) -> Wiring:
+        """The graph's wiring (neighbour sums, in-degrees), built on first use: the adaptive
+        clock's and the real-time supervisor's; a fixed step in lock-step needs none."""
+        if self._wiring is None:
+            self._wiring = Wiring.from_graph(self.scenario.build_graph())
+        return self._wiring
 
     def _read_parameters(self) -> None:
         S, I, D, B = (ParameterType.PARAMETER_STRING, ParameterType.PARAMETER_INTEGER,

@@ -189,3 +189,41 @@ def test_a_network_section_is_refused_with_an_adaptive_step():
     with pytest.raises(ScenarioError, match="network: not available with simulation.step: "
                                             "adaptive"):
         loads_scenario(yaml.safe_dump(data))
+
+
+@pytest.mark.parametrize("step", ["fixed", "adaptive"])
+def test_the_supervisor_builds_the_graph_only_for_the_adaptive_clock(monkeypatch, step):
+    """The supervisor's start-up builds the graph (O(N + edges)) only when its clock needs the
+    in-degrees; a fixed step's clock is the same without it (t_k, the last step)."""
+    from deltasync_ros.ros.supervisor_node import run_clock
+
+    scenario, design = scenario_and_design(adaptive_text(step=step, dt=0.01))
+    kernel = make_kernel(design, rho0=scenario.protocol.rho0)
+    wiring = Wiring.from_graph(scenario.build_graph())
+    built = []
+    original = type(scenario).build_graph
+    monkeypatch.setattr(type(scenario), "build_graph",
+                        lambda self: built.append(1) or original(self))
+    steps = 100
+    clock, kept = run_clock(scenario, design, kernel, steps)
+    reference = StepClock(scenario.simulation, kernel, wiring.degree, delta=design.delta,
+                          t_final=steps * scenario.simulation.dt)
+    assert clock.adaptive == reference.adaptive == (step == "adaptive")
+    if step == "fixed":
+        assert built == [] and kept is None
+        # what needs it later (the real-time supervisor's true zeta) builds it once, on use
+        from types import SimpleNamespace
+
+        from deltasync_ros.ros.supervisor_node import SupervisorNode
+
+        sup = SimpleNamespace(_wiring=kept, scenario=scenario)
+        first = SupervisorNode.wiring.fget(sup)
+        assert SupervisorNode.wiring.fget(sup) is first and built == [1]
+        assert np.array_equal(first.degree, wiring.degree)
+        assert [clock.t(k) for k in range(steps + 1)] == [reference.t(k)
+                                                          for k in range(steps + 1)]
+        assert [k for k in range(steps + 2) if clock.is_last(k)] == [
+            k for k in range(steps + 2) if reference.is_last(k)]
+    else:
+        assert built == [1] and np.array_equal(kept.degree, wiring.degree)
+        assert np.array_equal(clock.degree, reference.degree)
