@@ -5,9 +5,11 @@ model"), used by the reference engine and by the ROS agents' inboxes alike, so t
 engine and every process layout agrees bit for bit:
 
 - a sample of agent j taken at step m travels on edge j->i and is usable by agent i from the
-  first step whose time is >= t_m + delay_ji (``usable``; with a fixed dt: step m + D_ji);
+  first step whose time is >= t_m + delay_ji (``usable``; with a fixed dt: step m + D_ji; with
+  ``simulation.step: adaptive`` the comparison is made in whole ticks, see ``NetworkHold``);
 - it is lost with probability loss_ji, a pure function of (seed, j, i, m) (``loss_uniform``);
-- agents publish only at the steps of their period (``publishes``);
+- agents publish at the first step whose time is >= each multiple of the period: step 0, and
+  step m when (t_{m-1}, t_m] holds a multiple of it (``publishes``; a fixed dt: m % P == 0);
 - agent i uses the newest usable, non-lost sample of each in-neighbour (``NetworkHold``); an
   edge with nothing yet contributes nothing to zeta_i, nor to the in-degree.
 """
@@ -135,12 +137,13 @@ class NetworkSpec:
                           for e in self.edges]}
 
 
-def whole_multiple(value: float, dt: float, path: str) -> int:
-    """value / dt as an integer, refused unless within STEP_TOLERANCE of one."""
+def whole_multiple(value: float, dt: float, path: str, unit: str = "simulation.dt") -> int:
+    """value / dt as an integer, refused unless within STEP_TOLERANCE of one (``unit`` names
+    dt in the message: simulation.dt, or the tick of an adaptive step)."""
     ratio = value / dt
     steps = round(ratio)
     if not math.isfinite(ratio) or abs(ratio - steps) > STEP_TOLERANCE * max(1.0, ratio):
-        raise ScenarioError(f"{path}: expected a multiple of simulation.dt={dt:g} (to "
+        raise ScenarioError(f"{path}: expected a multiple of {unit}={dt:g} (to "
                             f"{STEP_TOLERANCE:g} relative), found {value:g} ({path.split('.')[-1]}"
                             f"/dt = {ratio:.6g})")
     return int(steps)
@@ -157,9 +160,13 @@ def check_hold_size(delay_steps: int, steps: int, slots: int, width: int, path: 
 
 
 def parse_network(section, *, graph, dt: float, seed: int, steps: int = 0,
-                  width: int = 1) -> NetworkSpec | None:
+                  width: int = 1, unit: str = "simulation.dt") -> NetworkSpec | None:
     """Validate the ``network`` section (None when absent). ``graph`` checks the edges; the
-    scenario's ``steps`` and the exchanged ``width`` (floats per sample) bound the hold."""
+    scenario's ``steps`` and the exchanged ``width`` (floats per sample) bound the hold.
+
+    ``dt`` is the time grid the delays and the period must be whole multiples of: simulation.dt,
+    or with ``step: adaptive`` the tick dt_min (``unit`` names it in the messages); ``steps``
+    then counts the horizon in ticks (the most steps the run can take)."""
     from deltasync_ros.inputs import MAX_SEED, MAX_STEPS
     from deltasync_ros.scenario import _check_keys, _fail, _integer, _mapping, _number
 
@@ -170,9 +177,9 @@ def parse_network(section, *, graph, dt: float, seed: int, steps: int = 0,
 
     def delay_of(value, path):
         delay = _number(value, path, nonnegative=True)
-        if whole_multiple(delay, dt, path) > MAX_STEPS:
+        if whole_multiple(delay, dt, path, unit) > MAX_STEPS:
             raise ScenarioError(f"{path}: {delay:g} s is more than {MAX_STEPS} steps of "
-                                f"dt={dt:g}")
+                                f"{unit}={dt:g}")
         return delay
 
     def loss_of(value, path):
@@ -186,8 +193,8 @@ def parse_network(section, *, graph, dt: float, seed: int, steps: int = 0,
     period = None
     if "period" in section:
         period = _number(section["period"], "network.period", positive=True)
-        if whole_multiple(period, dt, "network.period") < 1:
-            raise _fail("network.period", f"at least simulation.dt={dt:g}", section["period"])
+        if whole_multiple(period, dt, "network.period", unit) < 1:
+            raise _fail("network.period", f"at least {unit}={dt:g}", section["period"])
         if period / dt > MAX_STEPS:
             raise ScenarioError(f"network.period: {period:g} s is more than {MAX_STEPS} steps")
     net_seed = seed
@@ -221,7 +228,7 @@ def parse_network(section, *, graph, dt: float, seed: int, steps: int = 0,
             loss_of(entry["loss"], f"{path}.loss") if "loss" in entry else None))
     spec = NetworkSpec(delay, loss, period, net_seed, tuple(overrides))
     longest = max([delay] + [e.delay for e in overrides if e.delay is not None])
-    check_hold_size(whole_multiple(longest, dt, "network.delay"), steps,
+    check_hold_size(whole_multiple(longest, dt, "network.delay", unit), steps,
                     graph.number_of_nodes() * max_in_degree(graph), width, "network.delay")
     return spec
 
@@ -252,20 +259,29 @@ class NetworkHold:
     dims : dict
         Exchanged signal -> its width (y: p, and xhat: n when collaborative).
     dt : float
-        The step; delay and period are whole multiples of it.
+        The time grid: the step (fixed), or the tick dt_min (``timed``); delay and period are
+        whole multiples of it (D and P below count grid points).
     steps : int
-        The run's steps (bounds how long a sample is kept).
+        The most steps of the run (bounds how long a sample is kept): the horizon's steps, or
+        with ``timed`` its ticks (every step at least one tick long).
     slots : int, optional
         Pad the slot dimension to this width (the bag's width: the graph's largest in-degree).
+    timed : bool, optional
+        Step times that are not k dt (``simulation.step: adaptive``): ``step`` then takes the
+        time of step k as a whole number of ticks n_k, and the rules compare ticks exactly (no
+        float sums): the sample of step m is usable at step k when n_m + D <= n_k, and published
+        when m = 0 or (n_{m-1}, n_m] holds a multiple of P (the first step at or after each
+        multiple of the period). With n_k = k both reduce to the fixed-step rules.
 
-    ``step(k, sources, source_of)`` is called once per step k = 0, 1, ... in order with the
-    fresh samples of step k (``sources[name]``: (n_sources, width)) and the slot -> source row
-    map; it returns the ``UsedSamples`` of step k. Only the slot order, the ids and the samples
-    enter, so one agent alone and the same agent in any batch get the same bits.
+    ``step(k, sources, source_of, tick)`` is called once per step k = 0, 1, ... in order with
+    the fresh samples of step k (``sources[name]``: (n_sources, width)) and the slot -> source
+    row map; it returns the ``UsedSamples`` of step k. Only the slot order, the ids, the samples
+    (and the step ticks) enter, so one agent alone and the same agent in any batch get the
+    same bits.
     """
 
     def __init__(self, spec: NetworkSpec, agents, rows, dims: dict, dt: float, steps: int,
-                 slots: int | None = None):
+                 slots: int | None = None, timed: bool = False):
         from deltasync_ros.kernel import neighbour_slots
 
         self.spec = spec
@@ -290,7 +306,8 @@ class NetworkHold:
                 self.loss[a, s] = loss
         self.period = 1 if spec.period is None else whole_multiple(spec.period, dt,
                                                                    "network.period")
-        # a sample is kept until it is usable: at most min(D, steps) steps
+        # a sample is kept until it is usable: at most min(D, steps) steps (timed: every step is
+        # at least one tick, so D ticks of delay hold at most D samples in transit)
         longest = int(self.delay.max(initial=0))
         check_hold_size(longest, steps, count * width, sum(dims.values()) or 1, "network.delay")
         self.keep = int(min(longest, int(steps))) + 1
@@ -305,14 +322,25 @@ class NetworkHold:
         self._rows = np.arange(count)[:, None]
         self._examined = np.full((count, width), -1, np.int64)  # newest step looked at
         self._cols = np.arange(width)[None, :]
+        self.timed = bool(timed)
+        # timed: n_m of the steps k - keep .. k (what the usable and published rules read)
+        self._ticks = np.zeros(self.keep + 1, np.int64)
+        self._last_tick = -1
 
     @property
     def slots(self) -> int:
         return self.weights.shape[1]
 
     def publishes(self, m) -> np.ndarray:
-        """Whether agents publish the sample of step m (m a multiple of the period in steps)."""
-        return np.asarray(m) % self.period == 0
+        """Whether agents publish the sample of step m (m a multiple of the period in steps;
+        timed: the first step at or after a multiple of the period, ``published``). Timed, m
+        must be one of the steps k - keep + 1 .. k of the last ``step(k, ...)``."""
+        m = np.asarray(m)
+        if not self.timed:
+            return m % self.period == 0
+        ring = self.keep + 1
+        before = np.where(m > 0, self._ticks[(m - 1) % ring], -1)
+        return published(self._ticks[m % ring], before, self.period)
 
     def lost(self, m) -> np.ndarray:
         """(agents, slots) bool: the sample of step m (per slot, an int array or a scalar) is
@@ -320,16 +348,38 @@ class NetworkHold:
         return self.mask & (_uniform(self._key, np.maximum(m, 0)) < self.loss)
 
     def newest_usable(self, k: int) -> np.ndarray:
-        """Per slot, the newest step m whose sample is usable at step k: k - D (fixed dt, the
-        integer form of ``usable``; negative: none yet). The one place where step times enter:
-        for step times that are not k dt it is ``newest_usable_steps(times, k, delays)``, and
-        ``keep`` must then cover the longest delay in steps of the shortest step."""
-        return k - self.delay
+        """Per slot, the newest step m whose sample is usable at step k (negative: none yet):
+        k - D with a fixed dt (the integer form of ``usable``); timed, the largest m with
+        n_m + D <= n_k (``newest_usable_steps`` in whole ticks). Every step is at least one
+        tick, so that m >= k - D lies within the ``keep`` steps held."""
+        if not self.timed:
+            return k - self.delay
+        ring = self.keep + 1
+        low = max(0, k - self.keep + 1)
+        a, b = low % ring, k % ring
+        limit = self._ticks[b] - self.delay
+        # the steps low..k in the ring: one or two increasing runs, counted without a copy
+        if a <= b:
+            count = np.searchsorted(self._ticks[a : b + 1], limit, side="right")
+        else:
+            count = (np.searchsorted(self._ticks[a:], limit, side="right")
+                     + np.searchsorted(self._ticks[: b + 1], limit, side="right"))
+        return low + count - 1
 
-    def step(self, k: int, sources: dict, source_of: np.ndarray) -> UsedSamples:
-        """The samples used at step k, given the fresh samples of step k (see the class)."""
+    def step(self, k: int, sources: dict, source_of: np.ndarray,
+             tick: int | None = None) -> UsedSamples:
+        """The samples used at step k, given the fresh samples of step k (see the class);
+        ``tick``: n_k, the time of step k in ticks (timed only, increasing)."""
         if k != self.next_k:
             raise ValueError(f"network hold: step {k} after step {self.next_k - 1}")
+        if self.timed:
+            if tick is None or int(tick) <= self._last_tick:
+                raise ValueError(f"network hold: step {k} at tick {tick} after tick "
+                                 f"{self._last_tick}")
+            self._last_tick = int(tick)
+            self._ticks[k % (self.keep + 1)] = self._last_tick
+        elif tick is not None and int(tick) != k:
+            raise ValueError(f"network hold: step {k} at tick {tick} on a fixed step")
         self.next_k = k + 1
         source_of = np.asarray(source_of, np.int64)
         if source_of.shape[1] < self.slots:  # padding slots (masked) read row 0
@@ -382,14 +432,22 @@ def network_telemetry(kernel, state, degree, true_sums, used_telemetry, used) ->
     return telemetry
 
 
+def published(tick, tick_before, period: int) -> np.ndarray:
+    """Whether the sample of a step at ``tick`` (whose previous step is at ``tick_before``, -1
+    for step 0) is published: (tick_before, tick] holds a multiple of ``period`` (all three in
+    grid points). A fixed dt (tick = m) gives m % period == 0."""
+    return np.asarray(tick) // period > np.asarray(tick_before) // period
+
+
 def max_in_degree(graph) -> int:
     """The graph's largest in-degree, at least 1: the slot width of the network topics."""
     return max([d for _node, d in graph.in_degree()] + [1])
 
 
-def loss_pattern(spec: NetworkSpec, graph, dt: float, steps: int) -> np.ndarray:
+def loss_pattern(spec: NetworkSpec, graph, dt: float, steps: int, ticks=None) -> np.ndarray:
     """The ``lost`` flags of steps 0..steps for all N agents, (steps + 1, N, slots): what a
-    bag of the run must record (1 lost, 0 delivered, NaN no sample), from the pure function."""
+    bag of the run must record (1 lost, 0 delivered, NaN no sample), from the pure function.
+    ``ticks``: n_0..n_steps, the step times in grid points dt (adaptive; default n_k = k)."""
     from deltasync_ros.graphs import in_neighbour_rows
 
     rows = [list(row) for row in in_neighbour_rows(graph)]
@@ -398,16 +456,21 @@ def loss_pattern(spec: NetworkSpec, graph, dt: float, steps: int) -> np.ndarray:
     out = np.empty((steps + 1,) + hold.mask.shape)
     for k in range(steps + 1):
         lost = hold.lost(k).astype(np.float64)
-        lost[~(hold.mask & hold.publishes(k))] = np.nan
+        if ticks is None:
+            sent = hold.publishes(k)
+        else:
+            sent = published(int(ticks[k]), int(ticks[k - 1]) if k else -1, hold.period)
+        lost[~(hold.mask & sent)] = np.nan
         out[k] = lost
     return out
 
 
-def loss_report(spec: NetworkSpec, graph, dt: float, lost: np.ndarray) -> dict:
+def loss_report(spec: NetworkSpec, graph, dt: float, lost: np.ndarray, ticks=None) -> dict:
     """What ``inspect`` adds to the summary's ``network`` object: the section's values, and the
-    recorded loss pattern (steps 0..K) counted and checked against the one its seed gives."""
+    recorded loss pattern (steps 0..K) counted and checked against the one its seed gives
+    (``ticks``: the step times in grid points dt, adaptive runs)."""
     lost = np.asarray(lost, np.float64)
-    expected = loss_pattern(spec, graph, dt, lost.shape[0] - 1)
+    expected = loss_pattern(spec, graph, dt, lost.shape[0] - 1, ticks)
     sent = int(np.count_nonzero(~np.isnan(lost)))
     count = int(np.nansum(lost))
     same = bool(np.array_equal(np.isnan(lost), np.isnan(expected))

@@ -587,13 +587,13 @@ def parse_scenario(
     if "network" in data:
         from deltasync_ros.network import parse_network
 
-        if simulation.step == "adaptive":  # its delays count whole steps of a fixed dt
-            raise ScenarioError("network: not available with simulation.step: adaptive yet "
-                                "(use step: fixed)")
-
+        grid, steps, unit = simulation.dt, simulation.steps, "simulation.dt"
+        if simulation.step == "adaptive":  # delays and period in ticks; at most a step a tick
+            grid, unit = simulation.dt_min, "the adaptive tick dt_min"
+            steps = simulation.steps * round(simulation.dt / simulation.dt_min)
         network = parse_network(data["network"] if data["network"] is not None else {},
-                                graph=built, dt=simulation.dt, seed=simulation.seed,
-                                steps=simulation.steps, width=model.p + model.n)
+                                graph=built, dt=grid, seed=simulation.seed, steps=steps,
+                                width=model.p + model.n, unit=unit)
         if network is not None and simulation.hold == "first":
             # a delayed or lost sample would have to be extrapolated from its own time
             raise ScenarioError("simulation.hold: first is not available with a network "

@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import os
 
+import numpy as np
+
 from deltasync_ros.bag.layout import SCENARIO_ATTACHMENT, Bag
 from deltasync_ros.bag.reader import read_bag
 from deltasync_ros.errors import InputError, RunFailed
@@ -87,8 +89,11 @@ def _network_report(bag: Bag, K: int) -> dict | None:
         return None
     if scenario.network is None:
         return None
+    ticks = None  # adaptive: the step times in ticks (bag.dt), which decide the period's steps
+    if bag.adaptive and bag.step_times is not None:
+        ticks = np.rint(np.asarray(bag.times(K + 1)) / bag.dt).astype(np.int64)
     return loss_report(scenario.network, scenario.build_graph(), bag.dt,
-                       bag.signals["lost"].values[: K + 1])
+                       bag.signals["lost"].values[: K + 1], ticks)
 
 
 def _stored_graph_summary(bag: Bag) -> dict | None:

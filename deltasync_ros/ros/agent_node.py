@@ -348,10 +348,13 @@ class AgentHost:
             self._network_telemetry = network_telemetry
 
             slots = max_in_degree(scenario.build_graph())
+            # adaptive: delays and period in ticks, step k at ticks[k] (the t_k of the
+            # kernel), the hold sized by the horizon in ticks (every step at least one tick)
+            most = self.steps * round(sim.dt / self.tick) if self.adaptive else self.steps
             self.network = NetworkHold(
                 scenario.network, self.ids,
                 [list(zip(c.neighbours, c.weights, strict=True)) for c in configs],
-                self.kernel.dims, self.dt, self.steps, slots=slots)
+                self.kernel.dims, self.tick, most, slots=slots, timed=self.adaptive)
             # the fresh samples go in slot by slot: source row a * width + s
             self.slot_rows = np.arange(self.weights.size).reshape(self.weights.shape)
         self.fields = telemetry_fields(self.kernel,
@@ -729,7 +732,8 @@ class AgentHost:
                 telemetry = kernel.telemetry(self.state, degree, sums)
             else:  # the protocol gets what the network delivers, on every edge (also those
                 # inside this process, whose samples are read in memory)
-                used = self.network.step(k, by_slot, self.slot_rows)
+                used = self.network.step(k, by_slot, self.slot_rows,
+                                         tick=self.ticks[k] if self.adaptive else None)
                 telemetry = self._network_telemetry(
                     kernel, self.state, degree, sums,
                     kernel.telemetry(self.state, used.degree, used.sums), used)

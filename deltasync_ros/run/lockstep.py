@@ -104,8 +104,9 @@ class RunSetup:
         accumulator = SummaryAccumulator(n_agents=scenario.n_agents, protocol=design.kind,
                                          steps=steps, dt=clock.tick, d=design.d,
                                          delta=design.delta)
+        # adaptive: delays and period in ticks, the hold sized by the shortest step (one tick)
         network = None if scenario.network is None else wiring.network_hold(
-            scenario.network, kernel.dims, sim.dt, steps)
+            scenario.network, kernel.dims, clock.tick, steps, timed=clock.adaptive)
         return cls(sim, clock.tick, steps, clock.horizon, wiring, scenario.build_disturbance(),
                    kernel, kernel.initial_state(scenario.initial_states()), accumulator, clock,
                    network)
@@ -164,7 +165,8 @@ def run_lockstep(
         sums = wiring.sums(outputs)
         degree = wiring.degree
         if network is not None:  # the protocol gets the held samples (deltasync_ros.network)
-            used = network.step(k, outputs, wiring.index)
+            used = network.step(k, outputs, wiring.index,
+                                tick=clock.tick_of(k) if clock.adaptive else None)
             degree, sums, true_sums = used.degree, used.sums, sums
         if not last:
             dt = clock.dt(k)
@@ -182,7 +184,9 @@ def run_lockstep(
             telemetry = network_telemetry(kernel, state, wiring.degree, true_sums, telemetry,
                                           used)
         acc.update(k, telemetry, t=t, tick=clock.tick_of(k))
-        clock.observe(k, telemetry, sums)
+        # the clock's hold-error rule reads the true neighbour sums (with a network too: the
+        # supervisor of a distributed run has only the true outputs; docs/algorithms.md)
+        clock.observe(k, telemetry, sums if network is None else true_sums)
         clock.plan(k + STEP_LAG)
         if trajectory is not None:
             trajectory.add(t, outputs, telemetry)

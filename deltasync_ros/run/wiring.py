@@ -31,14 +31,15 @@ class Wiring:
         index, weights, mask = neighbour_slots(rows)
         return cls(index, weights, mask, in_degree(weights, mask), rows)
 
-    def network_hold(self, spec, dims: dict, dt: float, steps: int):
+    def network_hold(self, spec, dims: dict, dt: float, steps: int, timed: bool = False):
         """The ``NetworkHold`` of all N agents (slots padded to the graph's largest in-degree,
-        the width every agent node uses as well)."""
+        the width every agent node uses as well); adaptive: dt the tick, steps in ticks,
+        ``timed``."""
         from deltasync_ros.network import NetworkHold
 
         agents = list(range(1, len(self.rows) + 1))
         return NetworkHold(spec, agents, self.rows, dims, dt, steps,
-                           slots=max([len(r) for r in self.rows] + [1]))
+                           slots=max([len(r) for r in self.rows] + [1]), timed=timed)
 
     def sums(self, values: dict) -> dict:
         """sum_j a_ij v_j for every exchanged signal (y, and x_hat when collaborative)."""

@@ -50,3 +50,60 @@ def test_launch_equals_simulate_under_a_network(ros_runner, paper, tmp_path, ste
     age = bag.signals["sample_age"].values
     assert np.nanmax(age) >= 5 and np.nanmin(age) == -1
     assert not np.array_equal(bag.signals["zeta_used"].values, bag.signals["zeta"].values)
+
+
+class _Recorder:
+    def __init__(self):
+        self.t, self.dt, self.samples = [], [], []
+
+    def sample(self, k, t, outputs, telemetry):
+        self.t.append(t)
+        self.samples.append({**{n: np.array(v) for n, v in outputs.items()},
+                             **{n: np.array(v) for n, v in telemetry.items()}})
+
+    def disturbance(self, k, times, w_nodes, dt=None):
+        self.dt.append(dt)
+
+
+@pytest.mark.parametrize("stem, options", [
+    ("noncollab_vicsek_n5", ["--agents-per-process", "1"]),
+    ("collab_vicsek_n5", ["--agents-per-process", "2"]),
+])
+def test_launch_equals_simulate_under_a_network_with_an_adaptive_step(ros_runner, paper,
+                                                                      tmp_path, stem, options):
+    """Delays and period in ticks of the step times, the supervisor's clock fed the true sums
+    like the reference engine's: the same dt_k, ages and losses, bit for bit."""
+    import yaml
+
+    from deltasync_ros.cli.common import load_and_design
+    from deltasync_ros.run.lockstep import run_lockstep
+
+    with open(paper(stem)) as handle:
+        data = yaml.safe_load(handle)
+    data["simulation"] = {"t_final": 0.4, "step": "adaptive", "tolerance": 0.005, "seed": 1}
+    data["network"] = yaml.safe_load(NETWORK)["network"]
+    path = tmp_path / f"{stem}_network_adaptive.yaml"
+    path.write_text(yaml.safe_dump(data))
+    bag_path = tmp_path / "run.mcap"
+    result = ros_runner.launch(path, "--json", "--out", bag_path, *options, timeout=300)
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    scenario, design = load_and_design(str(path), "test")
+    recorder = _Recorder()
+    expected = run_lockstep(scenario, design, sink=recorder)
+    assert expected.failure is None and len(set(recorder.dt)) >= 3  # the step did vary
+    for key, value in expected.summary.items():
+        if key not in {"wall_s", "steps_per_s"}:
+            assert summary[key] == value, key
+    bag = read_bag(bag_path)
+    assert bag.finished and not bag.problems, bag.problems
+    assert np.array_equal(bag.step_times, recorder.t) and list(bag.step_sizes) == recorder.dt
+    for name, values in bag.signals.items():
+        if name == "w":
+            continue
+        want = np.stack([sample[name] for sample in recorder.samples])
+        assert np.array_equal(values.values, want, equal_nan=True), name
+    report = rebuild_summary(bag)["network"]
+    assert report["pattern_matches_seed"] and 0 < report["lost"] < report["samples"]
+    age = bag.signals["sample_age"].values
+    assert np.nanmin(age) == -1 and np.nanmax(age) >= 5

@@ -183,14 +183,6 @@ def test_tail_window_and_coherent_after_use_the_step_times():
     assert s["coherent_after"] == 0.96 and not s["coherent"]
 
 
-def test_a_network_section_is_refused_with_an_adaptive_step():
-    data = yaml.safe_load(adaptive_text())
-    data["network"] = {"delay": 0.02}
-    with pytest.raises(ScenarioError, match="network: not available with simulation.step: "
-                                            "adaptive"):
-        loads_scenario(yaml.safe_dump(data))
-
-
 @pytest.mark.parametrize("step", ["fixed", "adaptive"])
 def test_the_supervisor_builds_the_graph_only_for_the_adaptive_clock(monkeypatch, step):
     """The supervisor's start-up builds the graph (O(N + edges)) only when its clock needs the
