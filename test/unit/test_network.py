@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from contract import CHAIN2_HEAD
 
 from deltasync_ros.design import synthesize
 from deltasync_ros.errors import InputError, ScenarioError
@@ -23,23 +24,7 @@ from deltasync_ros.scenario import load_scenario, loads_scenario
 NONCOLLAB = "config/paper/noncollab_vicsek_n5.yaml"
 COLLAB = "config/paper/collab_vicsek_n5.yaml"
 
-CHAIN = """\
-name: chain2
-model:
-  A: [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]]
-  B: [[0], [1], [0], [1]]
-  C: [[1, 0, 0, 0], [0, 1, 0, 0]]
-  E: [[0], [1], [0], [1]]
-protocol:
-  kind: noncollaborative
-  d: 0.5
-  S: [[1, 0, 0, 0], [0, 1, 0, -1], [0, 0, 1, 0], [0, 1, 0, 0]]
-  T: [[1, 0], [0, 1]]
-  H1: [[-1], [0], [-1]]
-graph: {kind: edges, n: 2, edges: [[1, 2]]}
-disturbance: {kind: chirp}
-simulation: {t_final: 0.3, dt: 0.01, seed: 4}
-"""
+CHAIN = CHAIN2_HEAD + "simulation: {t_final: 0.3, dt: 0.01, seed: 4}\n"
 
 
 def _run(text: str, t_final=None):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import yaml
+from contract import CHAIN2_HEAD
 
 from deltasync_ros.design import synthesize
 from deltasync_ros.errors import ScenarioError
@@ -15,23 +16,8 @@ from deltasync_ros.run.lockstep import run_lockstep
 from deltasync_ros.run.wiring import Wiring
 from deltasync_ros.scenario import loads_scenario
 
-CHAIN = """\
-name: chain2
-model:
-  A: [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]]
-  B: [[0], [1], [0], [1]]
-  C: [[1, 0, 0, 0], [0, 1, 0, 0]]
-  E: [[0], [1], [0], [1]]
-protocol:
-  kind: noncollaborative
-  d: 0.5
-  S: [[1, 0, 0, 0], [0, 1, 0, -1], [0, 0, 1, 0], [0, 1, 0, 0]]
-  T: [[1, 0], [0, 1]]
-  H1: [[-1], [0], [-1]]
-graph: {kind: edges, n: 2, edges: [[1, 2]]}
-disturbance: {kind: chirp}
-simulation: {t_final: 0.3, step: adaptive, dt_max: 0.01, dt_min: 0.00125, seed: 4}
-"""
+CHAIN = CHAIN2_HEAD + (
+    "simulation: {t_final: 0.3, step: adaptive, dt_max: 0.01, dt_min: 0.00125, seed: 4}\n")
 TICK = 0.01 / 8
 
 
