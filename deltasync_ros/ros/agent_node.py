@@ -488,15 +488,7 @@ class AgentHost:
         is_w = entry is getattr(self, "w_input", None)
 
         def handle(buf, info):
-            gid = publisher_gid(info)
-            if entry.gid is None:  # before the start: only hellos count, step samples wait
-                if self._is_hello(entry, buf):
-                    entry.hello = True
-                else:
-                    entry.early.append((buf, gid))
-                return
-            if entry.gid and gid != entry.gid:
-                self._intrusion(entry, gid)
+            if not self._admitted(entry, buf, publisher_gid(info)):
                 return
             k = entry.expected
             if self.adaptive and k >= len(self.ticks):  # t_k not known yet: checked when used
@@ -520,6 +512,21 @@ class AgentHost:
                 self._next_tick(k, float(values[-1]))
 
         return handle
+
+    def _admitted(self, entry: _Input, buf, gid) -> bool:
+        """The gate in front of every neighbour input (lock-step and real time alike): before
+        the start only hellos count and step samples wait for the writers' GIDs; afterwards a
+        foreign writer's sample is dropped and logged. True: the sample is to be used."""
+        if entry.gid is None:
+            if self._is_hello(entry, buf):
+                entry.hello = True
+            else:
+                entry.early.append((buf, gid))
+            return False
+        if entry.gid and gid != entry.gid:
+            self._intrusion(entry, gid)
+            return False
+        return True
 
     @staticmethod
     def _is_hello(entry: _Input, buf) -> bool:

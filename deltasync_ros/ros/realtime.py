@@ -88,15 +88,7 @@ def sample_handler(host, entry):
     dt = host.dt
 
     def handle(buf, info):
-        gid = publisher_gid(info)
-        if entry.gid is None:
-            if host._is_hello(entry, buf):
-                entry.hello = True
-            else:
-                entry.early.append((buf, gid))
-            return
-        if entry.gid and gid != entry.gid:
-            host._intrusion(entry, gid)
+        if not host._admitted(entry, buf, publisher_gid(info)):
             return
         arrived = time.time()
         try:
