@@ -10,6 +10,7 @@ import sys
 import tempfile
 
 from deltasync_ros.cli.common import (
+    StagedOutput,
     add_plot_arguments,
     check_output_path,
     check_plot_arguments,
@@ -18,7 +19,7 @@ from deltasync_ros.cli.common import (
     run_progress,
     write_plot,
 )
-from deltasync_ros.cli.simulate import check_dt, check_t_final, human_summary
+from deltasync_ros.cli.simulate import check_dt, check_t_final, human_summary, place_bag
 from deltasync_ros.errors import InputError, RunFailed, RunInterrupted
 
 
@@ -137,11 +138,15 @@ def run(args) -> int:
     check_t_final(args.t_final, scenario)
     from deltasync_ros.ros.launcher import Launch, describe_layout
 
-    scratch = None
+    scratch = staged = None
     out = args.out
     if args.plot and not out:  # the figure is drawn from the run's bag: a temporary one
         scratch = tempfile.mkdtemp(prefix="deltasync-launch-plot-")
         out = os.path.join(scratch, "run.mcap")
+    elif out:  # written as RUN.partial-XXXX.mcap, moved into place when the run ends
+        staged = StagedOutput(out)
+        out = staged.tmp
+    result = None
     try:
         launch = Launch(scenario, t_final=args.t_final, out=out,
                         agents_per_process=args.agents_per_process, domain_id=args.domain_id,
@@ -163,6 +168,8 @@ def run(args) -> int:
         progress = run_progress("launch", scenario, args.t_final, args.quiet)
         launch.progress = progress
         result = launch.run()
+        if staged is not None:
+            out = _place(staged, "bad input" if result.code == 2 else result.status)
         interrupted = result.status == "interrupted"
         progress.close("interrupted" if interrupted else None)
         for line in result.log_tail:
@@ -179,6 +186,8 @@ def run(args) -> int:
     finally:
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)
+        if staged is not None and result is None:  # refused or crashed before the run
+            _place(staged, "failed")
     if interrupted:
         done = (result.summary or {}).get("steps")
         reached = (result.summary or {}).get("t_reached")  # step: adaptive
@@ -191,6 +200,24 @@ def run(args) -> int:
             raise InputError(result.reason or "bad input")
         raise RunFailed(result.reason or "the run failed")
     return 0
+
+
+def _place(staged: StagedOutput, status: str) -> str:
+    """Place the run's bag (and its real-time log RUN.realtime.csv) like simulate's: a run
+    that did not succeed keeps an existing RUN.mcap and leaves its own bag under the partial
+    name. Returns where the bag is now."""
+    log = os.path.splitext(staged.tmp)[0] + ".realtime.csv"
+    if status == "bad input":  # found during the run (exit 2): nothing is left behind
+        staged.discard()
+        if os.path.exists(log):
+            os.unlink(log)
+        return staged.path
+    place_bag(staged, status, "launch")
+    if os.path.exists(staged.tmp):  # kept under the partial name, or never begun
+        return staged.tmp
+    if os.path.exists(log):
+        os.replace(log, os.path.splitext(staged.path)[0] + ".realtime.csv")
+    return staged.path
 
 
 def _describe_hosts(launch) -> None:

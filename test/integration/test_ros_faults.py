@@ -21,7 +21,7 @@ SCENARIO_STEM = "noncollab_vicsek_n5"
 
 def _bag_size(bag_path) -> int:
     """Bytes written so far: the bag is RUN.partial-XXXX.mcap until the run ends."""
-    for path in [bag_path, *bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}")]:
+    for path in [*bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}"), bag_path]:
         if path.exists():
             return path.stat().st_size
     return 0
@@ -209,6 +209,7 @@ def test_sigkill_of_an_agent_process(ros_runner, paper, tmp_path):
     assert last.startswith("deltasync launch: run failed: agent 3 lost at step k="), last
     assert f"pid {pids[3]}" in last and "SIGKILL" in last
     assert supervisor_s < 5.0 and launcher_s < 5.0 and teardown_s < 5.0
+    assert not list(tmp_path.glob("run.partial-*")), "the failed run's bag is not in place"
     bag = read_bag(bag_path)
     assert bag.finished and bag.status == "failed" and "agent 3 lost" in bag.reason
     lost = [e for e in bag.events if e.get("kind") == "lost"]
@@ -263,8 +264,10 @@ def test_sigkill_of_the_supervisor(ros_runner, paper, tmp_path):
 # --- 4. SIGTERM to the launcher ------------------------------------------------------------
 def test_sigterm_to_the_launcher(ros_runner, paper, tmp_path):
     """SIGTERM to the launcher: every process of the run gone within 5 s, the bag finalized
-    ('interrupted', with its summary), exit 130."""
+    ('interrupted', with its summary), exit 130. The RUN.mcap of an earlier run is kept: the
+    interrupted run's bag stays under its partial name, which a warning names."""
     bag_path = tmp_path / "run.mcap"
+    bag_path.write_bytes(b"an earlier run's bag")
     proc = _launch(ros_runner, paper, bag_path, "--t-final", "60")
     try:
         pids = _run_children(proc)
@@ -282,7 +285,10 @@ def test_sigterm_to_the_launcher(ros_runner, paper, tmp_path):
     assert err.strip().splitlines()[-1].startswith("deltasync launch: interrupted at t = ")
     assert launcher_s < 5.0 and teardown_s < 5.0
     assert not _processes_with(ros_runner.token)
-    bag = read_bag(bag_path)
+    assert bag_path.read_bytes() == b"an earlier run's bag"
+    partial = list(tmp_path.glob("run.partial-*.mcap"))
+    assert len(partial) == 1 and f"the bag of this run is {partial[0]}" in err, err
+    bag = read_bag(partial[0])
     assert bag.finished and bag.status == "interrupted" and bag.complete_step > 0
     assert 0 < bag.stored["summary"]["steps"] <= 6000  # the summary of what ran
     print(f"\nSIGTERM launcher: launcher exited after {launcher_s:.3f} s, every process gone "
