@@ -167,7 +167,10 @@ def _heat(ax, x_axis, y_axis, fixed, names, by_values, column, kind) -> None:
         for (i, j), value in np.ndenumerate(grid):
             if math.isfinite(value):
                 text = ("yes" if value else "no") if kind == "bool" else f"{value:.3g}"
-                ax.text(j, i, text, ha="center", va="center", fontsize=5.5, color="0.15")
+                r, g, b, _ = image.cmap(image.norm(value))  # dark text on light cells
+                light = 0.299 * r + 0.587 * g + 0.114 * b > 0.5
+                ax.text(j, i, text, ha="center", va="center", fontsize=5.5,
+                        color="0.1" if light else "0.95")
     for j, i in failed:
         ax.plot(j, i, "x", color="crimson", markersize=5)
     if kind == "ratio":  # the delta level: where the ratio crosses 1
