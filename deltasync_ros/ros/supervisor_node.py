@@ -103,10 +103,8 @@ class SupervisorNode(Node):
         if self.adaptive:
             self.window = min(self.window, STEP_LAG)  # dt_k needs the telemetry of k - lag
         slots = 0
-        if self.scenario.network is not None:
-            from deltasync_ros.network import max_in_degree
-
-            slots = max_in_degree(self.scenario.build_graph())
+        if self.scenario.network is not None:  # the slot width; the wiring is cached
+            slots = max([len(row) for row in self.wiring.rows] + [1])
         self.fields = telemetry_fields(self.kernel, slots)
         self.output_names = tuple(self.kernel.exchanged)
         self.groups = parse_groups(self.groups_text, self.N, "supervisor")
