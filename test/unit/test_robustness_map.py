@@ -1,0 +1,66 @@
+"""scripts/robustness_map: the non-adaptive delay bound of the paper's examples, and the
+generated reading (counts per example and N) and summary figure, from hand-made cells."""
+
+import importlib.util
+import math
+import os
+from importlib.machinery import SourceFileLoader
+
+import numpy as np
+
+from deltasync_ros.scenario import load_scenario
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
+_path = os.path.join(ROOT, "scripts", "robustness_map")
+_spec = importlib.util.spec_from_loader("robustness_map",
+                                        SourceFileLoader("robustness_map", _path))
+rmap = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(rmap)
+
+
+def test_delay_bound_of_the_paper_examples():
+    """Example 1's A has eigenvalues +-i, 0, -2: omega_max = 1, bound pi/2. Example 2's A is
+    Hurwitz: no bound. An unstable A: none either."""
+    a1 = load_scenario(os.path.join(ROOT, "config/paper/noncollab_vicsek_n5.yaml")).model.A
+    bound, note = rmap.delay_bound(a1)
+    assert math.isclose(bound, math.pi / 2, rel_tol=1e-9) and note == "omega_max = 1"
+    a2 = load_scenario(os.path.join(ROOT, "config/paper/collab_vicsek_n5.yaml")).model.A
+    assert rmap.delay_bound(a2) == (None, "A is Hurwitz (no imaginary-axis eigenvalue)")
+    assert math.isclose(rmap.delay_bound(np.array([[0.0, 1.0], [-4.0, 0.0]]))[0], math.pi / 4)
+    assert rmap.delay_bound(np.array([[1.0]]))[0] is None
+
+
+def _cell(delay, loss, coherent, ratio, rho, settled, status="ok"):
+    return {"network.delay": delay, "network.loss": loss, "status": status,
+            "summary": {"coherent": coherent, "gains_settled": settled},
+            "derived": {"zeta_tail_over_delta": ratio, "rho_final_max": rho}}
+
+
+def _period(period, coherent, ratio, rho, settled):
+    return {"network.period": period, "status": "ok",
+            "summary": {"coherent": coherent, "gains_settled": settled},
+            "derived": {"zeta_tail_over_delta": ratio, "rho_final_max": rho}}
+
+
+def test_reading_counts_and_figure(tmp_path):
+    grid = [_cell(0.0, 0.0, True, 0.3, 3.6, True), _cell(0.5, 0.0, False, 1.2, 3.9, True),
+            _cell(0.0, 0.5, True, 0.31, 3.7, False),
+            _cell(0.5, 0.5, None, None, None, None, status="failed")]
+    results = [{"example": "noncollab", "n": 5, "bound": math.pi / 2,
+                "bound_note": "omega_max = 1", "delay_loss": grid, "cells": 4,
+                "period": [_period(0.02, True, 0.3, 3.6, True), _period(0.5, False, 1.4, 9.0,
+                                                                         False)],
+                "period_cells": 2}]
+    text = rmap.reading(results, 40.0)
+    summary = next(line for line in text.splitlines()
+                   if line.startswith("| example 1 (noncollaborative) | 5 |"))
+    # 2 of 4 cells reach delta (1 diverged); largest delay with delta at no loss 0, largest
+    # loss with delta at no delay 0.5; 1 cell not settled; max rho 3.9; the bound
+    assert summary == ("| example 1 (noncollaborative) | 5 | 2/4 (1 diverged) | 0 | 0.5 | "
+                       "1/4 | 3.9 | 1.57 s |"), summary
+    assert "| 50% | **yes**, 0.31, 3.7, d | diverged, –, –, – |" in text
+    assert "| example 1 (noncollaborative) | 5 | yes / settled / 3.6 | no / drifting / 9 |" in text
+    figure = tmp_path / "map.png"
+    rmap.summary_figure(results, str(figure))
+    assert figure.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert [p.name for p in tmp_path.iterdir()] == ["map.png"]  # no temporary file left
