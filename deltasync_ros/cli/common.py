@@ -139,6 +139,7 @@ class StagedOutput:
                              f"{shown_path(folder)}: {_os_reason(exc)}") from None
         os.close(handle)
         self.shown = shown_path(path)
+        self.committed = False
 
     def commit(self) -> None:
         """Move the finished file into place (with the umask's permissions)."""
@@ -146,6 +147,7 @@ class StagedOutput:
         os.umask(mask)
         os.chmod(self.tmp, 0o666 & ~mask)
         os.replace(self.tmp, self.path)
+        self.committed = True
 
     def discard(self) -> None:
         try:

@@ -17,6 +17,7 @@ from deltasync_ros.cli.common import (
     dump_json,
     load_and_design,
     run_progress,
+    warn,
     write_plot,
 )
 from deltasync_ros.cli.simulate import check_dt, check_t_final, human_summary, place_bag
@@ -157,7 +158,8 @@ def run(args) -> int:
                         transport=args.transport, run_id=args.run_id,
                         foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,
                         design=design, hosts=hosts, emulate_hosts=args.emulate_hosts,
-                        realtime=args.realtime, rtf=1.0 if args.rtf is None else args.rtf)
+                        realtime=args.realtime, rtf=1.0 if args.rtf is None else args.rtf,
+                        bag_target=args.out if staged is not None else None)
         bag = "none" if not args.out else os.path.abspath(args.out)
         print(f"deltasync launch: run {launch.run_id}: domain {launch.domain.domain_id}, "
               f"namespace {launch.namespace}, bag {bag}", file=sys.stderr)
@@ -180,7 +182,7 @@ def run(args) -> int:
                                                   args.t_final, failure)
         if result.summary is not None:
             _report(args, scenario, result)
-            if args.plot:
+            if args.plot and out is not None:
                 _plot(args, out, result.summary, scenario)
         sys.stdout.flush()
     finally:
@@ -202,21 +204,28 @@ def run(args) -> int:
     return 0
 
 
-def _place(staged: StagedOutput, status: str) -> str:
+def _place(staged: StagedOutput, status: str) -> str | None:
     """Place the run's bag (and its real-time log RUN.realtime.csv) like simulate's: a run
-    that did not succeed keeps an existing RUN.mcap and leaves its own bag under the partial
-    name. Returns where the bag is now."""
+    that did not succeed keeps an existing RUN.mcap and leaves its own bag (and log) under the
+    partial name. Returns where the bag is now, or None when the run left no bag."""
     log = os.path.splitext(staged.tmp)[0] + ".realtime.csv"
+    target_log = os.path.splitext(staged.path)[0] + ".realtime.csv"
     if status == "bad input":  # found during the run (exit 2): nothing is left behind
         staged.discard()
+    else:
+        place_bag(staged, status, "launch")
+    if os.path.exists(staged.tmp):  # kept under the partial name, beside an earlier bag
         if os.path.exists(log):
-            os.unlink(log)
-        return staged.path
-    place_bag(staged, status, "launch")
-    if os.path.exists(staged.tmp):  # kept under the partial name, or never begun
+            warn("launch", f"its real-time log is {log}")
         return staged.tmp
+    if not staged.committed:  # bad input, or the run ended before its bag was begun
+        if os.path.exists(log):  # the run left no bag: its log goes with it
+            os.unlink(log)
+        return None
     if os.path.exists(log):
-        os.replace(log, os.path.splitext(staged.path)[0] + ".realtime.csv")
+        os.replace(log, target_log)
+    elif os.path.exists(target_log):  # the log of the bag this run replaced
+        os.unlink(target_log)
     return staged.path
 
 

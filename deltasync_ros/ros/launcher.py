@@ -342,7 +342,8 @@ class Launch:
                  keep_logs: bool = False, python: str | None = None, transport: str = "udp",
                  run_id: str | None = None, foxglove_port: int | None = None,
                  foxglove_rate: float = 20.0, design=None, hosts=None,
-                 emulate_hosts: int | None = None, realtime: bool = False, rtf: float = 1.0):
+                 emulate_hosts: int | None = None, realtime: bool = False, rtf: float = 1.0,
+                 bag_target: str | None = None):
         if discovery not in ("localhost", "subnet"):
             raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
         if transport not in TRANSPORTS:
@@ -365,6 +366,9 @@ class Launch:
         horizon = sim.t_final if t_final is None else float(t_final)
         self.steps = horizon_steps(horizon, sim.dt)
         self.out = None if out is None else os.path.abspath(out)
+        # the bag as the user named it (``launch --out`` records under a partial name, moved
+        # into place at the end): what the registry and ``deltasync watch`` show
+        self.bag_target = None if bag_target is None else os.path.abspath(bag_target)
         across = hosts is not None or emulate_hosts is not None  # the plan places the agents
         self.hosts = [] if across else plan_hosts(scenario.n_agents, agents_per_process)
         self.discovery, self.window = discovery, int(window)
@@ -460,7 +464,9 @@ class Launch:
         """Who the run is, for ``deltasync watch`` and the start-up lines: run id, namespace,
         domain, bag, layout, and what the watch table needs (N, protocol, delta, steps)."""
         info = {"namespace": self.namespace, "domain_id": self.domain.domain_id,
-                "bag": self.out, "pid": os.getpid(), "started": time.time(),
+                "bag": self.bag_target or self.out,
+                "bag_partial": self.out if self.bag_target else None,
+                "pid": os.getpid(), "started": time.time(),
                 "scenario": self.scenario.name, "N": self.scenario.n_agents,
                 "steps": self.steps, "transport": self.transport,
                 "discovery": self.discovery if self.plan is None else "initial peers",

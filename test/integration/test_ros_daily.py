@@ -111,6 +111,8 @@ def test_named_run_watch_foxglove_progress_and_unchanged_result(ros_runner, pape
 
     # watch: one row per agent, with its step, ||zeta_i|| and rho_i
     assert f"run {run_id} (domain {identity.group(1)}, /deltasync/{run_id})" in watch_out
+    assert f"bag {bag_path}" in watch_out  # the name given, not the partial one recorded
+    assert bag_path.exists() and not list(tmp_path.glob("run.partial-*"))
     rows = [line.split() for line in watch_out.splitlines() if re.match(r"^\s+\d+\s+\d+\s", line)]
     assert [int(r[0]) for r in rows] == [1, 2, 3, 4, 5]
     assert all(float(r[4]) >= 0.0 for r in rows)  # rho_i

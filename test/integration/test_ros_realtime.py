@@ -3,7 +3,7 @@
 A real-time run cannot be bit-exact, so it is held to bounds (README, "Real time"):
 
 - every sample used is at least PHASE dt old (it was taken at t_m <= t_k and used half a period
-  after t_k) and, on this loaded 2-core machine at R = 0.25, at most MAX_AGE_S old;
+  after t_k) and, on this loaded 2-core machine at R = RTF, at most MAX_AGE_S old;
 - with no added delay, the delta verdict is the lock-step verdict, and every rho_final is
   within the change that the lock-step engine shows when *every* neighbour sample is
   STALE_STEPS steps old for the whole run (a uniform extra hold, computed here), provided the
@@ -56,7 +56,7 @@ def _relative(a, b) -> np.ndarray:
 @pytest.mark.parametrize("stem, t_final, extra", [
     ("noncollab_vicsek_n5", 3.0, []),
     ("collab_vicsek_n5", 2.0, []),
-    ("noncollab_vicsek_n25", 2.0, []),  # grouped: 2 agent processes
+    ("noncollab_vicsek_n25", 7.0, []),  # grouped: 2 agent processes
 ])
 def test_realtime_against_lockstep(ros_runner, tmp_path, stem, t_final, extra):
     bag = tmp_path / "rt.mcap"
@@ -87,6 +87,9 @@ def test_realtime_against_lockstep(ros_runner, tmp_path, stem, t_final, extra):
     assert ages.size == rt["samples_used"] and float(ages.max()) == rt["age_max_s"]
     # against the lock-step engine
     reference = run_lockstep(scenario, design, t_final=t_final, keep_trajectory=False).summary
+    # each horizon is one at which the lock-step run reaches delta with a margin (tail
+    # max||zeta||/delta 0.80, 0.28, 0.70), so that an equal verdict says something
+    assert reference["coherent"] and reference["max_zeta_tail"] < 0.85 * reference["delta"]
     assert summary["coherent"] == reference["coherent"]
     change = _relative(summary["rho_final"], reference["rho_final"])
     if rt["samples_stale"] == 0 and rt["samples_missing"] == 0:
