@@ -76,7 +76,7 @@ class Recorder:
 
 def _bag_size(bag_path) -> int:
     """Bytes written so far: the bag is RUN.partial-XXXX.mcap until the run ends."""
-    for path in [bag_path, *bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}")]:
+    for path in [*bag_path.parent.glob(f"{bag_path.stem}.partial-*{bag_path.suffix}"), bag_path]:
         if path.exists():
             return path.stat().st_size
     return 0
