@@ -17,6 +17,10 @@ def add_parser(verbs) -> None:
                         help="this host's name in the plan")
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep the agent processes' logs (their folder is printed)")
+    parser.add_argument("--exec-agents", action="store_true",
+                        help="start every agent process as a fresh interpreter (default: "
+                             "forked from this process once it has imported and designed "
+                             "what they share, which saves each ~2 s of CPU and ~30 MB)")
     parser.set_defaults(run=run)
 
 
@@ -27,5 +31,6 @@ def run(args) -> int:
     plan, entry = read_plan(args.plan, args.host, sys.stdin if args.plan == "-" else None)
     if not entry["processes"]:
         raise InputError(f"--host {args.host}: no agents on this host in the plan")
-    runner = HostRun(plan, entry, watch_stdin=args.plan == "-", keep_logs=args.keep_logs)
+    runner = HostRun(plan, entry, watch_stdin=args.plan == "-", keep_logs=args.keep_logs,
+                     fork=not args.exec_agents)
     return runner.run()

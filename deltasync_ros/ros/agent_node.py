@@ -53,6 +53,9 @@ from deltasync_ros.wire.cdr import JointStateWire, WireError, stamp_ns
 from deltasync_ros.wire.telemetry import pack_telemetry, telemetry_fields
 
 STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
+# the start handshake: a hello on a writer as soon as its matched readers change, and on every
+# writer every HELLO_ROUND_S (the supervisor's rule)
+HELLO_ROUND_S = 1.0
 
 
 @dataclass(frozen=True)
@@ -279,6 +282,45 @@ class AgentFault(Exception):
         self.agent, self.kind, self.fields = agent, kind, fields
 
 
+# scenario file -> (its text, the scenario, its design): filled by ``preload`` in a process that
+# forks agent processes (``deltasync host``), so that they neither import scipy nor synthesize
+_DESIGNED: dict = {}
+
+
+def _scenario_text(path: str) -> str | None:
+    try:
+        with open(path, encoding="utf-8") as handle:
+            return handle.read()
+    except (OSError, UnicodeDecodeError):
+        return None
+
+
+def designed(path: str) -> tuple:
+    """(scenario, design) of the scenario file: from ``preload`` while the file is unchanged,
+    else loaded and synthesized here (rows are parameters: no graph check)."""
+    cached = _DESIGNED.get(path)
+    if cached is not None and cached[0] == _scenario_text(path):
+        return cached[1], cached[2]
+    from deltasync_ros.design import synthesize
+    from deltasync_ros.scenario import load_scenario
+
+    scenario = load_scenario(path, check_graph=False)
+    return scenario, synthesize(scenario.model, scenario.protocol)
+
+
+def preload(path: str) -> None:
+    """Before forking agent processes of the scenario file: its design, and every module an
+    agent process loads (the message type supports included), done once for all of them."""
+    text = _scenario_text(path)
+    scenario, design = designed(path)
+    _DESIGNED[path] = (text, scenario, design)
+    make_kernel(design, rho0=scenario.protocol.rho0, hold=scenario.simulation.hold)
+    if scenario.network is not None:
+        import deltasync_ros.network  # noqa: F401
+    for msg in (JointState, String):
+        type(msg).__import_type_support__()
+
+
 class _Stopped(Exception):
     """The supervisor said stop (the run ended or failed elsewhere)."""
 
@@ -300,9 +342,6 @@ class AgentHost:
     """
 
     def __init__(self, node, configs: list, context, groups_text: str = ""):
-        from deltasync_ros.design import synthesize
-        from deltasync_ros.scenario import load_scenario
-
         configs = sorted(configs, key=lambda config: config.agent_id)
         self.node = node
         self.configs = configs
@@ -315,14 +354,13 @@ class AgentHost:
         self.ids = [config.agent_id for config in configs]
         if len(set(self.ids)) != len(self.ids):
             raise ParameterError(f"agents {self.ids}: an agent is hosted twice")
-        scenario = load_scenario(first.scenario, check_graph=False)  # rows are parameters
+        scenario, design = designed(first.scenario)
         for config in configs:
             ids = (config.agent_id,) + config.neighbours
             if max(ids) > scenario.n_agents:
                 raise ParameterError(f"agent_{config.agent_id}: agent id {max(ids)} out of "
                                      f"range 1..{scenario.n_agents} of the scenario")
         self.group_of = self._groups(groups_text, scenario.n_agents)
-        design = synthesize(scenario.model, scenario.protocol)
         sim = scenario.simulation
         self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
         self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
@@ -625,16 +663,23 @@ class AgentHost:
             missing.append(topics.CONTROL_TOPIC)
         return missing
 
-    def _say_hello(self) -> None:
-        for name, pub in self.out_pubs.items():
-            pub.publish(self.wires[name].hello())
-        self.telemetry_pub.publish(self.telemetry_wire.hello())
+    def _say_hello(self, everyone: bool = True) -> None:
+        """A hello on every writer (``everyone``), else on those whose matched readers
+        changed since their last hello."""
+        pubs = [(pub, self.wires[name]) for name, pub in self.out_pubs.items()]
+        pubs.append((self.telemetry_pub, self.telemetry_wire))
         if self.timing_pub is not None:
-            self.timing_pub.publish(self.timing_wire.hello())
+            pubs.append((self.timing_pub, self.timing_wire))
+        for pub, wire in pubs:
+            count = pub.get_subscription_count()
+            if everyone or count != self._matched.get(id(pub)):
+                self._matched[id(pub)] = count
+                pub.publish(wire.hello())
 
     def handshake(self) -> None:
         """Hello on every writer until "start"; "ready" once every input said hello."""
-        next_hello = next_waiting = 0.0
+        next_hello = next_waiting = next_round = 0.0
+        self._matched = {}
         last_heard = time.monotonic()
         ready = False
         while not self.started:
@@ -642,8 +687,10 @@ class AgentHost:
             if self.stopped is not None:
                 return
             now = time.monotonic()
-            if now >= next_hello:
-                self._say_hello()
+            if now >= next_hello:  # on a change of matched readers, and every HELLO_ROUND_S
+                self._say_hello(everyone=now >= next_round)
+                if now >= next_round:
+                    next_round = now + HELLO_ROUND_S
                 next_hello = now + self.hello_period
             if self.inbox.poll(min(self.hello_period, max(0.0, next_hello - now))):
                 last_heard = time.monotonic()

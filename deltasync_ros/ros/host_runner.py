@@ -11,6 +11,7 @@ agents are stopped. Pure Python (no rclpy).
 
 from __future__ import annotations
 
+import gc
 import json
 import os
 import shutil
@@ -50,12 +51,78 @@ def _ids(agents) -> str:
     return ",".join(map(str, agents))
 
 
+class Forked:
+    """An agent process forked from this one, with the ``Popen`` calls the watcher uses."""
+
+    def __init__(self, pid: int):
+        self.pid, self.returncode = pid, None
+
+    def poll(self):
+        if self.returncode is None:
+            try:
+                pid, status = os.waitpid(self.pid, os.WNOHANG)
+            except ChildProcessError:
+                self.returncode = EXIT_FAILED  # reaped elsewhere: its status is lost
+                return self.returncode
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def send_signal(self, signum) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, signum)
+
+
+def _fork_agent(argv: list, env: dict, log: str) -> Forked:
+    """Fork an agent process (``agent_node.main(argv)``) from this one, which has imported and
+    designed what it needs (``HostRun._preload``): its stdout and stderr go to ``log``, its
+    environment is ``env``, it dies with this process, as a ``Popen`` child would."""
+    out = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    pid = os.fork()
+    if pid:
+        os.close(out)
+        return Forked(pid)
+    code = EXIT_FAILED
+    try:  # the child: never returns into the caller
+        for signum in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(signum, signal.SIG_DFL)
+        _die_with_parent()
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.dup2(out, 1)
+        os.dup2(out, 2)
+        os.closerange(3, 65536)  # the plan's pipe, the domain lock, the launcher's pipes
+        sys.stdin = open(0, encoding="utf-8", closefd=False)
+        sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)
+        sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)
+        os.environ.clear()
+        os.environ.update(env)
+        from deltasync_ros.ros import agent_node
+
+        code = agent_node.main(argv)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else EXIT_FAILED
+    except BaseException:  # noqa: BLE001 - the child reports anything, then exits
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+
+
 class HostRun:
     """The agent processes of one host of a plan."""
 
     def __init__(self, plan: dict, entry: dict, *, watch_stdin: bool = False,
-                 keep_logs: bool = False, python: str | None = None):
+                 keep_logs: bool = False, python: str | None = None, fork: bool = True):
         self.plan, self.entry = plan, entry
+        self.fork = fork
         self.name = entry["name"]
         self.watch_stdin, self.keep_logs = watch_stdin, keep_logs
         self.python = python or sys.executable
@@ -109,6 +176,22 @@ class HostRun:
             files.append((proc["agents"], params_path, profile))
         return files
 
+    @staticmethod
+    def _preload(scenario: str) -> bool:
+        """Load what every agent process needs once, here, before forking them; False (each
+        process is started afresh, and reports what is wrong itself) when that fails."""
+        try:
+            from deltasync_ros.ros import agent_node
+
+            agent_node.preload(scenario)
+        except Exception as exc:  # bad input: the agents' own one-line errors say what
+            print(f"deltasync host: note: agent processes started afresh ({exc})",
+                  file=sys.stderr, flush=True)
+            return False
+        gc.collect()
+        gc.freeze()  # what the forks share stays shared: no collection touches those pages
+        return True
+
     def run(self) -> int:
         folder = tempfile.mkdtemp(prefix=f"deltasync-{self.plan['run_id']}-{self.name}-")
         state = {"signal": None}
@@ -129,22 +212,28 @@ class HostRun:
                     pass
                 state["signal"] = state["signal"] or "eof"
 
-            threading.Thread(target=eof, daemon=True).start()
         children = []
         try:
             namespace, domain = self.plan["namespace"], int(self.plan["domain_id"])
-            for agents, params, profile in self._files(folder):
+            files = self._files(folder)
+            forking = self.fork and self._preload(os.path.join(folder, "scenario.yaml"))
+            for agents, params, profile in files:
                 env = H.participant_env(os.environ, domain, profile)
                 log = os.path.join(folder, f"agents_{agents[0]}.log")
-                cmd = [self.python, "-m", "deltasync_ros.ros.agent_node", "--agents",
-                       ",".join(map(str, agents)), "--ros-args", "-r", f"__ns:={namespace}",
-                       "--params-file", params]
-                with open(log, "wb") as handle:
-                    popen = subprocess.Popen(cmd, env=env, stdin=subprocess.DEVNULL,
-                                             stdout=handle, stderr=handle,
-                                             preexec_fn=_die_with_parent, close_fds=True)
+                args = ["--agents", ",".join(map(str, agents)), "--ros-args", "-r",
+                        f"__ns:={namespace}", "--params-file", params]
+                if forking:
+                    popen = _fork_agent(["agent_node", *args], env, log)
+                else:
+                    with open(log, "wb") as handle:
+                        popen = subprocess.Popen(
+                            [self.python, "-m", "deltasync_ros.ros.agent_node", *args],
+                            env=env, stdin=subprocess.DEVNULL, stdout=handle, stderr=handle,
+                            preexec_fn=_die_with_parent, close_fds=True)
                 children.append({"agents": agents, "popen": popen, "log": log,
                                  "reported": False})
+            if self.watch_stdin:  # after the forks: a forked child gets no reader thread
+                threading.Thread(target=eof, daemon=True).start()
             processes = len(children)
             agents = [i for c in children for i in c["agents"]]
             print(f"deltasync host: {self.name} ({self.entry['address']}): run "

@@ -260,6 +260,11 @@ def _describe_exit(code: int) -> str:
     return f"exited with code {code}"
 
 
+def _ids_text(ids) -> str:
+    """At most ten agent ids, comma-separated."""
+    return ", ".join(str(i) for i in list(ids)[:10])
+
+
 def _tail(path: str, lines: int = 3) -> list:
     try:
         with open(path, encoding="utf-8", errors="replace") as handle:
@@ -451,7 +456,7 @@ class Launch:
                                  f"{len(hosts.hosts)} hosts")
             self.emulation = Emulation(self.run_id, emulate_hosts, self.domain.domain_id)
             for spec, address in zip(hosts.hosts, self.emulation.addresses, strict=True):
-                spec.address, spec.ssh = address, None
+                spec.address = address  # an ssh: target is kept: it must reach that host
             hosts.launcher = self.emulation.launcher_address
         self.plan = H.build_plan(hosts=hosts, scenario=self.scenario, run_id=self.run_id,
                                  namespace=self.namespace, domain_id=self.domain.domain_id,
@@ -572,15 +577,6 @@ class Launch:
             supervisor = self._spawn("supervisor", "deltasync_ros.ros.supervisor_node", [],
                                      sup_params, run_dir, env, stdin=subprocess.PIPE,
                                      stdout=subprocess.PIPE)
-            if self.plan is not None:  # every host starts its own agent processes
-                hosts = self._start_hosts(run_dir, supervisor)
-            for h, (agents, params) in enumerate(zip(self.hosts if host_params else [],
-                                                     host_params, strict=True)):
-                child = self._spawn(f"agents_{h}", "deltasync_ros.ros.agent_node",
-                                    ["--agents", ",".join(map(str, agents))], params, run_dir,
-                                    env)
-                child.agents = agents
-                hosts.append(child)
             lock = threading.Lock()
 
             def read_events():
@@ -594,6 +590,16 @@ class Launch:
 
             reader = threading.Thread(target=read_events, daemon=True)
             reader.start()
+            if self.plan is not None:  # every host starts its own agent processes
+                self._await_supervisor(supervisor, events, lock, state, t0)
+                hosts = self._start_hosts(run_dir, supervisor)
+            for h, (agents, params) in enumerate(zip(self.hosts if host_params else [],
+                                                     host_params, strict=True)):
+                child = self._spawn(f"agents_{h}", "deltasync_ros.ros.agent_node",
+                                    ["--agents", ",".join(map(str, agents))], params, run_dir,
+                                    env)
+                child.agents = agents
+                hosts.append(child)
             outcome = self._watch(supervisor, hosts, events, lock, state, t0)
             reader.join(timeout=2.0)
         except BaseException:
@@ -619,6 +625,20 @@ class Launch:
         else:
             shutil.rmtree(run_dir, ignore_errors=True)
         return outcome
+
+    def _await_supervisor(self, supervisor: Child, events: list, lock, state, t0) -> None:
+        """A run across hosts: until the supervisor has opened its endpoints (or exited, or a
+        signal came, or the start-up timeout passed). Its participant then meets every agent
+        process with all its endpoints at once; endpoints it opened after meeting them would
+        each be announced to every one of them, with the ROS graph's update of the whole
+        participant (quadratic in the processes: minutes at 150)."""
+        while time.monotonic() - t0 < self.startup_timeout and state["signal"] is None:
+            with lock:
+                if any(e.get("event") == "endpoints" for e in events):
+                    return
+            if supervisor.popen.poll() is not None:
+                return
+            time.sleep(POLL_S)
 
     def _watch(self, supervisor: Child, hosts: list, events: list, lock, state, t0):
         result = None
@@ -649,6 +669,18 @@ class Launch:
                     if self.progress is not None:
                         self.progress(progress_k, int(event.get("steps", steps)),
                                       float(event["wall"]))
+                elif kind == "handshake":  # a long start-up: how far it got
+                    if self.progress is not None and not getattr(self.progress, "quiet", False):
+                        waiting = event.get("missing") or []
+                        print(f"deltasync launch: start-up: {event.get('ready')}/"
+                              f"{event.get('agents')} agents ready, telemetry of "
+                              f"{event.get('telemetry')}/{event.get('processes')} processes "
+                              f"heard after {event.get('s')} s"
+                              + (f" (waiting for agents {_ids_text(waiting)})" if waiting
+                                 else ""), file=sys.stderr, flush=True)
+                    for first, inputs in (event.get("waiting") or {}).items():
+                        print(f"deltasync launch:   agent {first} waits for a hello on "
+                              f"{', '.join(inputs)}", file=sys.stderr, flush=True)
                 elif kind == "result":
                     result = event
                 elif kind == "foxglove":  # the live view is up (its port, if 0 was asked)
@@ -836,10 +868,10 @@ class Launch:
             agents = [i for p in entry["processes"] for i in p["agents"]]
             local = [self.python, "-m", "deltasync_ros.cli.main", "host", "-", "--host",
                      entry["name"]]
-            if self.emulation is not None:
-                cmd = ["ip", "netns", "exec", self.emulation.netns_of(index), *local]
-            elif entry.get("ssh"):
+            if entry.get("ssh"):  # emulated too: ssh is then what enters the namespace
                 cmd = H.ssh_argv(entry)
+            elif self.emulation is not None:
+                cmd = ["ip", "netns", "exec", self.emulation.netns_of(index), *local]
             elif H.is_local(entry["address"]):
                 cmd = local
             else:

@@ -7,10 +7,12 @@ closed in every exit path. With ``report`` it writes JSON lines for the launcher
 
 from __future__ import annotations
 
+import faulthandler
 import json
 import math
 import os
 import queue
+import signal
 import struct
 import sys
 import threading
@@ -53,6 +55,11 @@ SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_time
                          "rtf")
 HOST_CHECK_AFTER_S = 1.0  # a run across hosts: stalled this long, ask the graph who is gone
 HOST_CHECK_EVERY_S = 0.5
+STARTUP_REPORT_S = 5.0  # a start-up this long reports how many agents are ready
+# the start handshake: a hello on a writer as soon as its matched readers change, and on every
+# writer every HELLO_ROUND_S (with hundreds of processes, a hello on every writer every
+# hello_period was most of the start-up's CPU)
+HELLO_ROUND_S = 1.0
 
 
 class RunFailure(Exception):
@@ -444,6 +451,10 @@ class SupervisorNode(Node):
         """Hellos until every agent is ready and every telemetry topic said hello."""
         start = time.monotonic()
         next_hello = 0.0
+        next_report = start + STARTUP_REPORT_S
+        next_round = 0.0
+        matched = [-1] * (len(self.w_pubs) + 1)  # readers of each w writer, then of control
+
         def heard(h: int) -> bool:  # telemetry (and, real time, timing) said hello
             return self.tel_hello[h] and (self.timing is None or self.timing.hello[h])
 
@@ -466,10 +477,29 @@ class SupervisorNode(Node):
                     what += f"; host{'s' if len(late) > 1 else ''} {', '.join(late)}"
                 raise RunFailure(f"startup: {what} after {self.startup_timeout:g} s",
                                  kind="startup", agents=missing or silent)
+            if now >= next_report:  # a long start-up says how far it got
+                next_report = now + STARTUP_REPORT_S
+                self.emit("handshake", ready=sum(self.ready), agents=self.N,
+                          telemetry=sum(heard(h) for h in range(len(self.groups))),
+                          processes=len(self.groups), s=round(now - start, 1),
+                          missing=[i + 1 for i in range(self.N) if not self.ready[i]][:10],
+                          waiting=dict([(str(first), inputs[:3]) for first, inputs
+                                        in self.waiting.items()
+                                        if not self.ready[first - 1]][:3]))
             if now >= next_hello:
-                for pub, wire in zip(self.w_pubs, self.w_wires, strict=True):
-                    pub.publish(wire.hello())
-                self._control("hello")
+                # a hello on a writer whose readers changed, every writer once in a while
+                everyone = now >= next_round
+                for h, (pub, wire) in enumerate(zip(self.w_pubs, self.w_wires, strict=True)):
+                    count = pub.get_subscription_count()
+                    if everyone or count != matched[h]:
+                        matched[h] = count
+                        pub.publish(wire.hello())
+                count = self.control_pub.get_subscription_count()
+                if everyone or count != matched[-1]:
+                    matched[-1] = count
+                    self._control("hello")
+                if everyone:
+                    next_round = now + HELLO_ROUND_S
                 next_hello = now + self.hello_period
             self.inbox.poll(min(self.hello_period, 0.05))
         return time.monotonic() - start
@@ -501,6 +531,8 @@ class SupervisorNode(Node):
 
         live = None
         try:
+            # every endpoint is open: a run across hosts starts its agents now (ros/launcher)
+            self.emit("endpoints")
             self._publish_identity()
             if self.foxglove_port >= 0:
                 live = self._start_foxglove()
@@ -715,6 +747,7 @@ def _ids(ids) -> str:
 
 
 def _build(_argv, nodes):
+    faulthandler.register(signal.SIGUSR1)  # a stack dump of a hung supervisor, into its log
     nodes.append(SupervisorNode())
     return nodes[0]
 

@@ -13,6 +13,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 import uuid
 
@@ -149,6 +150,70 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
     assert_bag_matches(bag_path, recorder, expected.summary["steps"])
     print(f"\nN = 150, one process per agent over 3 emulated hosts: exact, startup "
           f"{summary['ros']['startup_s']:.1f} s")
+
+
+# --- the ssh path ----------------------------------------------------------------------------
+SSH_SHIM = """#!/bin/sh
+# ssh for the test: records its argv (NUL-separated), then runs the remote command the way sshd
+# would (a login shell's 'sh -c', a fresh environment, stdin passed through), on the host its
+# target names: the emulated host's network namespace.
+log="{log}.$$"
+printf '%s\\0' "$@" > "$log"
+while [ "$1" = "-o" ]; do shift 2; done
+target="$1"; shift
+exec ip netns exec "deltasync-{run_id}-${{target#*@}}" env -i PATH="$PATH" HOME="$HOME" \\
+  {token}="${token}" ${{PYTHONPATH:+PYTHONPATH="$PYTHONPATH"}} sh -c "$*"
+"""
+
+
+@needs_netns
+def test_hosts_started_over_ssh(ros_runner, paper, tmp_path, emu):
+    """Hosts with an ``ssh:`` target are started with ``ssh -o BatchMode=yes ... TARGET
+    'COMMAND host - --host NAME'``, the plan on its stdin. An ``ssh`` first on PATH stands in
+    for the client and sshd: it records its argv and runs the remote command in the emulated
+    host's namespace (``--hosts FILE --emulate-hosts 3``: h2 and h3 by ssh, h1 directly). The
+    command lines are exactly those documented, and the run equals the reference (as the
+    one-host run does, test_ros_runtime)."""
+    from conftest import TOKEN_VARIABLE
+
+    run_id = f"{emu}_0"
+    shim_dir = tmp_path / "bin"
+    shim_dir.mkdir()
+    shim = shim_dir / "ssh"
+    shim.write_text(SSH_SHIM.format(log=tmp_path / "ssh_argv", run_id=run_id,
+                                    token=TOKEN_VARIABLE))
+    shim.chmod(0o755)
+    command = f"{sys.executable} -m deltasync_ros.cli.main"
+    hosts = tmp_path / "hosts.yaml"
+    hosts.write_text("hosts:\n  - {name: h1, address: 192.0.2.1, share: 1}\n"
+                     f"  - {{name: h2, address: 192.0.2.2, share: 1, ssh: tester@h2, "
+                     f"command: '{command}'}}\n"
+                     f"  - {{name: h3, address: 192.0.2.3, share: 1, ssh: tester@h3, "
+                     f"command: '{command}'}}\n")
+    path = paper("noncollab_vicsek_n25")
+    bag_path = tmp_path / "run.mcap"
+    env = dict(ros_runner.env, PATH=f"{shim_dir}{os.pathsep}{os.environ.get('PATH', '')}")
+    result = subprocess.run(ros_runner.command("launch", path, "--run-id", run_id, "--hosts",
+                                               hosts, "--emulate-hosts", 3, "--t-final", 0.5,
+                                               "--json", "--out", bag_path),
+                            env=env, capture_output=True, text=True, cwd=REPO, timeout=300)
+    assert result.returncode == 0, result.stderr[-2000:]
+    recorded = {}
+    for log in tmp_path.glob("ssh_argv.*"):
+        argv = log.read_bytes().split(b"\0")[:-1]
+        recorded[argv[-2].decode()] = [a.decode() for a in argv]
+    assert sorted(recorded) == ["tester@h2", "tester@h3"], recorded
+    for name in ("h2", "h3"):
+        assert recorded[f"tester@{name}"] == [
+            "-o", "BatchMode=yes", "-o", "ServerAliveInterval=1", "-o",
+            "ServerAliveCountMax=3", f"tester@{name}", f"{command} host - --host {name}"]
+    summary = json.loads(result.stdout)
+    expected, recorder = reference(path, 0.5)
+    assert_summary_matches(summary, expected.summary)
+    assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    assert "across 3 hosts (emulated)" in result.stderr and not _netns_of(run_id)
+    print(f"\nh2 and h3 over ssh (shim), h1 directly: exact, startup "
+          f"{summary['ros']['startup_s']:.1f} s; ssh argv {recorded['tester@h2']}")
 
 
 # --- faults --------------------------------------------------------------------------------
