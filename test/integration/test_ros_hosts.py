@@ -129,7 +129,7 @@ def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path
 
 @needs_netns
 @pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
-                    reason="150 agent processes (~3 min, ~10 GB on 2 cores): set "
+                    reason="150 agent processes (~3 min on 2 cores, 2.6 GB): set "
                            "DELTASYNC_HEAVY_TESTS=1")
 def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
