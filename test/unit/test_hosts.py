@@ -183,3 +183,29 @@ def test_emulation_is_refused_without_cap_net_admin(monkeypatch):
                    "and veth links)")
     with pytest.raises(InputError, match="needs root or CAP_NET_ADMIN"):
         netns.Emulation("unit", 3, 17)
+
+
+def test_a_preloaded_design_is_used_only_while_its_file_is_unchanged(paper, tmp_path):
+    """``deltasync host`` designs once before forking its agent processes (agent_node.preload):
+    they reuse that design, equal to the one they would synthesize; an edited file is
+    loaded and designed afresh."""
+    import numpy as np
+
+    from deltasync_ros.design import synthesize
+    from deltasync_ros.ros import agent_node
+
+    path = tmp_path / "scenario.yaml"
+    text = open(paper("noncollab_vicsek_n5"), encoding="utf-8").read()
+    path.write_text(text)
+    agent_node.preload(str(path))
+    try:
+        scenario, design = agent_node.designed(str(path))
+        assert design is agent_node._DESIGNED[str(path)][2]
+        fresh = synthesize(load_scenario(str(path), check_graph=False).model,
+                           scenario.protocol)
+        assert np.array_equal(design.P, fresh.P) and design.delta == fresh.delta
+        path.write_text(text.replace("d: 0.5", "d: 0.25"))
+        scenario2, design2 = agent_node.designed(str(path))
+        assert design2 is not design and design2.d == 0.25
+    finally:
+        agent_node._DESIGNED.pop(str(path), None)
