@@ -1,6 +1,7 @@
 """Agent node: the shared kernel stepped in lock-step over DDS, for one agent or several.
 
-An agent knows only its id, the scenario's model (it synthesizes the design itself), its own
+An agent knows only its id, the scenario's model (it synthesizes the design itself, or takes the
+one ``preload`` made before ``deltasync host`` forked it), its own
 adjacency row and its own x_i(0); an ``AgentHost`` steps the agents of one process together
 (one node agent_<i>, or group_<runs> for several agents).
 Parameters, topics and exit codes: docs/architecture.md ("Running the nodes by hand").
