@@ -13,7 +13,10 @@ import time
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sparse
+from numpy.polynomial import chebyshev
 from scipy.integrate import DOP853, RK45, Radau
+from scipy.integrate._ivp.radau import RadauDenseOutput
+from scipy.integrate._ivp.rk import Dop853DenseOutput, RkDenseOutput
 from scipy.optimize import brentq
 
 from deltasync_ros.errors import DivergenceError, RunInterrupted
@@ -223,6 +226,12 @@ class NetworkField:
         if blas and kernel.kind == "noncollaborative":
             self.fused = _FusedNoncollaborative(self.exact_kernel, wiring, self.degree)
         self._agents = np.arange(1, shape[1] + 1, dtype=np.int64)
+        from deltasync_ros.disturbances import ChirpDisturbance, SawtoothDisturbance
+
+        ids = self._agents.astype(np.float64)
+        self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
+        self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
+        self._w_shape = (getattr(disturbance, "q", 1), shape[1])
         self.shape = shape
         self.n_agents = shape[1]
         self.collaborative = kernel.kind == "collaborative"
@@ -273,6 +282,30 @@ class NetworkField:
         e_tilde, c_zeta_tilde = L[2 * p :], L[p : 2 * p]
         return {"rho": colsum(e_tilde * e_tilde), "alpha": colsum(c_zeta_tilde * c_zeta_tilde)}
 
+    def switching_batch(self, Z: np.ndarray, agents) -> dict:
+        """``switching_of`` at several states at once: Z is (dim, N, M), the result per law
+        (len(agents), M). Each (agent, state) pair is one column of one kernel call."""
+        idx = np.asarray(agents, dtype=np.int64)
+        dim, _, M = Z.shape
+        wiring, kernel = self.wiring, self.kernel
+        index = wiring.index[idx]  # (k, s)
+        k, slots = index.shape
+        own = Z[:, idx, :].reshape(dim, k * M)
+        # sources[:, a, m, s] = Z[:, index[a, s], m]
+        sources = np.transpose(Z[:, index, :], (0, 1, 3, 2)).reshape(dim, k * M * slots)
+        extra = {}
+        if self.collaborative:  # the switching values do not involve the gain
+            extra = {"K": np.zeros((kernel.m, kernel.n, k * M))}
+        outputs = kernel.outputs(AgentState(sources))
+        weights = np.repeat(wiring.weights[idx], M, axis=0)
+        mask = np.repeat(wiring.mask[idx], M, axis=0)
+        sums = {name: weighted_sum(weights, v.reshape((k * M, slots, -1)), mask)
+                for name, v in outputs.items()}
+        degree = np.repeat(self.degree[idx], M)
+        field = kernel._field(AgentState(own, extra), degree, sums)
+        values = self._switching(field.signals(own))
+        return {law: v.reshape(k, M) for law, v in values.items()}
+
     def switching(self, Z: np.ndarray) -> dict:
         return self._switching(self._field(Z)[2])
 
@@ -305,6 +338,7 @@ class NetworkField:
         """dZ/dt with the given modes (None: the modes the state implies, the kernel's field)."""
         self.evaluations += 1
         _, field, signals = self._field(Z)
+        self.last_signals = signals
         w = self._w(t)
         if self.fused is not None:
             return field.rates(Z, w, signals, modes)
@@ -324,7 +358,15 @@ class NetworkField:
 
     def _w(self, t: float) -> np.ndarray:
         """w_i(t) of every agent, (q, N): sample_all's values without its per-call bookkeeping
-        (a non-finite sample still raises, from sample_all)."""
+        (a non-finite sample still raises, from sample_all). The paper's chirp and sawtooth
+        are evaluated directly, with the same floating-point operations as their
+        ``_evaluate`` (so the same values, bit for bit)."""
+        t = float(t)
+        if self._chirp is not None:  # (w_i): sin(0.1 i t + 0.01 t^2)
+            return np.broadcast_to(np.sin(self._chirp * t + 0.01 * (t * t)), self._w_shape)
+        if self._sawtooth is not None:  # (w_i2): i t - round(i t)
+            it = self._sawtooth * t
+            return np.broadcast_to(it - np.round(it), self._w_shape)
         with np.errstate(all="ignore"):
             values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
         if not np.isfinite(values).all():
@@ -416,6 +458,59 @@ def _spectral_radius(fun, t, y, f0, iterations: int = 12) -> float:
     return radius
 
 
+def _restrict(dense, rows):
+    """A step's dense output restricted to the components ``rows``, and its degree in x."""
+    if isinstance(dense, Dop853DenseOutput):
+        part = Dop853DenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.F[:, rows])
+        return part, dense.F.shape[0]
+    if isinstance(dense, RkDenseOutput):
+        part = RkDenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.Q[rows])
+        return part, dense.Q.shape[1]
+    if isinstance(dense, RadauDenseOutput):
+        part = RadauDenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.Q[rows])
+        return part, dense.Q.shape[1]
+    raise TypeError(f"no restriction for a {type(dense).__name__}")
+
+
+_CHEBYSHEV = {}
+GRID_PER_NODE = 4  # the crossing bracket's grid: this many intervals per interpolation node
+
+
+def _chebyshev(degree: int):
+    """Chebyshev-Lobatto nodes on [0, 1] (both ends included) for a polynomial of ``degree``,
+    the inverse of their Chebyshev-Vandermonde matrix, a bracketing grid and its matrix."""
+    if degree not in _CHEBYSHEV:
+        nodes = 0.5 - 0.5 * np.cos(np.pi * np.arange(degree + 1) / degree)
+        nodes[0], nodes[-1] = 0.0, 1.0
+        inverse = np.linalg.inv(chebyshev.chebvander(2 * nodes - 1, degree))
+        grid = np.linspace(0.0, 1.0, GRID_PER_NODE * degree + 1)
+        _CHEBYSHEV[degree] = (nodes, inverse, grid, chebyshev.chebvander(2 * grid - 1, degree))
+    return _CHEBYSHEV[degree]
+
+
+def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
+    """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
+    by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations until every bracket
+    is below ``xtol``. Returns the end of each bracket where the series is >= 0."""
+    a, b, fa, fb = (np.array(v, float) for v in (a, b, fa, fb))
+    moved = np.zeros(a.size)  # which end moved last (-1: a, +1: b), for the Illinois halving
+    for _ in range(iterations):
+        live = (b - a) > xtol
+        if not np.any(live):
+            break
+        differ = fb != fa
+        c = np.where(differ, (a * fb - b * fa) / np.where(differ, fb - fa, 1.0), 0.5 * (a + b))
+        c = np.where((c > a) & (c < b), c, 0.5 * (a + b))
+        fc = np.einsum("km,mk->k", chebyshev.chebvander(2 * c - 1, coef.shape[0] - 1), coef)
+        right = fc >= 0  # the root is at or left of c
+        fa = np.where(live & right & (moved == 1), 0.5 * fa, fa)
+        fb = np.where(live & ~right & (moved == -1), 0.5 * fb, fb)
+        b, fb = np.where(live & right, c, b), np.where(live & right, fc, fb)
+        a, fa = np.where(live & ~right, c, a), np.where(live & ~right, fc, fa)
+        moved = np.where(live, np.where(right, 1.0, -1.0), moved)
+    return b
+
+
 class _Lazy:
     """A step's dense output, built only if a sample falls inside the step."""
 
@@ -431,9 +526,10 @@ class _Lazy:
 class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
-    def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True):
+    def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True,
+                 locator="polynomial"):
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
-        self.locate = locate
+        self.locate, self.locator = locate, locator
         self.modes = field.natural_modes(y0.reshape(field.shape)) if locate else None
         self.method = "DOP853" if method == "auto" else method
         self.auto = method == "auto"
@@ -448,10 +544,20 @@ class _Integrator:
         self._reuse = False
         self.jacobians = 0
         self._since_check = 0
+        self._last = None
         self._start(t0, y0, None)
 
     def fun(self, t, y):
-        return self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
+        out = self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
+        self._last = (y, self.field.last_signals)
+        return out
+
+    def _natural(self, y):
+        """The modes y implies; from the signals of the last right-hand side when it was at y
+        (an explicit step's last stage is at its end point)."""
+        if self._last is not None and self._last[0] is y:
+            return self.field.modes_of(self.field._switching(self._last[1]))
+        return self.field.natural_modes(y.reshape(self.field.shape))
 
     def _jac(self, t, y):
         """Radau's Jacobian: after a restart at a mode switch the last one is reused (one
@@ -478,7 +584,8 @@ class _Integrator:
         )
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
-        """The first time in (t_old, t_new] at which agent's law leaves mode ``old``."""
+        """The first version's locator (``locator="brentq"``): brentq on the switching value of
+        the full dense output, a root in (t_old, t_new] at which agent's law leaves ``old``."""
         thresholds = self.field.thresholds[law]
         theta = thresholds[old] if new > old else thresholds[old - 1]
         shape = self.field.shape
@@ -492,6 +599,54 @@ class _Integrator:
             return t_new  # grazing or exactly on a threshold: switch at the end of the step
         return brentq(gap, t_old, t_new, xtol=1e-14 * max(1.0, abs(t_new)), rtol=1e-15)
 
+    def _crossings(self, dense, t_old, t_new, changed) -> np.ndarray:
+        """The first crossing time of every changed (law, agent, old, new), all at once.
+
+        Over the step the dense output is a polynomial of degree q in x = (t - t_old) / h, so
+        each switching value, a quadratic form of a linear function of the state, is one of
+        degree 2q in x. It is evaluated at 2q + 1 Chebyshev points from the dense output
+        restricted to the components it reads (the agent's own and its in-neighbours'),
+        interpolated exactly, and its first threshold crossing is bracketed on a fine grid and
+        refined by vectorized Illinois (regula falsi) iterations to the root tolerance of the
+        first version's brentq. A crossing that the polynomial does not show (grazing, or
+        rounding at the step's end) is put at the end of the step, as before.
+        """
+        field = self.field
+        dim, N = field.shape
+        agents = np.array([c[1] for c in changed], dtype=np.int64)
+        wiring = field.wiring
+        cols = np.unique(np.concatenate([agents, wiring.index[agents][wiring.mask[agents]]]))
+        rows = (np.arange(dim)[:, None] * N + cols[None, :]).ravel()
+        restricted, degree = _restrict(dense, rows)
+        nodes, inverse, grid, grid_vander = _chebyshev(2 * degree)
+        values = restricted(t_old + nodes * (t_new - t_old))  # (len(rows), M)
+        Z = np.zeros((dim, N, nodes.size))
+        Z[:, cols, :] = values.reshape(dim, cols.size, nodes.size)
+        unique = np.unique(agents)
+        where = np.searchsorted(unique, agents)
+        batch = field.switching_batch(Z, unique)
+        gaps = np.empty((len(changed), nodes.size))
+        up = np.empty(len(changed), dtype=bool)
+        for c, (law, _, old, new) in enumerate(changed):
+            thresholds = field.thresholds[law]
+            theta = thresholds[old] if new > old else thresholds[old - 1]
+            gaps[c] = batch[law][where[c]] - theta
+            up[c] = new > old
+        sign = np.where(up, 1.0, -1.0)[:, None]
+        coef = inverse @ (sign * gaps).T  # (M, k): the crossing is where it turns >= 0
+        on_grid = grid_vander @ coef  # (G, k)
+        hit = on_grid >= 0
+        hit[0] = False
+        found = hit.any(axis=0)
+        first = np.argmax(hit, axis=0)
+        x = np.ones(len(changed))
+        if np.any(found):
+            k = np.flatnonzero(found)
+            x[k] = _illinois(coef[:, k], grid[first[k] - 1], grid[first[k]],
+                             on_grid[first[k] - 1, k], on_grid[first[k], k],
+                             1e-14 * max(1.0, abs(t_new)) / (t_new - t_old))
+        return np.where(x >= 1.0, t_new, t_old + x * (t_new - t_old))
+
     def step(self):
         """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
         solver = self.solver
@@ -504,8 +659,7 @@ class _Integrator:
         if not self.locate:
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, _Lazy(solver), None
-        shape = self.field.shape
-        natural = self.field.natural_modes(y_new.reshape(shape))
+        natural = self._natural(y_new)
         changed = [(law, int(i)) for law in natural
                    for i in np.flatnonzero(natural[law] != self.modes[law])]
         self.cuts = (self.cuts + [bool(changed)])[-SWITCH_WINDOW:]
@@ -518,19 +672,23 @@ class _Integrator:
             # dense output) beat DOP853's (order 8, 12 stages + 3 for its dense output)
             self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
         dense = solver.dense_output()
-        first = None
-        for law, i in changed:
-            old, new = int(self.modes[law][i]), int(natural[law][i])
-            t_cross = self._crossing(dense, t_old, t_new, i, law, old, new)
-            if first is None or t_cross < first[0]:
-                first = (t_cross, law, i, old + (1 if new > old else -1))
-        t_cross, law, i, mode = first
+        steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
+        if self.locator == "brentq":
+            times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
+                              for law, i, old, new in steps])
+        else:
+            times = self._crossings(dense, t_old, t_new, steps)
+        t_cross = float(np.min(times))
+        # the crossings within the root tolerance of the first one switch together, one cut
+        together = np.flatnonzero(times <= t_cross + 1e-14 * max(1.0, abs(t_new)))
         if t_cross <= t_old:
             t_cross = t_new
         y_cross = y_new if t_cross == t_new else dense(t_cross)
         self.modes = {name: value.copy() for name, value in self.modes.items()}
-        self.modes[law][i] = mode
-        self.switches += 1
+        for c in together:
+            law, i, old, new = steps[c]
+            self.modes[law][i] = old + (1 if new > old else -1)
+            self.switches += 1
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
@@ -560,6 +718,7 @@ def run_continuous(
     atol: float = ATOL,
     method: str = "auto",
     switching: str = "located",
+    locator: str = "polynomial",
     p_alpha: str = "table",
     blas: bool = True,
     keep_trajectory=True,
@@ -579,6 +738,12 @@ def run_continuous(
     switching : "located" or "stepped"
         located (default): modes frozen over a step, every switch located (module docstring);
         stepped: the kernel's field as is, switches left to the step-size control.
+    locator : "polynomial" or "brentq"
+        How a located switch is found within a step: polynomial (default): every changed
+        agent's switching value interpolated exactly as the polynomial it is on the dense
+        output, all roots at once (``_Integrator._crossings``); brentq: the previous locator,
+        brentq on the switching value of the full dense output, one agent at a time. Both find
+        the same crossing to the same root tolerance.
     p_alpha : "table" or "exact"
         table (default): ``PAlphaTable``; exact: Newton-Kleinman at alpha(t) in every call.
     blas : bool
@@ -606,6 +771,8 @@ def run_continuous(
     shape = state0.Z.shape
     if switching not in ("located", "stepped") or p_alpha not in ("table", "exact"):
         raise ValueError(f"switching/p_alpha: unknown {switching!r}/{p_alpha!r}")
+    if locator not in ("polynomial", "brentq"):
+        raise ValueError(f"locator: expected polynomial or brentq, found {locator!r}")
     field = NetworkField(kernel, run.wiring, run.disturbance, shape, p_alpha, state0,
                          blas=blas)
     start = time.perf_counter()
@@ -635,7 +802,7 @@ def run_continuous(
     y0 = state0.Z.ravel().copy()
     next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
     integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
-                             locate=switching == "located")
+                             locate=switching == "located", locator=locator)
     t = 0.0
     while failure is None and next_k <= steps:
         t_end, y_end, dense, message = integrator.step()

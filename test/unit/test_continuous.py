@@ -163,3 +163,81 @@ def test_the_switching_values_of_a_few_agents_are_those_of_the_whole_network(pat
     some = field.switching_of(Z, agents)
     for law in whole:
         np.testing.assert_array_equal(some[law], whole[law][agents])
+
+
+def test_illinois_finds_a_known_root_of_a_chebyshev_series():
+    from numpy.polynomial import chebyshev, polynomial
+
+    from deltasync_ros.run.continuous import _illinois
+
+    roots = np.array([0.3, 0.7123456789, 0.05])
+    power = polynomial.polyfromroots(2 * roots - 1)  # in the argument 2 x - 1
+    coef = chebyshev.poly2cheb(power)
+    # brackets around each root where the series is < 0 on the left and >= 0 on the right
+    cols = []
+    for r in roots:
+        a, b = r - 0.02, r + 0.03
+        fa, fb = chebyshev.chebval(2 * a - 1, coef), chebyshev.chebval(2 * b - 1, coef)
+        sign = 1.0 if fb >= 0 else -1.0
+        cols.append((sign * coef, a, b, sign * fa, sign * fb))
+    C = np.stack([c[0] for c in cols], axis=1)
+    x = _illinois(C, [c[1] for c in cols], [c[2] for c in cols], [c[3] for c in cols],
+                  [c[4] for c in cols], 1e-14)
+    np.testing.assert_allclose(x, roots, rtol=0, atol=2e-14)
+
+
+def test_the_batched_switching_values_are_those_of_each_state():
+    for path in ("config/paper/noncollab_circulant_n25.yaml", COLLAB):
+        scenario, design = load_and_design(path, "test")
+        run = RunSetup.build(scenario, design, 1.0)
+        rng = np.random.default_rng(5)
+        states = [run.state0.Z + 0.3 * rng.standard_normal(run.state0.Z.shape)
+                  for _ in range(3)]
+        field = NetworkField(run.kernel, run.wiring, run.disturbance, states[0].shape)
+        agents = [0, 2, 4]
+        batch = field.switching_batch(np.stack(states, axis=2), agents)
+        for m, Z in enumerate(states):
+            one = field.switching_of(Z, agents)
+            for law in one:
+                np.testing.assert_allclose(batch[law][:, m], one[law], rtol=1e-14, atol=0)
+
+
+@pytest.mark.parametrize("path", ["config/paper/noncollab_vicsek_n5.yaml",
+                                  "config/paper/noncollab_vicsek_n25_sawtooth.yaml"])
+def test_the_fields_disturbance_is_sample_all_bit_for_bit(path):
+    scenario, design = load_and_design(path, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
+                         blas=True)
+    assert field._chirp is not None or field._sawtooth is not None
+    for t in (0.0, 0.37, 12.125, 99.99):
+        np.testing.assert_array_equal(field._w(t), run.disturbance.sample_all(t).T)
+
+
+@pytest.mark.parametrize("path", ["config/paper/noncollab_circulant_n25.yaml", COLLAB])
+def test_the_polynomial_locator_finds_the_crossings_brentq_finds(path):
+    """Every switch located on the interpolated switching polynomial is where brentq finds it
+    on the full dense output of the same step, to brentq's root tolerance."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = load_and_design(path, "test")
+    run = RunSetup.build(scenario, design, 4.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
+                         blas=True)
+    integrator = continuous._Integrator(field, "DOP853", 0.0, run.state0.Z.ravel().copy(),
+                                        4.0, 1e-10, 1e-12)
+    checked = 0
+    while integrator.solver.t < 4.0 and checked < 8:
+        solver = integrator.solver
+        modes = {law: m.copy() for law, m in integrator.modes.items()}
+        t_end, _, dense, _ = integrator.step()
+        if integrator.solver is solver or t_end >= solver.t:
+            continue  # no switch, or one put at the end of the step
+        for law in modes:
+            for i in np.flatnonzero(modes[law] != integrator.modes[law]):
+                old, new = int(modes[law][i]), int(integrator.modes[law][i])
+                t_brentq = integrator._crossing(dense, solver.t_old, solver.t, int(i), law,
+                                                old, new)
+                assert abs(t_brentq - t_end) <= 2e-14 * max(1.0, t_end), (law, i)
+                checked += 1
+    assert checked > 0
