@@ -162,10 +162,14 @@ class _FusedNoncollaborative:
         keep = [rows["zeta"], rows["xi_hat"], rows["Pxi"], rows["g"], rows["xi1_dot"]]
         self.Wx, self.W1, self.Wc = W[:, :n].copy(), W[:, n:].copy(), Wc
         self.C = np.asarray(kernel.model.C, float)
-        # the neighbour sums as one gather over the padded slots (cheaper than scipy.sparse's
-        # per-call overhead at these sizes): sum_s a_i,s y_index(i,s)
+        # the neighbour sums as one gather per padded slot (cheaper than scipy.sparse's
+        # per-call overhead at these sizes, and than one 3-operand einsum at N = 1000):
+        # sum_s a_i,s y_index(i,s)
         self.index = wiring.index
         self.slot_weights = np.where(wiring.mask, wiring.weights, 0.0)
+        self.slots = [(np.ascontiguousarray(self.index[:, k]),
+                       np.ascontiguousarray(self.slot_weights[:, k]))
+                      for k in range(self.index.shape[1])]
         self.degree = degree
         self.rows = dict(zip(("zeta", "xi_hat", "Pxi", "g", "xi1_dot"), keep, strict=True))
         AB = _dense(kernel.AB)
@@ -176,7 +180,13 @@ class _FusedNoncollaborative:
     def signals(self, Z):
         n, n1 = self.n, self.n1
         y = self.C @ Z[:n]
-        s = np.einsum("pis,is->pi", y[:, self.index], self.slot_weights)  # sum_j a_ij y_j
+        index, weights = self.slots[0]
+        s = np.take(y, index, axis=1)  # sum_j a_ij y_j, slot by slot
+        s *= weights
+        for index, weights in self.slots[1:]:
+            term = np.take(y, index, axis=1)
+            term *= weights
+            s += term
         L = (self.Wx @ Z[:n]) * self.degree + self.W1 @ Z[n : n + n1] - self.Wc @ s
         r = self.rows
         return L, np.einsum("ij,ij->j", L[r["xi_hat"]], L[r["Pxi"]])
