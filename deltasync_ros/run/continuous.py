@@ -366,6 +366,12 @@ class NetworkField:
         rates[kernel.alpha_row] = np.where(a == 2, 1.0, np.where(a == 1, values["alpha"], 0.0))
         return rates
 
+    def _components(self, values: np.ndarray) -> np.ndarray:
+        """The same value on each of the q components, (q, N)."""
+        if self._w_shape[0] == 1:
+            return values[None]
+        return np.broadcast_to(values, self._w_shape)
+
     def _w(self, t: float) -> np.ndarray:
         """w_i(t) of every agent, (q, N): sample_all's values without its per-call bookkeeping
         (a non-finite sample still raises, from sample_all). The paper's chirp and sawtooth
@@ -373,10 +379,10 @@ class NetworkField:
         ``_evaluate`` (so the same values, bit for bit)."""
         t = float(t)
         if self._chirp is not None:  # (w_i): sin(0.1 i t + 0.01 t^2)
-            return np.broadcast_to(np.sin(self._chirp * t + 0.01 * (t * t)), self._w_shape)
+            return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
-            return np.broadcast_to(it - np.round(it), self._w_shape)
+            return self._components(it - np.round(it))
         with np.errstate(all="ignore"):
             values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
         if not np.isfinite(values).all():
@@ -498,27 +504,44 @@ def _chebyshev(degree: int):
     return _CHEBYSHEV[degree]
 
 
+def _clenshaw(c: list, x: float) -> float:
+    """The Chebyshev series with coefficients ``c`` at 2 x - 1 (Clenshaw's recurrence)."""
+    s2 = 2.0 * (2.0 * x - 1.0)
+    b1 = b2 = 0.0
+    for ck in c[:0:-1]:
+        b1, b2 = ck + s2 * b1 - b2, b1
+    return c[0] + 0.5 * s2 * b1 - b2
+
+
 def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
     """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
-    by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations until every bracket
-    is below ``xtol``. Returns the end of each bracket where the series is >= 0."""
-    a, b, fa, fb = (np.array(v, float) for v in (a, b, fa, fb))
-    moved = np.zeros(a.size)  # which end moved last (-1: a, +1: b), for the Illinois halving
-    for _ in range(iterations):
-        live = (b - a) > xtol
-        if not np.any(live):
-            break
-        differ = fb != fa
-        c = np.where(differ, (a * fb - b * fa) / np.where(differ, fb - fa, 1.0), 0.5 * (a + b))
-        c = np.where((c > a) & (c < b), c, 0.5 * (a + b))
-        fc = np.einsum("km,mk->k", chebyshev.chebvander(2 * c - 1, coef.shape[0] - 1), coef)
-        right = fc >= 0  # the root is at or left of c
-        fa = np.where(live & right & (moved == 1), 0.5 * fa, fa)
-        fb = np.where(live & ~right & (moved == -1), 0.5 * fb, fb)
-        b, fb = np.where(live & right, c, b), np.where(live & right, fc, fb)
-        a, fa = np.where(live & ~right, c, a), np.where(live & ~right, fc, fa)
-        moved = np.where(live, np.where(right, 1.0, -1.0), moved)
-    return b
+    by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
+    halves the stale end's value) until the bracket is below ``xtol``. Returns the end of each
+    bracket where the series is >= 0. Scalar floats: usually one or two agents switch."""
+    out = np.empty(coef.shape[1])
+    for col in range(coef.shape[1]):
+        c = coef[:, col].tolist()
+        lo, hi, f_lo, f_hi = float(a[col]), float(b[col]), float(fa[col]), float(fb[col])
+        moved = 0
+        for _ in range(iterations):
+            if hi - lo <= xtol:
+                break
+            x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
+            if not lo < x < hi:
+                x = 0.5 * (lo + hi)
+            fx = _clenshaw(c, x)
+            if fx >= 0:  # the root is at or left of x
+                hi, f_hi = x, fx
+                if moved == 1:
+                    f_lo *= 0.5
+                moved = 1
+            else:
+                lo, f_lo = x, fx
+                if moved == -1:
+                    f_hi *= 0.5
+                moved = -1
+        out[col] = hi
+    return out
 
 
 class _Lazy:
