@@ -176,28 +176,41 @@ class _FusedNoncollaborative:
         m, q = kernel.m, kernel.q
         self.A, self.B, self.E = AB[:, :n], AB[:, n : n + m], AB[:, n + m : n + m + q]
         self.n, self.n1, self.d = n, n1, kernel.d
+        # one product each: L = [W_x, W_1, -W_c] [d_i x_i; xi_hat_1i; s_i] and
+        # x_i' = [A, -B, E] [x_i; rho_i g_i; w_i], through stacked operands kept between calls
+        self.W_all = np.hstack([self.Wx, self.W1, -self.Wc])
+        self.ABE = np.hstack([self.A, -self.B, self.E])
+        self._V = np.empty((n + n1 + self.C.shape[0], degree.size))
+        self._U = np.empty((n + m + q, degree.size))
 
     def signals(self, Z):
-        n, n1 = self.n, self.n1
+        n, n1, V = self.n, self.n1, self._V
         y = self.C @ Z[:n]
         index, weights = self.slots[0]
-        s = np.take(y, index, axis=1)  # sum_j a_ij y_j, slot by slot
+        s = V[n + n1 :]  # sum_j a_ij y_j, slot by slot
+        np.take(y, index, axis=1, out=s)
         s *= weights
         for index, weights in self.slots[1:]:
             term = np.take(y, index, axis=1)
             term *= weights
             s += term
-        L = (self.Wx @ Z[:n]) * self.degree + self.W1 @ Z[n : n + n1] - self.Wc @ s
+        np.multiply(Z[:n], self.degree, out=V[:n])
+        V[n : n + n1] = Z[n : n + n1]
+        L = self.W_all @ V
         r = self.rows
         return L, np.einsum("ij,ij->j", L[r["xi_hat"]], L[r["Pxi"]])
 
     def rates(self, Z, w, signals, modes=None):
         L, level = signals
-        n, n1 = self.n, self.n1
+        n, n1, U = self.n, self.n1, self._U
         g = L[self.rows["g"]]
         on = (level >= self.d) if modes is None else (modes["rho"] > 0)
+        m = g.shape[0]
+        U[:n] = Z[:n]
+        np.multiply(Z[n + n1], g, out=U[n : n + m])  # rho_i g_i: u_i = -rho_i g_i
+        U[n + m :] = w
         out = np.empty_like(Z)
-        out[:n] = self.A @ Z[:n] - self.B @ (Z[n + n1] * g) + self.E @ w
+        np.matmul(self.ABE, U, out=out[:n])
         out[n : n + n1] = L[self.rows["xi1_dot"]]
         out[n + n1] = np.where(on, np.einsum("ij,ij->j", g, g), 0.0)
         return out
