@@ -591,11 +591,19 @@ class _Integrator:
         self.jacobians = 0
         self._since_check = 0
         self._last = None
+        self._seen = None
+        self.returns = 0  # switches found between stages (a crossing and return in one step)
         self._start(t0, y0, None)
 
     def fun(self, t, y):
         out = self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
         self._last = (y, self.field.last_signals)
+        if self._seen is not None:  # which agents' laws a stage of this step saw switched
+            stage = self.field.modes_of(self.field._switching(self.field.last_signals))
+            for law, mode in stage.items():
+                differs = mode != self.modes[law]
+                if differs.any():
+                    self._seen[law] = np.where(differs, mode, self._seen[law])
         return out
 
     def _natural(self, y):
@@ -645,7 +653,7 @@ class _Integrator:
             return t_new  # grazing or exactly on a threshold: switch at the end of the step
         return brentq(gap, t_old, t_new, xtol=1e-14 * max(1.0, abs(t_new)), rtol=1e-15)
 
-    def _crossings(self, dense, t_old, t_new, changed) -> np.ndarray:
+    def _crossings(self, dense, t_old, t_new, changed, found=False):
         """The first crossing time of every changed (law, agent, old, new), all at once.
 
         Over the step the dense output is a polynomial of degree q in x = (t - t_old) / h, so
@@ -655,7 +663,8 @@ class _Integrator:
         interpolated exactly, and its first threshold crossing is bracketed on a fine grid and
         refined by vectorized Illinois (regula falsi) iterations to the root tolerance of the
         first version's brentq. A crossing that the polynomial does not show (grazing, or
-        rounding at the step's end) is put at the end of the step, as before.
+        rounding at the step's end) is put at the end of the step, as before; with
+        ``found=True`` the result is (times, which crossings the polynomial shows).
         """
         field = self.field
         dim, N = field.shape
@@ -683,20 +692,24 @@ class _Integrator:
         on_grid = grid_vander @ coef  # (G, k)
         hit = on_grid >= 0
         hit[0] = False
-        found = hit.any(axis=0)
+        hits = hit.any(axis=0)
         first = np.argmax(hit, axis=0)
         x = np.ones(len(changed))
-        if np.any(found):
-            k = np.flatnonzero(found)
+        if np.any(hits):
+            k = np.flatnonzero(hits)
             x[k] = _illinois(coef[:, k], grid[first[k] - 1], grid[first[k]],
                              on_grid[first[k] - 1, k], on_grid[first[k], k],
                              1e-14 * max(1.0, abs(t_new)) / (t_new - t_old))
-        return np.where(x >= 1.0, t_new, t_old + x * (t_new - t_old))
+        times = np.where(x >= 1.0, t_new, t_old + x * (t_new - t_old))
+        return (times, hits) if found else times
 
     def step(self):
         """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
         solver = self.solver
+        watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
+        self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None
         message = solver.step()
+        seen, self._seen = self._seen, None
         if solver.status == "failed":
             return solver.t, solver.y, None, message
         self.steps += 1
@@ -708,8 +721,19 @@ class _Integrator:
         natural = self._natural(y_new)
         changed = [(law, int(i)) for law in natural
                    for i in np.flatnonzero(natural[law] != self.modes[law])]
-        self.cuts = (self.cuts + [bool(changed)])[-SWITCH_WINDOW:]
-        if not changed:
+        # a stage saw the other side but the end did not: a crossing and return within the
+        # step, if the switching polynomial shows one (otherwise the stage was only near it)
+        returns = [] if seen is None else [
+            (law, int(i), int(self.modes[law][i]), int(seen[law][i])) for law in seen
+            for i in np.flatnonzero((seen[law] != self.modes[law])
+                                    & (natural[law] == self.modes[law]))]
+        dense = None
+        if returns:
+            dense = solver.dense_output()
+            times, found = self._crossings(dense, t_old, t_new, returns, found=True)
+            returns = [r for r, hit in zip(returns, found, strict=True) if hit]
+        self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
+        if not changed and not returns:
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
@@ -717,8 +741,10 @@ class _Integrator:
             # switches, not accuracy, set the step: the cheaper stages of RK45 (order 5, free
             # dense output) beat DOP853's (order 8, 12 stages + 3 for its dense output)
             self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
-        dense = solver.dense_output()
+        if dense is None:
+            dense = solver.dense_output()
         steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
+        steps += returns
         if self.locator == "brentq":
             times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
                               for law, i, old, new in steps])
@@ -735,6 +761,7 @@ class _Integrator:
             law, i, old, new = steps[c]
             self.modes[law][i] = old + (1 if new > old else -1)
             self.switches += 1
+            self.returns += int(c >= len(changed))
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
@@ -887,6 +914,7 @@ def run_continuous(
     summary["rhs_evaluations"] = int(field.evaluations)
     summary["integrator_steps"] = int(integrator.steps)
     summary["mode_switches"] = int(integrator.switches)
+    summary["returns_located"] = int(integrator.returns)
     summary["jacobians"] = int(integrator.jacobians)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)

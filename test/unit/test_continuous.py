@@ -241,3 +241,45 @@ def test_the_polynomial_locator_finds_the_crossings_brentq_finds(path):
                 assert abs(t_brentq - t_end) <= 2e-14 * max(1.0, t_end), (law, i)
                 checked += 1
     assert checked > 0
+
+
+def test_a_crossing_and_return_within_one_step_is_located():
+    """A switching value that crosses its threshold and returns inside one step (both ends on
+    the same side) is found on its polynomial, at the root brentq finds before the peak."""
+    from scipy.optimize import brentq
+
+    from deltasync_ros.run import continuous
+
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    run = RunSetup.build(scenario, design, 2.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
+                         blas=True)
+    integrator = continuous._Integrator(field, "DOP853", 0.0, run.state0.Z.ravel().copy(),
+                                        2.0, 1e-10, 1e-12)
+    shape, agents = field.shape, list(range(field.shape[1]))
+    for _ in range(300):  # a step over which some agent's value has an interior maximum
+        solver = integrator.solver
+        integrator.step()
+        dense = solver.dense_output()
+        ts = np.linspace(solver.t_old, solver.t, 41)
+        values = np.array([field.switching_of(dense(t).reshape(shape), agents)["rho"]
+                           for t in ts])
+        ends = np.maximum(values[0], values[-1])
+        rise = values.max(axis=0) - ends
+        if np.max(rise) > 1e-6 * np.max(np.abs(values)):
+            break
+    agent = int(np.argmax(rise))
+    theta = ends[agent] + 0.5 * rise[agent]
+    t_peak = float(ts[np.argmax(values[:, agent])])
+    field.thresholds = {"rho": (theta,)}
+    times, hits = integrator._crossings(dense, solver.t_old, solver.t, [("rho", agent, 0, 1)],
+                                        found=True)
+    assert hits[0]
+    expected = brentq(lambda t: field.switching_of(dense(t).reshape(shape), [agent])["rho"][0]
+                      - theta, solver.t_old, t_peak, xtol=1e-15)
+    assert abs(times[0] - expected) <= 2e-14 * max(1.0, expected)
+    # a threshold above the peak: no crossing at all, and none is reported
+    field.thresholds = {"rho": (ends[agent] + 2 * rise[agent],)}
+    _, hits = integrator._crossings(dense, solver.t_old, solver.t, [("rho", agent, 0, 1)],
+                                    found=True)
+    assert not hits[0]
