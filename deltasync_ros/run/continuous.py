@@ -13,7 +13,10 @@ import time
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sparse
+from numpy.polynomial import chebyshev
 from scipy.integrate import DOP853, RK45, Radau
+from scipy.integrate._ivp.radau import RadauDenseOutput
+from scipy.integrate._ivp.rk import Dop853DenseOutput, RkDenseOutput
 from scipy.optimize import brentq
 
 from deltasync_ros.errors import DivergenceError, RunInterrupted
@@ -159,32 +162,55 @@ class _FusedNoncollaborative:
         keep = [rows["zeta"], rows["xi_hat"], rows["Pxi"], rows["g"], rows["xi1_dot"]]
         self.Wx, self.W1, self.Wc = W[:, :n].copy(), W[:, n:].copy(), Wc
         self.C = np.asarray(kernel.model.C, float)
-        # the neighbour sums as one gather over the padded slots (cheaper than scipy.sparse's
-        # per-call overhead at these sizes): sum_s a_i,s y_index(i,s)
+        # the neighbour sums as one gather per padded slot (cheaper than scipy.sparse's
+        # per-call overhead at these sizes, and than one 3-operand einsum at N = 1000):
+        # sum_s a_i,s y_index(i,s)
         self.index = wiring.index
         self.slot_weights = np.where(wiring.mask, wiring.weights, 0.0)
+        self.slots = [(np.ascontiguousarray(self.index[:, k]),
+                       np.ascontiguousarray(self.slot_weights[:, k]))
+                      for k in range(self.index.shape[1])]
         self.degree = degree
         self.rows = dict(zip(("zeta", "xi_hat", "Pxi", "g", "xi1_dot"), keep, strict=True))
         AB = _dense(kernel.AB)
         m, q = kernel.m, kernel.q
         self.A, self.B, self.E = AB[:, :n], AB[:, n : n + m], AB[:, n + m : n + m + q]
         self.n, self.n1, self.d = n, n1, kernel.d
+        # one product each: L = [W_x, W_1, -W_c] [d_i x_i; xi_hat_1i; s_i] and
+        # x_i' = [A, -B, E] [x_i; rho_i g_i; w_i], through stacked operands kept between calls
+        self.W_all = np.hstack([self.Wx, self.W1, -self.Wc])
+        self.ABE = np.hstack([self.A, -self.B, self.E])
+        self._V = np.empty((n + n1 + self.C.shape[0], degree.size))
+        self._U = np.empty((n + m + q, degree.size))
 
     def signals(self, Z):
-        n, n1 = self.n, self.n1
+        n, n1, V = self.n, self.n1, self._V
         y = self.C @ Z[:n]
-        s = np.einsum("pis,is->pi", y[:, self.index], self.slot_weights)  # sum_j a_ij y_j
-        L = (self.Wx @ Z[:n]) * self.degree + self.W1 @ Z[n : n + n1] - self.Wc @ s
+        index, weights = self.slots[0]
+        s = V[n + n1 :]  # sum_j a_ij y_j, slot by slot
+        np.take(y, index, axis=1, out=s)
+        s *= weights
+        for index, weights in self.slots[1:]:
+            term = np.take(y, index, axis=1)
+            term *= weights
+            s += term
+        np.multiply(Z[:n], self.degree, out=V[:n])
+        V[n : n + n1] = Z[n : n + n1]
+        L = self.W_all @ V
         r = self.rows
         return L, np.einsum("ij,ij->j", L[r["xi_hat"]], L[r["Pxi"]])
 
     def rates(self, Z, w, signals, modes=None):
         L, level = signals
-        n, n1 = self.n, self.n1
+        n, n1, U = self.n, self.n1, self._U
         g = L[self.rows["g"]]
         on = (level >= self.d) if modes is None else (modes["rho"] > 0)
+        m = g.shape[0]
+        U[:n] = Z[:n]
+        np.multiply(Z[n + n1], g, out=U[n : n + m])  # rho_i g_i: u_i = -rho_i g_i
+        U[n + m :] = w
         out = np.empty_like(Z)
-        out[:n] = self.A @ Z[:n] - self.B @ (Z[n + n1] * g) + self.E @ w
+        np.matmul(self.ABE, U, out=out[:n])
         out[n : n + n1] = L[self.rows["xi1_dot"]]
         out[n + n1] = np.where(on, np.einsum("ij,ij->j", g, g), 0.0)
         return out
@@ -223,6 +249,12 @@ class NetworkField:
         if blas and kernel.kind == "noncollaborative":
             self.fused = _FusedNoncollaborative(self.exact_kernel, wiring, self.degree)
         self._agents = np.arange(1, shape[1] + 1, dtype=np.int64)
+        from deltasync_ros.disturbances import ChirpDisturbance, SawtoothDisturbance
+
+        ids = self._agents.astype(np.float64)
+        self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
+        self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
+        self._w_shape = (getattr(disturbance, "q", 1), shape[1])
         self.shape = shape
         self.n_agents = shape[1]
         self.collaborative = kernel.kind == "collaborative"
@@ -273,6 +305,30 @@ class NetworkField:
         e_tilde, c_zeta_tilde = L[2 * p :], L[p : 2 * p]
         return {"rho": colsum(e_tilde * e_tilde), "alpha": colsum(c_zeta_tilde * c_zeta_tilde)}
 
+    def switching_batch(self, Z: np.ndarray, agents) -> dict:
+        """``switching_of`` at several states at once: Z is (dim, N, M), the result per law
+        (len(agents), M). Each (agent, state) pair is one column of one kernel call."""
+        idx = np.asarray(agents, dtype=np.int64)
+        dim, _, M = Z.shape
+        wiring, kernel = self.wiring, self.kernel
+        index = wiring.index[idx]  # (k, s)
+        k, slots = index.shape
+        own = Z[:, idx, :].reshape(dim, k * M)
+        # sources[:, a, m, s] = Z[:, index[a, s], m]
+        sources = np.transpose(Z[:, index, :], (0, 1, 3, 2)).reshape(dim, k * M * slots)
+        extra = {}
+        if self.collaborative:  # the switching values do not involve the gain
+            extra = {"K": np.zeros((kernel.m, kernel.n, k * M))}
+        outputs = kernel.outputs(AgentState(sources))
+        weights = np.repeat(wiring.weights[idx], M, axis=0)
+        mask = np.repeat(wiring.mask[idx], M, axis=0)
+        sums = {name: weighted_sum(weights, v.reshape((k * M, slots, -1)), mask)
+                for name, v in outputs.items()}
+        degree = np.repeat(self.degree[idx], M)
+        field = kernel._field(AgentState(own, extra), degree, sums)
+        values = self._switching(field.signals(own))
+        return {law: v.reshape(k, M) for law, v in values.items()}
+
     def switching(self, Z: np.ndarray) -> dict:
         return self._switching(self._field(Z)[2])
 
@@ -305,6 +361,7 @@ class NetworkField:
         """dZ/dt with the given modes (None: the modes the state implies, the kernel's field)."""
         self.evaluations += 1
         _, field, signals = self._field(Z)
+        self.last_signals = signals
         w = self._w(t)
         if self.fused is not None:
             return field.rates(Z, w, signals, modes)
@@ -322,9 +379,23 @@ class NetworkField:
         rates[kernel.alpha_row] = np.where(a == 2, 1.0, np.where(a == 1, values["alpha"], 0.0))
         return rates
 
+    def _components(self, values: np.ndarray) -> np.ndarray:
+        """The same value on each of the q components, (q, N)."""
+        if self._w_shape[0] == 1:
+            return values[None]
+        return np.broadcast_to(values, self._w_shape)
+
     def _w(self, t: float) -> np.ndarray:
         """w_i(t) of every agent, (q, N): sample_all's values without its per-call bookkeeping
-        (a non-finite sample still raises, from sample_all)."""
+        (a non-finite sample still raises, from sample_all). The paper's chirp and sawtooth
+        are evaluated directly, with the same floating-point operations as their
+        ``_evaluate`` (so the same values, bit for bit)."""
+        t = float(t)
+        if self._chirp is not None:  # (w_i): sin(0.1 i t + 0.01 t^2)
+            return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
+        if self._sawtooth is not None:  # (w_i2): i t - round(i t)
+            it = self._sawtooth * t
+            return self._components(it - np.round(it))
         with np.errstate(all="ignore"):
             values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
         if not np.isfinite(values).all():
@@ -416,6 +487,76 @@ def _spectral_radius(fun, t, y, f0, iterations: int = 12) -> float:
     return radius
 
 
+def _restrict(dense, rows):
+    """A step's dense output restricted to the components ``rows``, and its degree in x."""
+    if isinstance(dense, Dop853DenseOutput):
+        part = Dop853DenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.F[:, rows])
+        return part, dense.F.shape[0]
+    if isinstance(dense, RkDenseOutput):
+        part = RkDenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.Q[rows])
+        return part, dense.Q.shape[1]
+    if isinstance(dense, RadauDenseOutput):
+        part = RadauDenseOutput(dense.t_old, dense.t, dense.y_old[rows], dense.Q[rows])
+        return part, dense.Q.shape[1]
+    raise TypeError(f"no restriction for a {type(dense).__name__}")
+
+
+_CHEBYSHEV = {}
+GRID_PER_NODE = 4  # the crossing bracket's grid: this many intervals per interpolation node
+
+
+def _chebyshev(degree: int):
+    """Chebyshev-Lobatto nodes on [0, 1] (both ends included) for a polynomial of ``degree``,
+    the inverse of their Chebyshev-Vandermonde matrix, a bracketing grid and its matrix."""
+    if degree not in _CHEBYSHEV:
+        nodes = 0.5 - 0.5 * np.cos(np.pi * np.arange(degree + 1) / degree)
+        nodes[0], nodes[-1] = 0.0, 1.0
+        inverse = np.linalg.inv(chebyshev.chebvander(2 * nodes - 1, degree))
+        grid = np.linspace(0.0, 1.0, GRID_PER_NODE * degree + 1)
+        _CHEBYSHEV[degree] = (nodes, inverse, grid, chebyshev.chebvander(2 * grid - 1, degree))
+    return _CHEBYSHEV[degree]
+
+
+def _clenshaw(c: list, x: float) -> float:
+    """The Chebyshev series with coefficients ``c`` at 2 x - 1 (Clenshaw's recurrence)."""
+    s2 = 2.0 * (2.0 * x - 1.0)
+    b1 = b2 = 0.0
+    for ck in c[:0:-1]:
+        b1, b2 = ck + s2 * b1 - b2, b1
+    return c[0] + 0.5 * s2 * b1 - b2
+
+
+def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
+    """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
+    by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
+    halves the stale end's value) until the bracket is below ``xtol``. Returns the end of each
+    bracket where the series is >= 0. Scalar floats: usually one or two agents switch."""
+    out = np.empty(coef.shape[1])
+    for col in range(coef.shape[1]):
+        c = coef[:, col].tolist()
+        lo, hi, f_lo, f_hi = float(a[col]), float(b[col]), float(fa[col]), float(fb[col])
+        moved = 0
+        for _ in range(iterations):
+            if hi - lo <= xtol:
+                break
+            x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
+            if not lo < x < hi:
+                x = 0.5 * (lo + hi)
+            fx = _clenshaw(c, x)
+            if fx >= 0:  # the root is at or left of x
+                hi, f_hi = x, fx
+                if moved == 1:
+                    f_lo *= 0.5
+                moved = 1
+            else:
+                lo, f_lo = x, fx
+                if moved == -1:
+                    f_hi *= 0.5
+                moved = -1
+        out[col] = hi
+    return out
+
+
 class _Lazy:
     """A step's dense output, built only if a sample falls inside the step."""
 
@@ -431,9 +572,10 @@ class _Lazy:
 class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
-    def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True):
+    def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True,
+                 locator="polynomial"):
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
-        self.locate = locate
+        self.locate, self.locator = locate, locator
         self.modes = field.natural_modes(y0.reshape(field.shape)) if locate else None
         self.method = "DOP853" if method == "auto" else method
         self.auto = method == "auto"
@@ -448,10 +590,28 @@ class _Integrator:
         self._reuse = False
         self.jacobians = 0
         self._since_check = 0
+        self._last = None
+        self._seen = None
+        self.returns = 0  # switches found between stages (a crossing and return in one step)
         self._start(t0, y0, None)
 
     def fun(self, t, y):
-        return self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
+        out = self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
+        self._last = (y, self.field.last_signals)
+        if self._seen is not None:  # which agents' laws a stage of this step saw switched
+            stage = self.field.modes_of(self.field._switching(self.field.last_signals))
+            for law, mode in stage.items():
+                differs = mode != self.modes[law]
+                if differs.any():
+                    self._seen[law] = np.where(differs, mode, self._seen[law])
+        return out
+
+    def _natural(self, y):
+        """The modes y implies; from the signals of the last right-hand side when it was at y
+        (an explicit step's last stage is at its end point)."""
+        if self._last is not None and self._last[0] is y:
+            return self.field.modes_of(self.field._switching(self._last[1]))
+        return self.field.natural_modes(y.reshape(self.field.shape))
 
     def _jac(self, t, y):
         """Radau's Jacobian: after a restart at a mode switch the last one is reused (one
@@ -478,7 +638,8 @@ class _Integrator:
         )
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
-        """The first time in (t_old, t_new] at which agent's law leaves mode ``old``."""
+        """The first version's locator (``locator="brentq"``): brentq on the switching value of
+        the full dense output, a root in (t_old, t_new] at which agent's law leaves ``old``."""
         thresholds = self.field.thresholds[law]
         theta = thresholds[old] if new > old else thresholds[old - 1]
         shape = self.field.shape
@@ -492,10 +653,63 @@ class _Integrator:
             return t_new  # grazing or exactly on a threshold: switch at the end of the step
         return brentq(gap, t_old, t_new, xtol=1e-14 * max(1.0, abs(t_new)), rtol=1e-15)
 
+    def _crossings(self, dense, t_old, t_new, changed, found=False):
+        """The first crossing time of every changed (law, agent, old, new), all at once.
+
+        Over the step the dense output is a polynomial of degree q in x = (t - t_old) / h, so
+        each switching value, a quadratic form of a linear function of the state, is one of
+        degree 2q in x. It is evaluated at 2q + 1 Chebyshev points from the dense output
+        restricted to the components it reads (the agent's own and its in-neighbours'),
+        interpolated exactly, and its first threshold crossing is bracketed on a fine grid and
+        refined by vectorized Illinois (regula falsi) iterations to the root tolerance of the
+        first version's brentq. A crossing that the polynomial does not show (grazing, or
+        rounding at the step's end) is put at the end of the step, as before; with
+        ``found=True`` the result is (times, which crossings the polynomial shows).
+        """
+        field = self.field
+        dim, N = field.shape
+        agents = np.array([c[1] for c in changed], dtype=np.int64)
+        wiring = field.wiring
+        cols = np.unique(np.concatenate([agents, wiring.index[agents][wiring.mask[agents]]]))
+        rows = (np.arange(dim)[:, None] * N + cols[None, :]).ravel()
+        restricted, degree = _restrict(dense, rows)
+        nodes, inverse, grid, grid_vander = _chebyshev(2 * degree)
+        values = restricted(t_old + nodes * (t_new - t_old))  # (len(rows), M)
+        Z = np.zeros((dim, N, nodes.size))
+        Z[:, cols, :] = values.reshape(dim, cols.size, nodes.size)
+        unique = np.unique(agents)
+        where = np.searchsorted(unique, agents)
+        batch = field.switching_batch(Z, unique)
+        gaps = np.empty((len(changed), nodes.size))
+        up = np.empty(len(changed), dtype=bool)
+        for c, (law, _, old, new) in enumerate(changed):
+            thresholds = field.thresholds[law]
+            theta = thresholds[old] if new > old else thresholds[old - 1]
+            gaps[c] = batch[law][where[c]] - theta
+            up[c] = new > old
+        sign = np.where(up, 1.0, -1.0)[:, None]
+        coef = inverse @ (sign * gaps).T  # (M, k): the crossing is where it turns >= 0
+        on_grid = grid_vander @ coef  # (G, k)
+        hit = on_grid >= 0
+        hit[0] = False
+        hits = hit.any(axis=0)
+        first = np.argmax(hit, axis=0)
+        x = np.ones(len(changed))
+        if np.any(hits):
+            k = np.flatnonzero(hits)
+            x[k] = _illinois(coef[:, k], grid[first[k] - 1], grid[first[k]],
+                             on_grid[first[k] - 1, k], on_grid[first[k], k],
+                             1e-14 * max(1.0, abs(t_new)) / (t_new - t_old))
+        times = np.where(x >= 1.0, t_new, t_old + x * (t_new - t_old))
+        return (times, hits) if found else times
+
     def step(self):
         """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
         solver = self.solver
+        watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
+        self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None
         message = solver.step()
+        seen, self._seen = self._seen, None
         if solver.status == "failed":
             return solver.t, solver.y, None, message
         self.steps += 1
@@ -504,12 +718,22 @@ class _Integrator:
         if not self.locate:
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, _Lazy(solver), None
-        shape = self.field.shape
-        natural = self.field.natural_modes(y_new.reshape(shape))
+        natural = self._natural(y_new)
         changed = [(law, int(i)) for law in natural
                    for i in np.flatnonzero(natural[law] != self.modes[law])]
-        self.cuts = (self.cuts + [bool(changed)])[-SWITCH_WINDOW:]
-        if not changed:
+        # a stage saw the other side but the end did not: a crossing and return within the
+        # step, if the switching polynomial shows one (otherwise the stage was only near it)
+        returns = [] if seen is None else [
+            (law, int(i), int(self.modes[law][i]), int(seen[law][i])) for law in seen
+            for i in np.flatnonzero((seen[law] != self.modes[law])
+                                    & (natural[law] == self.modes[law]))]
+        dense = None
+        if returns:
+            dense = solver.dense_output()
+            times, found = self._crossings(dense, t_old, t_new, returns, found=True)
+            returns = [r for r, hit in zip(returns, found, strict=True) if hit]
+        self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
+        if not changed and not returns:
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
@@ -517,20 +741,27 @@ class _Integrator:
             # switches, not accuracy, set the step: the cheaper stages of RK45 (order 5, free
             # dense output) beat DOP853's (order 8, 12 stages + 3 for its dense output)
             self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
-        dense = solver.dense_output()
-        first = None
-        for law, i in changed:
-            old, new = int(self.modes[law][i]), int(natural[law][i])
-            t_cross = self._crossing(dense, t_old, t_new, i, law, old, new)
-            if first is None or t_cross < first[0]:
-                first = (t_cross, law, i, old + (1 if new > old else -1))
-        t_cross, law, i, mode = first
+        if dense is None:
+            dense = solver.dense_output()
+        steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
+        steps += returns
+        if self.locator == "brentq":
+            times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
+                              for law, i, old, new in steps])
+        else:
+            times = self._crossings(dense, t_old, t_new, steps)
+        t_cross = float(np.min(times))
+        # the crossings within the root tolerance of the first one switch together, one cut
+        together = np.flatnonzero(times <= t_cross + 1e-14 * max(1.0, abs(t_new)))
         if t_cross <= t_old:
             t_cross = t_new
         y_cross = y_new if t_cross == t_new else dense(t_cross)
         self.modes = {name: value.copy() for name, value in self.modes.items()}
-        self.modes[law][i] = mode
-        self.switches += 1
+        for c in together:
+            law, i, old, new = steps[c]
+            self.modes[law][i] = old + (1 if new > old else -1)
+            self.switches += 1
+            self.returns += int(c >= len(changed))
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
@@ -560,6 +791,7 @@ def run_continuous(
     atol: float = ATOL,
     method: str = "auto",
     switching: str = "located",
+    locator: str = "polynomial",
     p_alpha: str = "table",
     blas: bool = True,
     keep_trajectory=True,
@@ -579,6 +811,12 @@ def run_continuous(
     switching : "located" or "stepped"
         located (default): modes frozen over a step, every switch located (module docstring);
         stepped: the kernel's field as is, switches left to the step-size control.
+    locator : "polynomial" or "brentq"
+        How a located switch is found within a step: polynomial (default): every changed
+        agent's switching value interpolated exactly as the polynomial it is on the dense
+        output, all roots at once (``_Integrator._crossings``); brentq: the previous locator,
+        brentq on the switching value of the full dense output, one agent at a time. Both find
+        the same crossing to the same root tolerance.
     p_alpha : "table" or "exact"
         table (default): ``PAlphaTable``; exact: Newton-Kleinman at alpha(t) in every call.
     blas : bool
@@ -606,6 +844,8 @@ def run_continuous(
     shape = state0.Z.shape
     if switching not in ("located", "stepped") or p_alpha not in ("table", "exact"):
         raise ValueError(f"switching/p_alpha: unknown {switching!r}/{p_alpha!r}")
+    if locator not in ("polynomial", "brentq"):
+        raise ValueError(f"locator: expected polynomial or brentq, found {locator!r}")
     field = NetworkField(kernel, run.wiring, run.disturbance, shape, p_alpha, state0,
                          blas=blas)
     start = time.perf_counter()
@@ -635,7 +875,7 @@ def run_continuous(
     y0 = state0.Z.ravel().copy()
     next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
     integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
-                             locate=switching == "located")
+                             locate=switching == "located", locator=locator)
     t = 0.0
     while failure is None and next_k <= steps:
         t_end, y_end, dense, message = integrator.step()
@@ -674,6 +914,7 @@ def run_continuous(
     summary["rhs_evaluations"] = int(field.evaluations)
     summary["integrator_steps"] = int(integrator.steps)
     summary["mode_switches"] = int(integrator.switches)
+    summary["returns_located"] = int(integrator.returns)
     summary["jacobians"] = int(integrator.jacobians)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
