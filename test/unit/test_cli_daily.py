@@ -126,10 +126,11 @@ def test_ctrl_c_of_the_continuous_engine_summarizes_the_time_reached():
                              "config/paper/noncollab_vicsek_n25.yaml", "--engine", "continuous",
                              "--json"], cwd=REPO, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
-    time.sleep(12.0)  # start-up (imports, design) and some integration
-    assert proc.poll() is None
+    first = proc.stderr.readline()  # the first progress line: it is integrating
+    assert "deltasync simulate: step " in first and proc.poll() is None, first
     proc.send_signal(signal.SIGINT)
     out, err = proc.communicate(timeout=120)
+    err = first + err
     assert proc.returncode == 130, err
     summary = json.loads(out)
     assert 0 < summary["steps"] < 10_000
