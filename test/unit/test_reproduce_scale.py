@@ -1,0 +1,64 @@
+"""scripts/reproduce_scale: rows resume, a CPU-limited row is recorded as partial (how far it
+got, not skipped), and a rerun with more CPU time replaces it."""
+
+import importlib.util
+import json
+import os
+from importlib.machinery import SourceFileLoader
+
+import pytest
+
+ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
+_path = os.path.join(ROOT, "scripts", "reproduce_scale")
+_spec = importlib.util.spec_from_loader("reproduce_scale",
+                                        SourceFileLoader("reproduce_scale", _path))
+scale = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(scale)
+
+CASE = ["--graph", "vicsek", "--n", "5", "--protocol", "noncollaborative", "--quiet"]
+
+
+def rows_of(out):
+    with open(os.path.join(out, "rows.jsonl"), encoding="utf-8") as handle:
+        return [json.loads(line) for line in handle if line.strip()]
+
+
+@pytest.fixture(scope="module")
+def complete(tmp_path_factory):
+    out = str(tmp_path_factory.mktemp("scale"))
+    assert scale.main(["--out", out, "--t-final", "0.2"] + CASE) == 0
+    return out
+
+
+def test_a_row_is_complete_and_a_rerun_skips_it(complete, capsys):
+    (row,) = rows_of(complete)
+    assert not row["partial"] and row["t_reached"] == pytest.approx(0.2)
+    assert row["cpu_s"] > 0 and row["steps"] > 0 and row["N"] == 5
+    assert os.path.exists(os.path.join(complete, "scale.png"))
+    assert scale.main(["--out", complete, "--t-final", "0.2"] + CASE) == 0
+    assert len(rows_of(complete)) == 1  # nothing run again
+    assert "| noncollaborative | vicsek | 5 |" in capsys.readouterr().out
+
+
+def test_a_cpu_limited_row_is_partial_and_more_time_replaces_it(tmp_path, capsys):
+    out = str(tmp_path)
+    assert scale.main(["--out", out, "--t-final", "5", "--cpu-limit", "0.3"] + CASE) == 0
+    (row,) = rows_of(out)
+    assert row["partial"] and 0 < row["t_reached"] < 5 and row["cpu_limit_s"] == 0.3
+    assert row["failure"].startswith("at t = ")
+    table = open(os.path.join(out, "table.md"), encoding="utf-8").read()
+    assert "Stopped at the CPU limit" in table and "| noncollaborative | vicsek | 5 |" in table
+    assert not os.path.exists(os.path.join(out, "scale.png"))  # the figure has final rows only
+    # the same limit again: done; a larger one: rerun, and the later row wins
+    assert scale.main(["--out", out, "--t-final", "5", "--cpu-limit", "0.3"] + CASE) == 0
+    assert len(rows_of(out)) == 1
+    assert scale.main(["--out", out, "--t-final", "5", "--cpu-limit", "0.6"] + CASE) == 0
+    first, second = rows_of(out)
+    assert second["t_reached"] > first["t_reached"]
+    assert [r["cpu_limit_s"] for r in scale.load_rows(os.path.join(out, "rows.jsonl"))] == [0.6]
+
+
+def test_a_bad_cpu_limit_is_refused(tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        scale.main(["--out", str(tmp_path), "--cpu-limit", "0"] + CASE)
+    assert exc.value.code == 2
