@@ -65,6 +65,17 @@ def network_line(net: dict) -> str:
     return f"  network: {net['lost']} of {net['samples']} samples lost{rate}; {used}{seen}"
 
 
+def dt_min_line(summary: dict) -> str | None:
+    """With step: adaptive, when the rule asked for a step below dt_min on some steps: there
+    the tolerance was not met (the summary's ``dt_limited_by``)."""
+    counts = summary.get("dt_limited_by") or {}
+    floor = counts.get("dt_min", 0)
+    if not floor:
+        return None
+    return (f"  adaptive step held at dt_min on {floor} of {sum(counts.values())} steps (the "
+            f"rule asked for less): the tolerance was not met there; lower simulation.dt_min")
+
+
 def human_summary(summary: dict, name: str) -> str:
     """The run summary as a few lines of text (robust to runs that stopped early)."""
     if summary.get("step") == "adaptive":
@@ -86,6 +97,9 @@ def human_summary(summary: dict, name: str) -> str:
     if summary.get("gains_settled") is False:
         lines.append(f"  gains still adapting at the end (a gain moved "
                      f"{100 * summary['gains_tail_change']:.3g} % over the last 20 %)")
+    floor = dt_min_line(summary)
+    if floor:
+        lines.append(floor)
     lines.append(f"  rho_final in {_span(summary['rho_final'])}")
     if summary.get("alpha_final") is not None:
         lines.append(f"  alpha_final in {_span(summary['alpha_final'])}")

@@ -131,6 +131,23 @@ def test_the_rule_is_deterministic_and_the_supervisor_gets_the_same_steps(circul
     assert clock.is_last(len(rec.t) - 1)
 
 
+def test_the_summary_says_when_dt_min_held_the_step_back():
+    """dt_min close to dt_max on a run whose hold error wants smaller steps: the rule is cut at
+    dt_min, the summary counts it, and the human summary says the tolerance was not met."""
+    from deltasync_ros.cli.simulate import human_summary
+
+    scenario, design = scenario_and_design(adaptive_text(t_final=0.5, dt_min=0.005))
+    s = run_lockstep(scenario, design, keep_trajectory=False).summary
+    assert s["dt_limited_by"]["dt_min"] > 0 and s["dt_min_used"] == 0.005
+    text = human_summary(s, scenario.name)
+    assert f"held at dt_min on {s['dt_limited_by']['dt_min']} of" in text
+    assert "lower simulation.dt_min" in text
+    scenario, design = scenario_and_design(adaptive_text(t_final=0.5))
+    s = run_lockstep(scenario, design, keep_trajectory=False).summary
+    assert s["dt_limited_by"]["dt_min"] == 0 and "held at dt_min" not in \
+        human_summary(s, scenario.name)
+
+
 def test_a_fixed_step_is_unchanged():
     """step: fixed keeps t_k = k dt and the summary keys (no step fields)."""
     scenario, design = load_and_design("config/paper/noncollab_vicsek_n5.yaml", "test")
