@@ -16,6 +16,7 @@ from deltasync_ros.design import synthesize
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import InputError
 from deltasync_ros.model import system_structure
+from deltasync_ros.run.continuous import run_continuous
 from deltasync_ros.run.lockstep import run_lockstep
 from deltasync_ros.scenario import parse_scenario
 
@@ -25,11 +26,16 @@ D = 1.0  # delta = 2 sqrt(d) = 2
 DT = 0.002
 T_FINAL = 3.0
 ALPHA0 = 20.0  # alpha_i(0): the adaptation of alpha (rate <= 1) is slow on short horizons
+ENGINE = "continuous"  # the bench's default: the protocol of the theorem, without held samples
+ENGINES = ("lockstep", "continuous")  # the reference engine (held samples) or live sums
+STEPS = ("fixed", "adaptive")  # simulation.step of the lock-step engine
 
 
 def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
-                  dt: float = DT, d: float = D, alpha0: float = ALPHA0):
-    """The scenario of bank agent ``seed``: chirp disturbance, x_i(0) ~ N(0, I) from ``seed``."""
+                  dt: float = DT, d: float = D, alpha0: float = ALPHA0, step: str = "fixed"):
+    """The scenario of bank agent ``seed``: chirp disturbance, x_i(0) ~ N(0, I) from ``seed``.
+
+    ``step: adaptive`` makes dt the largest step dt_max (dt_min its default, dt_max / 512)."""
     model = nonuniform_rank_system(seed)
     data = {
         "model": {key: getattr(model, key).tolist() for key in "ABCE"},
@@ -39,6 +45,8 @@ def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FI
         "disturbance": {"kind": "chirp"},
         "simulation": {"t_final": t_final, "dt": dt, "seed": seed},
     }
+    if step != "fixed":
+        data["simulation"]["step"] = step
     return parse_scenario(data, name=f"bank_{seed}_{precompensator}")
 
 
@@ -64,13 +72,20 @@ def synthesis_residual(design) -> float:
 
 
 def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
-                   dt: float = DT, d: float = D, alpha0: float = ALPHA0) -> dict:
-    """Design and simulate bank agent ``seed``; a dict of what happened (never raises)."""
+                   dt: float = DT, d: float = D, alpha0: float = ALPHA0,
+                   engine: str = "lockstep", step: str = "fixed") -> dict:
+    """Design and simulate bank agent ``seed``; a dict of what happened (never raises).
+
+    ``engine``: "lockstep" (the reference engine: the neighbours' samples held over each step
+    of ``dt``, ``step`` fixed or adaptive) or "continuous" (the continuous-time closed loop
+    with live sums, summarized on the same t_k grid; ``dt`` is then only that grid)."""
+    if engine not in ENGINES or step not in STEPS:
+        raise ValueError(f"engine/step: unknown {engine!r}/{step!r}")
     start = time.perf_counter()
-    scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0)
+    scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0, step)
     record = {"seed": seed, "structure": structure_label(scenario.model),
               "precompensator": precompensator, "t_final": t_final, "dt": dt, "d": d,
-              "alpha0": alpha0}
+              "alpha0": alpha0, "engine": engine, "step": step}
     try:
         design = synthesize(scenario.model, scenario.protocol)
     except InputError as exc:
@@ -80,7 +95,8 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
     record.update(designed=True, n=design.model.n, residual=synthesis_residual(design),
                   orders_after=(None if design.precompensator is None
                                 else design.precompensator.orders_after))
-    result = run_lockstep(scenario, design, keep_trajectory=False)
+    run = run_continuous if engine == "continuous" else run_lockstep
+    result = run(scenario, design, keep_trajectory=False)
     summary = result.summary
     record.update(
         coherent=bool(summary["coherent"]) and result.failure is None,
@@ -91,6 +107,8 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
         delta=design.delta,
         rho_max=float(np.max(summary["rho_final"])),
         alpha_max=float(np.max(summary["alpha_final"])),
+        gains_settled=summary["gains_settled"],
+        gains_tail_change=summary["gains_tail_change"],
         wall_s=time.perf_counter() - start,
     )
     return record
