@@ -286,3 +286,15 @@ def test_bank_agents_reach_delta_with_the_precompensator(seed):
     assert record["designed"] and record["failure"] is None, record
     assert record["coherent"], record
     assert record["max_zeta_tail"] <= record["delta"]
+
+
+def test_an_unstable_bank_agent_reaches_delta_in_the_continuous_engine():
+    """Agent 18 (m = 2, orders (1, 2), max Re lambda(A) = 2.79) diverges in the lock-step
+    engine at dt = 0.002: the held samples are off by about dt |ds/dt|, and the agents' common
+    trajectory grows like exp(2.79 t). With live sums (the protocol of the theorem) the same
+    3 s run reaches delta with the gains it starts with (README, "Theorem 2a on a random
+    bank")."""
+    record = run_bank_agent(18, engine="continuous")
+    assert record["designed"] and record["failure"] is None, record
+    assert record["coherent"] and record["max_zeta_tail"] <= record["delta"], record
+    assert record["rho_max"] < 2.0 and record["gains_settled"], record
