@@ -298,3 +298,16 @@ def test_an_unstable_bank_agent_reaches_delta_in_the_continuous_engine():
     assert record["designed"] and record["failure"] is None, record
     assert record["coherent"] and record["max_zeta_tail"] <= record["delta"], record
     assert record["rho_max"] < 2.0 and record["gains_settled"], record
+
+
+def test_the_bench_refuses_a_bad_agent_list_in_one_line():
+    import os
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.dirname(__file__), "..", "..", "scripts",
+                          "bench_precompensator")
+    result = subprocess.run([sys.executable, script, "--seeds", "12,x"], capture_output=True,
+                            text=True, timeout=120)
+    assert result.returncode == 2 and result.stdout == ""
+    assert "--seeds: expected comma-separated integers, found '12,x'" in result.stderr
