@@ -214,18 +214,24 @@ def test_the_fields_disturbance_is_sample_all_bit_for_bit(path):
         np.testing.assert_array_equal(field._w(t), run.disturbance.sample_all(t).T)
 
 
+def _dop853(path: str, horizon: float):
+    """The scenario's network field and a DOP853 integrator of it from t = 0 (rtol 1e-10,
+    atol 1e-12), stepped by hand."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = load_and_design(path, "test")
+    run = RunSetup.build(scenario, design, horizon)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
+                         blas=True)
+    return field, continuous._Integrator(field, "DOP853", 0.0, run.state0.Z.ravel().copy(),
+                                         horizon, 1e-10, 1e-12)
+
+
 @pytest.mark.parametrize("path", ["config/paper/noncollab_circulant_n25.yaml", COLLAB])
 def test_the_polynomial_locator_finds_the_crossings_brentq_finds(path):
     """Every switch located on the interpolated switching polynomial is where brentq finds it
     on the full dense output of the same step, to brentq's root tolerance."""
-    from deltasync_ros.run import continuous
-
-    scenario, design = load_and_design(path, "test")
-    run = RunSetup.build(scenario, design, 4.0)
-    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
-                         blas=True)
-    integrator = continuous._Integrator(field, "DOP853", 0.0, run.state0.Z.ravel().copy(),
-                                        4.0, 1e-10, 1e-12)
+    field, integrator = _dop853(path, 4.0)
     checked = 0
     while integrator.solver.t < 4.0 and checked < 8:
         solver = integrator.solver
@@ -248,14 +254,8 @@ def test_a_crossing_and_return_within_one_step_is_located():
     the same side) is found on its polynomial, at the root brentq finds before the peak."""
     from scipy.optimize import brentq
 
-    from deltasync_ros.run import continuous
 
-    scenario, design = load_and_design(NONCOLLAB, "test")
-    run = RunSetup.build(scenario, design, 2.0)
-    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
-                         blas=True)
-    integrator = continuous._Integrator(field, "DOP853", 0.0, run.state0.Z.ravel().copy(),
-                                        2.0, 1e-10, 1e-12)
+    field, integrator = _dop853(NONCOLLAB, 2.0)
     shape, agents = field.shape, list(range(field.shape[1]))
     for _ in range(300):  # a step over which some agent's value has an interior maximum
         solver = integrator.solver

@@ -1,19 +1,13 @@
 """scripts/reproduce_scale: rows resume, a CPU-limited row is recorded as partial (how far it
 got, not skipped), and a rerun with more CPU time replaces it."""
 
-import importlib.util
 import json
 import os
-from importlib.machinery import SourceFileLoader
 
 import pytest
+from script_modules import load_script
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
-_path = os.path.join(ROOT, "scripts", "reproduce_scale")
-_spec = importlib.util.spec_from_loader("reproduce_scale",
-                                        SourceFileLoader("reproduce_scale", _path))
-scale = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(scale)
+scale = load_script("reproduce_scale")
 
 CASE = ["--graph", "vicsek", "--n", "5", "--protocol", "noncollaborative", "--quiet"]
 

@@ -1,21 +1,15 @@
 """scripts/robustness_map: the non-adaptive delay bound of the paper's examples, and the
 generated reading (counts per example and N) and summary figure, from hand-made cells."""
 
-import importlib.util
 import math
 import os
-from importlib.machinery import SourceFileLoader
 
 import numpy as np
+from script_modules import ROOT, load_script
 
 from deltasync_ros.scenario import load_scenario
 
-ROOT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "..")
-_path = os.path.join(ROOT, "scripts", "robustness_map")
-_spec = importlib.util.spec_from_loader("robustness_map",
-                                        SourceFileLoader("robustness_map", _path))
-rmap = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(rmap)
+rmap = load_script("robustness_map")
 
 
 def test_delay_bound_of_the_paper_examples():
