@@ -444,12 +444,10 @@ def true_signals(wiring, C, outputs: dict) -> dict:
 def run_supervisor(sup, bag, acc, last, wall0, live=None) -> None:
     """The supervisor's loop in real time: stream w on the wall clock, record what arrives."""
     from deltasync_ros.ros.supervisor_node import (
-        DIVERGENCE_GRACE_S,
         PROGRESS_INTERVAL_S,
         RunFailure,
         _ids,
     )
-    from deltasync_ros.run.lockstep import DIVERGENCE_HINT
     from deltasync_ros.wire.telemetry import unpack_telemetry
 
     steps, dt, window = sup.steps, sup.dt, sup.window
@@ -507,15 +505,7 @@ def run_supervisor(sup, bag, acc, last, wall0, live=None) -> None:
             continue
         if bag is not None:
             bag.poll()
-        if sup.divergences:
-            first = min(d[0] for d in sup.divergences)
-            if next_k >= first:
-                diverged_at = diverged_at or mono
-                if mono - diverged_at >= DIVERGENCE_GRACE_S:
-                    step, agent, data = min(sup.divergences, key=lambda d: (d[0], d[1]))
-                    raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
-                                     f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
-                                     kind="diverged", agent=agent, step=step)
+        diverged_at = sup.check_divergence(next_k, mono, diverged_at)
         if mono - last_progress > sup.progress_timeout + 2.0 * dt / clock.rtf:
             behind = [g for h, g in enumerate(sup.groups) if sup.tel_expected[h] <= next_k]
             missing = [i for g in behind for i in g]

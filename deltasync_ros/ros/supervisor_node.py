@@ -626,6 +626,22 @@ class SupervisorNode(Node):
                   rate=live.rate)
         return live
 
+    def check_divergence(self, next_k: int, now: float, diverged_at):
+        """Fail the run for the first reported divergence once every sample before it is in
+        and DIVERGENCE_GRACE_S has passed (lock-step and real time alike); returns when the
+        wait began (None: no divergence yet)."""
+        if not self.divergences or next_k < min(d[0] for d in self.divergences):
+            return diverged_at
+        diverged_at = diverged_at or now
+        if now - diverged_at >= DIVERGENCE_GRACE_S:
+            from deltasync_ros.run.lockstep import DIVERGENCE_HINT
+
+            step, agent, data = min(self.divergences, key=lambda d: (d[0], d[1]))
+            raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
+                             f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
+                             kind="diverged", agent=agent, step=step)
+        return diverged_at
+
     def _lockstep(self, bag, acc, last, wall0, live=None) -> None:
         window, clock = self.window, self.clock
         sent = {}  # k -> (times, w_nodes, dt), until logged
@@ -693,17 +709,7 @@ class SupervisorNode(Node):
                 continue
             if bag is not None:
                 bag.poll()  # a stall must not keep the open chunk unflushed
-            if self.divergences:
-                first = min(d[0] for d in self.divergences)
-                if next_k >= first:  # every sample before the divergence is in
-                    diverged_at = diverged_at or now
-                    if now - diverged_at >= DIVERGENCE_GRACE_S:
-                        from deltasync_ros.run.lockstep import DIVERGENCE_HINT
-
-                        step, agent, data = min(self.divergences, key=lambda d: (d[0], d[1]))
-                        raise RunFailure(f"agent {agent} diverged at t={float(data['t']):.6g}: "
-                                         f"{data.get('detail', '')}; {DIVERGENCE_HINT}",
-                                         kind="diverged", agent=agent, step=step)
+            diverged_at = self.check_divergence(next_k, now, diverged_at)
             if (self.host_agents and now - last_progress > HOST_CHECK_AFTER_S
                     and now >= next_host_check):
                 next_host_check = now + HOST_CHECK_EVERY_S

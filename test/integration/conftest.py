@@ -24,6 +24,24 @@ PAPER = os.path.join(REPO, "config", "paper")
 TOKEN_VARIABLE = "DELTASYNC_TEST_TOKEN"
 
 
+class TimedRecorder:
+    """A run_lockstep sink keeping the sample times, every step's dt and a copy of every
+    sample (outputs and telemetry): the reference of the adaptive-step and network tests."""
+
+    def __init__(self):
+        self.t, self.dt, self.samples = [], [], []
+
+    def sample(self, k, t, outputs, telemetry):
+        import numpy as np
+
+        self.t.append(t)
+        self.samples.append({**{n: np.array(v) for n, v in outputs.items()},
+                             **{n: np.array(v) for n, v in telemetry.items()}})
+
+    def disturbance(self, k, times, w_nodes, dt=None):
+        self.dt.append(dt)
+
+
 def _ros_available() -> bool:
     try:
         import rclpy  # noqa: F401

@@ -12,26 +12,13 @@ import json
 import numpy as np
 import pytest
 import yaml
-from conftest import REPO
+from conftest import REPO, TimedRecorder
 
 from deltasync_ros.bag import read_bag
 from deltasync_ros.cli.common import load_and_design
 from deltasync_ros.run.lockstep import run_lockstep
 
 TIMING_KEYS = {"wall_s", "steps_per_s"}
-
-
-class Recorder:
-    def __init__(self):
-        self.t, self.dt, self.samples = [], [], []
-
-    def sample(self, k, t, outputs, telemetry):
-        self.t.append(t)
-        self.samples.append({**{n: np.array(v) for n, v in outputs.items()},
-                             **{n: np.array(v) for n, v in telemetry.items()}})
-
-    def disturbance(self, k, times, w_nodes, dt=None):
-        self.dt.append(dt)
 
 
 def _adaptive(tmp_path, stem: str, **graph) -> str:
@@ -55,7 +42,7 @@ def test_launch_equals_reference_with_an_adaptive_step(ros_runner, tmp_path, ste
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     scenario, design = load_and_design(path, "test")
-    recorder = Recorder()
+    recorder = TimedRecorder()
     expected = run_lockstep(scenario, design, sink=recorder)
     assert expected.failure is None and len(set(recorder.dt)) >= 3  # the step did vary
     for key, value in expected.summary.items():

@@ -248,7 +248,13 @@ def _wait_failed(proc, supervisor: int, t0: float) -> tuple:
     return failed if failed is not None else exited, exited, err
 
 
-def _check_failed_bag(bag_path, paper):
+def _check_host_failure(proc, err, why, bag_path, paper, run_id):
+    """A run that lost host h2: exit 1, a last line naming the host, its agents and ``why``,
+    the bag finalized and equal to the reference up to its last step, the emulation gone."""
+    assert proc.returncode == 1, err[-2000:]
+    last = err.strip().splitlines()[-1]
+    assert last.startswith(f"deltasync launch: run failed: {LOST}"), last
+    assert why in last
     bag = read_bag(bag_path)
     assert bag.finished and bag.status == "failed" and LOST in bag.reason, bag.reason
     assert bag.complete_step > 0
@@ -256,6 +262,7 @@ def _check_failed_bag(bag_path, paper):
     assert lost and lost[0]["host"] == "h2" and lost[0]["agents"] == [3, 4]
     _expected, recorder = reference(paper(FAULT_STEM), 60.0)
     assert_bag_matches(bag_path, recorder, 6000, upto=bag.complete_step)
+    assert not _netns_of(run_id)
     return bag
 
 
@@ -279,13 +286,8 @@ def test_killing_every_process_of_one_emulated_host(ros_runner, paper, tmp_path,
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 1, err[-2000:]
-    last = err.strip().splitlines()[-1]
-    assert last.startswith(f"deltasync launch: run failed: {LOST}"), last
-    assert "killed by SIGKILL" in last
+    bag = _check_host_failure(proc, err, "killed by SIGKILL", bag_path, paper, run_id)
     assert failed_s < 10.0 and launcher_s < 20.0  # ~2.4 s at a load of 20, 5.3 s at 40
-    bag = _check_failed_bag(bag_path, paper)
-    assert not _netns_of(run_id)
     print(f"\nkilled {len(victims)} processes of host h2: run failed (supervisor exited, bag "
           f"finalized) after {failed_s:.2f} s, launcher exited after {launcher_s:.2f} s; bag "
           f"complete to step {bag.complete_step}")
@@ -310,13 +312,8 @@ def test_one_emulated_hosts_link_down(ros_runner, paper, tmp_path, emu):
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-    assert proc.returncode == 1, err[-2000:]
-    last = err.strip().splitlines()[-1]
-    assert last.startswith(f"deltasync launch: run failed: {LOST}"), last
-    assert "link is down" in last
+    bag = _check_host_failure(proc, err, "link is down", bag_path, paper, run_id)
     assert failed_s < 10.0 and launcher_s < 20.0  # within the progress timeout (10 s)
-    bag = _check_failed_bag(bag_path, paper)
-    assert not _netns_of(run_id)
     print(f"\nhost h2's link down: run failed (supervisor exited, bag finalized) after "
           f"{failed_s:.2f} s, launcher exited after {launcher_s:.2f} s; bag complete to step "
           f"{bag.complete_step}")

@@ -9,6 +9,7 @@ import json
 
 import numpy as np
 import pytest
+from conftest import TimedRecorder
 from test_ros_runtime import assert_summary_matches, reference
 
 from deltasync_ros.bag import read_bag, rebuild_summary
@@ -52,19 +53,6 @@ def test_launch_equals_simulate_under_a_network(ros_runner, paper, tmp_path, ste
     assert not np.array_equal(bag.signals["zeta_used"].values, bag.signals["zeta"].values)
 
 
-class _Recorder:
-    def __init__(self):
-        self.t, self.dt, self.samples = [], [], []
-
-    def sample(self, k, t, outputs, telemetry):
-        self.t.append(t)
-        self.samples.append({**{n: np.array(v) for n, v in outputs.items()},
-                             **{n: np.array(v) for n, v in telemetry.items()}})
-
-    def disturbance(self, k, times, w_nodes, dt=None):
-        self.dt.append(dt)
-
-
 @pytest.mark.parametrize("stem, options", [
     ("noncollab_vicsek_n5", ["--agents-per-process", "1"]),
     ("collab_vicsek_n5", ["--agents-per-process", "2"]),
@@ -89,7 +77,7 @@ def test_launch_equals_simulate_under_a_network_with_an_adaptive_step(ros_runner
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
     scenario, design = load_and_design(str(path), "test")
-    recorder = _Recorder()
+    recorder = TimedRecorder()
     expected = run_lockstep(scenario, design, sink=recorder)
     assert expected.failure is None and len(set(recorder.dt)) >= 3  # the step did vary
     for key, value in expected.summary.items():
