@@ -24,6 +24,21 @@ PAPER = os.path.join(REPO, "config", "paper")
 TOKEN_VARIABLE = "DELTASYNC_TEST_TOKEN"
 
 
+# The README's test command (scripts/test) runs the suite in two phases: first everything else on
+# two pytest-xdist workers, then the tests marked ``serial`` alone, one at a time: those whose
+# bounds are wall-clock times (real time, fault-detection and start-up times, interrupting a
+# run once it steps) or that load the whole machine (emulated hosts, one process per agent).
+SERIAL_MODULES = {"test_ros_realtime.py", "test_ros_faults.py", "test_ros_hosts.py"}
+SERIAL_TESTS = {"test_sigint_interrupts_and_finalizes_the_bag"}
+
+
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` selects by marker
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.path.name in SERIAL_MODULES or item.originalname in SERIAL_TESTS:
+            item.add_marker(pytest.mark.serial)
+
+
 class TimedRecorder:
     """A run_lockstep sink keeping the sample times, every step's dt and a copy of every
     sample (outputs and telemetry): the reference of the adaptive-step and network tests."""

@@ -279,6 +279,11 @@ def _reset_signals():
         signal.signal(signum, signal.SIG_DFL)
 
 
+# What CPython prints when a signal lands in its own start-up (site, then runpy for ``-m``); on a
+# loaded machine 0.5 s can be that early
+INTERPRETER_START = ("init_import_site", "Could not import runpy module")
+
+
 @pytest.mark.parametrize("signum, delay", [(signal.SIGINT, 0.5), (signal.SIGINT, 1.5),
                                            (signal.SIGTERM, 0.5), (signal.SIGTERM, 3.0)])
 def test_signals_give_one_line_and_exit_130(tmp_path, signum, delay):
@@ -287,7 +292,7 @@ def test_signals_give_one_line_and_exit_130(tmp_path, signum, delay):
     time.sleep(delay)
     proc.send_signal(signum)
     _, err = proc.communicate(timeout=60)
-    if proc.returncode == -signum or "init_import_site" in err:
+    if proc.returncode == -signum or any(stage in err for stage in INTERPRETER_START):
         return  # the interpreter's own start-up, before any of our code ran: not ours to catch
     assert "Traceback" not in err, err
     assert "interrupted" in err.strip().splitlines()[-1], err
