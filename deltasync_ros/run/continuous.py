@@ -31,6 +31,10 @@ STIFF_CHECK_EVERY = 200  # DOP853 steps between two spectral-radius estimates (m
 STABILITY = {"DOP853": 6.0, "RK45": 3.3}  # stability intervals on the negative real axis
 SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 steps ended in a switch
 _SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
+SWITCHING = ("auto", "located", "corrected", "stepped")
+CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this many agents on
+SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimated remainder
+CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
 
 
 class PAlphaTable:
@@ -305,9 +309,10 @@ class NetworkField:
         e_tilde, c_zeta_tilde = L[2 * p :], L[p : 2 * p]
         return {"rho": colsum(e_tilde * e_tilde), "alpha": colsum(c_zeta_tilde * c_zeta_tilde)}
 
-    def switching_batch(self, Z: np.ndarray, agents) -> dict:
+    def switching_batch(self, Z: np.ndarray, agents, gains: bool = False) -> dict:
         """``switching_of`` at several states at once: Z is (dim, N, M), the result per law
-        (len(agents), M). Each (agent, state) pair is one column of one kernel call."""
+        (len(agents), M). Each (agent, state) pair is one column of one kernel call. With
+        ``gains`` (noncollaborative), also "g": B~^T P xi_hat_i, (m, len(agents), M)."""
         idx = np.asarray(agents, dtype=np.int64)
         dim, _, M = Z.shape
         wiring, kernel = self.wiring, self.kernel
@@ -326,8 +331,12 @@ class NetworkField:
                 for name, v in outputs.items()}
         degree = np.repeat(self.degree[idx], M)
         field = kernel._field(AgentState(own, extra), degree, sums)
-        values = self._switching(field.signals(own))
-        return {law: v.reshape(k, M) for law, v in values.items()}
+        signals = field.signals(own)
+        values = {law: v.reshape(k, M) for law, v in self._switching(signals).items()}
+        if gains:
+            g = signals[0][kernel.rows["g"]]
+            values["g"] = g.reshape(g.shape[0], k, M)
+        return values
 
     def switching(self, Z: np.ndarray) -> dict:
         return self._switching(self._field(Z)[2])
@@ -569,13 +578,44 @@ class _Lazy:
         return self.dense(t)
 
 
+_GAUSS = {}
+
+
+def _gauss_legendre(count: int):
+    """Gauss-Legendre nodes and weights on [0, 1]."""
+    if count not in _GAUSS:
+        x, w = np.polynomial.legendre.leggauss(count)
+        _GAUSS[count] = (0.5 * (x + 1.0), 0.5 * w)
+    return _GAUSS[count]
+
+
+class _Corrected:
+    """A corrected step's dense output: the step's own inside it, the corrected state at its
+    end (samples inside the step miss the correction, which is below the remainder bound
+    times the step's own size there; its end, where the next step starts, is exact)."""
+
+    def __init__(self, dense, t_end, y_end):
+        self.dense, self.t_end, self.y_end = dense, t_end, y_end
+
+    def __call__(self, t):
+        return self.y_end if t >= self.t_end else self.dense(t)
+
+
 class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
     def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True,
-                 locator="polynomial"):
+                 locator="polynomial", correct=False, switch_rtol=SWITCH_RTOL):
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
         self.locate, self.locator = locate, locator
+        self.correct = correct and locate and not field.collaborative
+        self.switch_rtol = switch_rtol
+        self.corrected = 0  # switches accounted for inside a step (no cut)
+        self.cut_steps = 0  # steps ended early at a located switch
+        self.fallbacks = 0  # corrected: steps whose correction was too uncertain (then cut)
+        self.worst_remainder = 0.0  # corrected: the largest accepted remainder estimate
+        self.uncorrectable = 0  # corrected: fallbacks for crossings that could not be placed
+        self.shifts = 0  # corrected: crossings moved for the switches they read
         self.modes = field.natural_modes(y0.reshape(field.shape)) if locate else None
         self.method = "DOP853" if method == "auto" else method
         self.auto = method == "auto"
@@ -737,7 +777,8 @@ class _Integrator:
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
-        if self.auto and self.method != "Radau" and len(self.cuts) == SWITCH_WINDOW:
+        if (self.auto and not self.correct and self.method != "Radau"
+                and len(self.cuts) == SWITCH_WINDOW):
             # switches, not accuracy, set the step: the cheaper stages of RK45 (order 5, free
             # dense output) beat DOP853's (order 8, 12 stages + 3 for its dense output)
             self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
@@ -745,6 +786,12 @@ class _Integrator:
             dense = solver.dense_output()
         steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
         steps += returns
+        if self.correct:
+            done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
+            if done is not None:
+                return done
+            self.fallbacks += 1
+        self.cut_steps += 1
         if self.locator == "brentq":
             times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
                               for law, i, old, new in steps])
@@ -765,6 +812,181 @@ class _Integrator:
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
+
+    def _corrected(self, dense, t_old, t_new, y_new, steps, natural):
+        """The step as taken, with every switch inside it accounted for by a local correction
+        (noncollaborative); None where that is not trusted (then the step is cut at the first
+        crossing, as with exact location).
+
+        Over the step the frozen-mode solution Y is known (the dense output). The true
+        solution X = Y + delta differs from it only because rho_i' = sigma_i(t) ||g_i||^2 of
+        (protocol) follows agent i's own switching value, where the step held sigma_i frozen:
+        delta' = J(t) delta + b(t) + O(|delta|^2), with b = (sigma_i(t) - sigma_i) ||g_i(t)||^2
+        in the rho_i row only. With x = (t - t_old) / h and J taken constant over the step,
+        delta(1) = delta0 + delta1 + delta2 + ... (Picard iterates):
+
+        - delta0 = h P0(1), rho_i's own error, P0(x) = int_0^x (sigma_i - sigma_i^frozen) g_i^2;
+        - delta1 = -B h^2 int_0^1 P0 g_i dx, its error in x_i (rho_i enters only through
+          u_i = -rho_i g_i, and rho_i' does not depend on rho_i): exact, no J needed;
+        - delta_k = J^(k-1) w_k, k >= 2, w_k = -B h^(k+1) int_0^1 (1 - x)^(k-1) / (k-1)! P0 g_i dx
+          (the (k-1)-fold integral of delta1), each J product one right-hand-side difference
+          for all switching agents at once, at the state Y(t*) where the terms weigh most
+          (3/4 of the way from the mean crossing to the step's end). They reach x_i, xi_hat_i,
+          rho_i and, hop by hop, the out-neighbours.
+
+        sigma_i(x), g_i(x) and ||g_i||^2 are polynomials on the step (the switching value of
+        degree 2q, from the Chebyshev interpolation ``_crossings`` uses), so P0 and the w_k are
+        exact Gauss-Legendre quadratures. The remainder, the first term left out plus the
+        quadratic terms and J's variation, is estimated as |delta_K|^2 / |delta_(K-1)|
+        (geometric), each component relative to atol + switch_rtol times that component's
+        largest magnitude over the network; above 1, the correction is not used.
+
+        A crossing that follows another switch it reads (the agent's own earlier crossing in
+        the step, a return, or an in-neighbour's: the switching value reads x_j of both) is a
+        crossing of X, which Y's switching value misplaces by O(|delta1| / |value'|): it is
+        moved by -(value(Y + delta1) - value(Y)) / value' at the crossing (Newton), with delta1
+        of those agents at that time. More than two crossings of one agent in a step, or a
+        moved crossing that leaves the step or passes another, is not corrected.
+        """
+        field, solver = self.field, self.solver
+        dim, N = field.shape
+        h = t_new - t_old
+        agents = np.unique(np.array([c[1] for c in steps], dtype=np.int64))
+        wiring = field.wiring
+        cols = np.unique(np.concatenate([agents, wiring.index[agents][wiring.mask[agents]]]))
+        rows = (np.arange(dim)[:, None] * N + cols[None, :]).ravel()
+        restricted, degree = _restrict(dense, rows)
+        nodes, inverse, grid, grid_vander = _chebyshev(2 * degree)
+        values = restricted(t_old + nodes * h)
+        Z = np.zeros((dim, N, nodes.size))
+        Z[:, cols, :] = values.reshape(dim, cols.size, nodes.size)
+        batch = field.switching_batch(Z, agents, gains=True)
+        d = field.thresholds["rho"][0]
+        coef_gap = inverse @ (batch["rho"] - d).T  # (M, k): >= 0 where rho_i' is on
+        coef_g = np.einsum("ab,mkb->kam", inverse, batch["g"])  # (k, M, m)
+        coef_g2 = inverse @ np.sum(batch["g"] ** 2, axis=0).T  # (M, k)
+        on_grid = grid_vander @ coef_gap  # (G, k)
+        xtol = 1e-14 * max(1.0, abs(t_new)) / h
+        K = CORRECTION_TERMS
+        gl_x, gl_w = _gauss_legendre((3 * degree + K + 2) // 2 + 1)
+        factorials = [float(math.factorial(k)) for k in range(K)]
+        kernel = field.kernel
+        B = field.fused.B if field.fused is not None else _dense(kernel.AB)[
+            :, kernel.n : kernel.n + kernel.m]
+        n, rho_row = kernel.n, kernel.rho_row
+        frozen = self.modes["rho"]
+        delta = np.zeros((dim, N))
+        w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
+        crossings, starts = 0, []
+        sides, roots = {}, {}
+        for c, i in enumerate(agents):
+            side = on_grid[:, c] >= 0
+            found = []
+            for j in np.flatnonzero(side[1:] != side[:-1]):
+                sign = 1.0 if side[j + 1] else -1.0  # the root where sign * gap turns >= 0
+                found.append(float(_illinois(sign * coef_gap[:, c : c + 1], grid[j : j + 1],
+                                             grid[j + 1 : j + 2],
+                                             sign * on_grid[j : j + 1, c],
+                                             sign * on_grid[j + 1 : j + 2, c], xtol)[0]))
+            if len(found) > 2:
+                self.uncorrectable += 1
+                return None
+            if found or bool(side[0]) != bool(frozen[i]):  # else: a change at the end only
+                sides[c], roots[c] = bool(side[0]), found
+        antider = {c: chebyshev.chebint(coef_g2[:, c], lbnd=-1) * 0.5 for c in roots}
+
+        def moments(c, i, upto, count):
+            """(int_0^upto (sigma - sigma_frozen) g^2, [int_0^upto (upto - x)^k / k! P0 g])."""
+            edges = [0.0] + [r for r in roots[c] if r < upto] + [upto]
+            acc, I = 0.0, np.zeros((count, B.shape[1]))
+            for piece, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
+                on = sides[c] != bool(piece % 2)  # the sides alternate at each root
+                jump = float(on) - float(frozen[i] > 0)
+                if b <= a:
+                    continue
+                xs = a + (b - a) * gl_x
+                Ga = float(chebyshev.chebval(2 * a - 1, antider[c]))
+                P0 = acc + jump * (chebyshev.chebval(2 * xs - 1, antider[c]) - Ga)
+                gx = chebyshev.chebval(2 * xs - 1, coef_g[c])  # (m, n_gl)
+                for k in range(count):
+                    I[k] += gx @ ((b - a) * gl_w * (upto - xs) ** k / factorials[k] * P0)
+                acc += jump * (float(chebyshev.chebval(2 * b - 1, antider[c])) - Ga)
+            return acc, I
+
+        # A crossing after another switch that it reads (agent i's own earlier crossing, or
+        # an in-neighbour's) is one of X = Y + delta: shift it by -delta gap / gap', with
+        # delta1 (x_j of those agents) at the crossing. Switching values read x_j directly.
+        position = {int(i): c for c, i in enumerate(agents) if c in roots}
+        for c in list(roots):
+            i = int(agents[c])
+            sources = [position[int(j)] for j in wiring.index[i][wiring.mask[i]]
+                       if int(j) in position and int(j) != i]
+            shifted = []
+            for r_index, r in enumerate(roots[c]):
+                readers = [s for s in sources if roots[s] and roots[s][0] < r]
+                if r_index > 0 or not sides[c] == bool(frozen[i]):
+                    readers.append(c)
+                if not readers:
+                    shifted.append(r)
+                    continue
+                Zr = np.zeros((dim, N))
+                Zr[:, cols] = restricted(t_old + r * h).reshape(dim, cols.size)
+                moved = Zr.copy()
+                for s_c in readers:
+                    j = int(agents[s_c])
+                    moved[:n, j] += -B @ (h * h * moments(s_c, j, r, 1)[1][0])
+                change = float(field.switching_of(moved, [i])["rho"][0]
+                               - field.switching_of(Zr, [i])["rho"][0])
+                slope = 2.0 * float(chebyshev.chebval(2 * r - 1,
+                                                      chebyshev.chebder(coef_gap[:, c])))
+                r_new = r - change / slope if slope != 0 else r
+                self.shifts += 1
+                shifted.append(r_new)
+            if any(not 0.0 < r < 1.0 for r in shifted) or shifted != sorted(shifted):
+                self.uncorrectable += 1
+                return None
+            roots[c] = shifted
+        for c, i in enumerate(agents):
+            if c not in roots:
+                continue
+            crossings += len(roots[c])
+            starts.append(roots[c][0] if roots[c] else 0.0)
+            acc, I = moments(c, i, 1.0, K)
+            delta[rho_row, i] += h * acc
+            for k in range(1, K + 1):
+                w[k, :n, i] = -B @ (h ** (k + 1) * I[k - 1])
+        delta[:n] += w[1, :n]
+        modes = {"rho": natural["rho"].copy()}
+        shape = field.shape
+        x_star = 1.0
+        if starts:
+            x_star = float(np.mean(starts)) + 0.75 * (1.0 - float(np.mean(starts)))
+        t_star = t_old + x_star * h
+        y_star = (y_new if x_star >= 1.0 else dense(t_star)).reshape(shape)
+        f_star = field.rates(t_star, y_star, modes)
+        terms = [w[1]]
+        for k in range(2, K + 1):  # delta_k = J^(k-1) w_k
+            v = w[k]
+            for _ in range(k - 1):
+                v = field.rates(t_star, y_star + v, modes) - f_star
+            terms.append(v)
+        scale = self.atol + self.switch_rtol * np.max(np.abs(y_new.reshape(shape)), axis=1,
+                                                      keepdims=True)
+        last, before = (float(np.max(np.abs(t) / scale)) for t in terms[-1:-3:-1])
+        remainder = last * last / before if before > 0 else last
+        if remainder > 1.0:
+            return None
+        self.worst_remainder = max(self.worst_remainder, remainder)
+        y_corr = y_new + (delta + sum(terms[1:])).ravel()
+        self.modes = modes
+        self.switches += crossings
+        self.corrected += crossings
+        if self.cuts:
+            self.cuts[-1] = False
+        if t_new < self.horizon:
+            self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
+            self._maybe_go_stiff(t_new, y_corr)
+        return t_new, y_corr, _Corrected(dense, t_new, y_corr), None
 
     def _maybe_go_stiff(self, t, y):
         if not self.auto or self.method == "Radau":
@@ -790,8 +1012,9 @@ def run_continuous(
     rtol: float = RTOL,
     atol: float = ATOL,
     method: str = "auto",
-    switching: str = "located",
+    switching: str = "auto",
     locator: str = "polynomial",
+    switch_rtol: float = SWITCH_RTOL,
     p_alpha: str = "table",
     blas: bool = True,
     keep_trajectory=True,
@@ -808,9 +1031,17 @@ def run_continuous(
     method : "auto", "DOP853", "RK45" or "Radau"
         auto (default): DOP853, or RK45 while switches set the step, until the step is
         limited by stability, then Radau.
-    switching : "located" or "stepped"
-        located (default): modes frozen over a step, every switch located (module docstring);
-        stepped: the kernel's field as is, switches left to the step-size control.
+    switching : "auto", "located", "corrected" or "stepped"
+        located: modes frozen over a step, every switch located and the step cut there
+        (module docstring); corrected (noncollaborative): every switch located, and accounted
+        for inside the step by a local correction of the switching agent's gain and state
+        (``_Integrator._corrected``), so a switch of one agent does not end the step of all N;
+        stepped: the kernel's field as is, switches left to the step-size control. auto
+        (default): corrected for a noncollaborative network of at least ``CORRECT_FROM``
+        agents, located otherwise.
+    switch_rtol : float
+        corrected: the relative bound on the correction's estimated remainder (the step is
+        cut as with located where it is exceeded).
     locator : "polynomial" or "brentq"
         How a located switch is found within a step: polynomial (default): every changed
         agent's switching value interpolated exactly as the polynomial it is on the dense
@@ -842,8 +1073,13 @@ def run_continuous(
     sim, dt, steps, horizon = run.sim, run.dt, run.steps, run.horizon
     kernel, state0 = run.kernel, run.state0
     shape = state0.Z.shape
-    if switching not in ("located", "stepped") or p_alpha not in ("table", "exact"):
+    if switching not in SWITCHING or p_alpha not in ("table", "exact"):
         raise ValueError(f"switching/p_alpha: unknown {switching!r}/{p_alpha!r}")
+    if switching == "auto":
+        large = shape[1] >= CORRECT_FROM and kernel.kind == "noncollaborative"
+        switching = "corrected" if large else "located"
+    if switching == "corrected" and kernel.kind != "noncollaborative":
+        raise ValueError("switching: corrected is for the noncollaborative protocol")
     if locator not in ("polynomial", "brentq"):
         raise ValueError(f"locator: expected polynomial or brentq, found {locator!r}")
     field = NetworkField(kernel, run.wiring, run.disturbance, shape, p_alpha, state0,
@@ -875,7 +1111,8 @@ def run_continuous(
     y0 = state0.Z.ravel().copy()
     next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
     integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
-                             locate=switching == "located", locator=locator)
+                             locate=switching in ("located", "corrected"), locator=locator,
+                             correct=switching == "corrected", switch_rtol=switch_rtol)
     t = 0.0
     while failure is None and next_k <= steps:
         t_end, y_end, dense, message = integrator.step()
@@ -915,6 +1152,12 @@ def run_continuous(
     summary["integrator_steps"] = int(integrator.steps)
     summary["mode_switches"] = int(integrator.switches)
     summary["returns_located"] = int(integrator.returns)
+    summary["switching"] = switching
+    summary["cut_steps"] = int(integrator.cut_steps)
+    summary["switches_corrected"] = int(integrator.corrected)
+    summary["correction_fallbacks"] = int(integrator.fallbacks)
+    summary["worst_remainder"] = float(integrator.worst_remainder)
+    summary["crossings_shifted"] = int(integrator.shifts)
     summary["jacobians"] = int(integrator.jacobians)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
