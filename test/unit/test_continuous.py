@@ -283,3 +283,76 @@ def test_a_crossing_and_return_within_one_step_is_located():
     _, hits = integrator._crossings(dense, solver.t_old, solver.t, [("rho", agent, 0, 1)],
                                     found=True)
     assert not hits[0]
+
+
+def _circulant(n, t_final):
+    from script_modules import load_script
+
+    return load_script("bench_continuous").circulant(n, t_final)
+
+
+def test_corrected_switches_agree_with_exact_location_and_do_not_end_the_step():
+    """switching="corrected" (the large-N default) against every switch located and cut: the
+    same final gains within a stated tolerance, while the steps cut at a switch no longer grow
+    with N (each agent's switch is accounted for inside the step)."""
+    runs = {}
+    for n in (30, 60):
+        scenario, design = _circulant(n, 2.0)
+        for switching in ("located", "corrected"):
+            result = run_continuous(scenario, design, keep_trajectory=False,
+                                    switching=switching)
+            assert result.failure is None
+            runs[n, switching] = result.summary
+    for n in (30, 60):
+        exact, corrected = runs[n, "located"], runs[n, "corrected"]
+        assert corrected["switching"] == "corrected" and exact["switching"] == "located"
+        # measured 1.6e-8 (N = 30) and 4.8e-9 (N = 60)
+        assert _rel(corrected["rho_final"], exact["rho_final"]) < 1e-7
+        assert exact["cut_steps"] == exact["mode_switches"] > 30
+        assert corrected["switches_corrected"] > 0.7 * corrected["mode_switches"]
+        assert corrected["cut_steps"] == corrected["correction_fallbacks"]
+        assert corrected["integrator_steps"] < exact["integrator_steps"]
+    # twice the agents, about twice the switches: the located run's steps grow with them,
+    # the corrected run's do not (85 and 85 measured; the chirp's top frequency doubles too)
+    assert runs[60, "located"]["mode_switches"] > 1.6 * runs[30, "located"]["mode_switches"]
+    assert (runs[60, "located"]["integrator_steps"]
+            > runs[30, "located"]["integrator_steps"] + 20)
+    assert (runs[60, "corrected"]["integrator_steps"]
+            <= 1.1 * runs[30, "corrected"]["integrator_steps"])
+
+
+def test_a_corrected_step_ends_where_exact_location_ends_it():
+    """One step with switches inside it, corrected, against the same step from the same state
+    with every switch located and cut at rtol 1e-13: the end states agree to 1e-8 (relative to
+    each component's size over the network), where the uncorrected step is off by > 1e-5."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = _circulant(60, 0.05)
+    checked = []
+    original = continuous._Integrator._corrected
+
+    def corrected(self, dense, t_old, t_new, y_new, steps, natural):
+        y_old, modes = dense(t_old).copy(), {k: v.copy() for k, v in self.modes.items()}
+        out = original(self, dense, t_old, t_new, y_new, steps, natural)
+        if out is None or checked:
+            return out
+        ref = continuous._Integrator(self.field, "DOP853", t_old, y_old, t_new, 1e-13, 1e-15)
+        ref.modes = modes
+        t, y = t_old, y_old
+        while t < t_new:
+            t, y, _, _ = ref.step()
+        scale = np.max(np.abs(y.reshape(self.field.shape)), axis=1, keepdims=True)
+        errors = [float(np.max(np.abs((v - y).reshape(self.field.shape)) / scale))
+                  for v in (out[1], y_new)]
+        checked.append((errors, ref.cut_steps, self.corrected))
+        return out
+
+    continuous._Integrator._corrected = corrected
+    try:
+        run_continuous(scenario, design, keep_trajectory=False, switching="corrected")
+    finally:
+        continuous._Integrator._corrected = original
+    (err_corrected, err_frozen), cuts, switches = checked[0]
+    assert switches > 0 and cuts >= switches
+    assert err_frozen > 1e-5
+    assert err_corrected < 1e-8
