@@ -34,6 +34,12 @@ def add_parser(verbs) -> None:
                         help="continuous engine: DOP853 or RK45 (explicit), Radau (implicit, "
                              "sparse Jacobian) or auto (default: explicit until stiff, then "
                              "Radau)")
+    parser.add_argument("--switching", choices=("auto", "located", "corrected"),
+                        default="auto",
+                        help="continuous engine: how a switch of an adaptation law is handled: "
+                             "located (the step is cut at every switch, exact), corrected "
+                             "(noncollaborative: accounted for inside the step) or auto "
+                             "(default: corrected from 100 agents on, else located)")
     parser.add_argument("--check-dt", action="store_true",
                         help="rerun at dt/2 in the lock-step engine and report whether the "
                              "verdict and every final gain (within 1 %%) are unchanged")
@@ -256,12 +262,17 @@ def run(args) -> int:
         raise InputError("--check-dt: the continuous engine has no communication step to check")
     if args.engine != "continuous" and args.method != "auto":
         raise InputError("--method: only the continuous engine has an integrator to choose")
+    if args.engine != "continuous" and args.switching != "auto":
+        raise InputError("--switching: only the continuous engine locates switches")
     scenario, design = load_and_design(args.scenario, "simulate")
     check_t_final(args.t_final, scenario)
     if args.engine == "continuous" and scenario.network is not None:
         from deltasync_ros.network import CONTINUOUS_REFUSAL
 
         raise InputError(CONTINUOUS_REFUSAL)
+    if args.switching == "corrected" and design.kind != "noncollaborative":
+        raise InputError("--switching corrected: for the noncollaborative protocol only "
+                         "(use located or auto)")
     from deltasync_ros.scenario import horizon_steps
 
     sim = scenario.simulation
@@ -282,7 +293,8 @@ def run(args) -> int:
         with StopFlag() as stop, np.errstate(over="ignore", invalid="ignore", divide="ignore"):
             # Ctrl-C: end after the current solver step, summarize
             result = run_continuous(scenario, design, t_final=args.t_final, progress=progress,
-                                    interrupt=stop, method=args.method)
+                                    interrupt=stop, method=args.method,
+                                    switching=args.switching)
     else:  # Ctrl-C: stop at a step boundary, summarize, exit 130
         result = _run_lockstep(args, scenario, design, progress)
     interrupted = isinstance(result.failure, KeyboardInterrupt)

@@ -356,3 +356,20 @@ def test_a_corrected_step_ends_where_exact_location_ends_it():
     assert switches > 0 and cuts >= switches
     assert err_frozen > 1e-5
     assert err_corrected < 1e-8
+
+
+def test_the_switching_flag_is_refused_where_it_has_no_meaning():
+    import subprocess
+    import sys
+
+    def simulate(*args):
+        return subprocess.run([sys.executable, "-m", "deltasync_ros.cli.main", "simulate",
+                               *args], capture_output=True, text=True)
+
+    collab = simulate(COLLAB, "--engine", "continuous", "--switching", "corrected")
+    assert collab.returncode == 2 and "--switching corrected" in collab.stderr
+    lockstep = simulate(NONCOLLAB, "--switching", "located")
+    assert lockstep.returncode == 2 and "--switching" in lockstep.stderr
+    with pytest.raises(ValueError, match="noncollaborative"):
+        scenario, design = load_and_design(COLLAB, "test")
+        run_continuous(scenario, design, t_final=0.1, switching="corrected")
