@@ -579,6 +579,16 @@ class _Lazy:
 
 
 _GAUSS = {}
+_ANTIDERIVATIVE = {}
+
+
+def _antiderivative(size: int) -> np.ndarray:
+    """The (size + 1, size) matrix taking a Chebyshev series in 2 x - 1 to that of its integral
+    over [0, x] in x."""
+    if size not in _ANTIDERIVATIVE:
+        _ANTIDERIVATIVE[size] = 0.5 * chebyshev.chebint(np.eye(size), lbnd=-1, axis=0)
+    return _ANTIDERIVATIVE[size]
+
 
 
 def _gauss_legendre(count: int):
@@ -893,7 +903,8 @@ class _Integrator:
                 return None
             if found or bool(side[0]) != bool(frozen[i]):  # else: a change at the end only
                 sides[c], roots[c] = bool(side[0]), found
-        antider = {c: chebyshev.chebint(coef_g2[:, c], lbnd=-1) * 0.5 for c in roots}
+        antider = _antiderivative(coef_g2.shape[0]) @ coef_g2  # int_0^x g^2 dx, (M + 1, k)
+        top = antider.shape[0] - 1
 
         def moments(c, i, upto, count):
             """(int_0^upto (sigma - sigma_frozen) g^2, [int_0^upto (upto - x)^k / k! P0 g])."""
@@ -905,12 +916,13 @@ class _Integrator:
                 if b <= a:
                     continue
                 xs = a + (b - a) * gl_x
-                Ga = float(chebyshev.chebval(2 * a - 1, antider[c]))
-                P0 = acc + jump * (chebyshev.chebval(2 * xs - 1, antider[c]) - Ga)
-                gx = chebyshev.chebval(2 * xs - 1, coef_g[c])  # (m, n_gl)
+                V = chebyshev.chebvander(2 * np.append(xs, (a, b)) - 1, top)
+                G = V @ antider[:, c]
+                P0 = acc + jump * (G[:-2] - G[-2])
+                gx = V[:-2, :top] @ coef_g[c]  # (n_gl, m)
                 for k in range(count):
-                    I[k] += gx @ ((b - a) * gl_w * (upto - xs) ** k / factorials[k] * P0)
-                acc += jump * (float(chebyshev.chebval(2 * b - 1, antider[c])) - Ga)
+                    I[k] += ((b - a) * gl_w * (upto - xs) ** k / factorials[k] * P0) @ gx
+                acc += jump * (G[-1] - G[-2])
             return acc, I
 
         # A crossing after another switch that it reads (agent i's own earlier crossing, or
