@@ -1007,7 +1007,7 @@ class _Integrator:
         if self._since_check < STIFF_CHECK_EVERY:
             return
         self._since_check = 0
-        h = self.solver.step_size
+        h = self.solver.step_size or self.solver.h_abs  # a restarted solver: its first step
         radius = _spectral_radius(self.fun, t, y, self.fun(t, y))
         if h * radius > 0.5 * STABILITY[self.method]:
             self.method = "Radau"
