@@ -600,15 +600,22 @@ def _gauss_legendre(count: int):
 
 
 class _Corrected:
-    """A corrected step's dense output: the step's own inside it, the corrected state at its
-    end (samples inside the step miss the correction, which is below the remainder bound
-    times the step's own size there; its end, where the next step starts, is exact)."""
+    """A corrected step's dense output: the frozen step's, plus the end's correction scaled
+    linearly in time from the step's first crossing (rho_i's error grows about linearly from
+    its crossing, x_i's quadratically: a sample inside the step is off by at most a fraction
+    of the correction; the step's end, where the next step starts, is corrected in full)."""
 
-    def __init__(self, dense, t_end, y_end):
-        self.dense, self.t_end, self.y_end = dense, t_end, y_end
+    def __init__(self, dense, t_first, t_end, y_end, correction):
+        self.dense, self.t_first, self.t_end = dense, t_first, t_end
+        self.y_end, self.correction = y_end, correction
 
     def __call__(self, t):
-        return self.y_end if t >= self.t_end else self.dense(t)
+        if t >= self.t_end:
+            return self.y_end
+        share = (t - self.t_first) / (self.t_end - self.t_first)
+        if share <= 0.0:
+            return self.dense(t)
+        return self.dense(t) + share * self.correction
 
 
 class _Integrator:
@@ -989,7 +996,8 @@ class _Integrator:
         if remainder > 1.0:
             return None
         self.worst_remainder = max(self.worst_remainder, remainder)
-        y_corr = y_new + (delta + sum(terms[1:])).ravel()
+        correction = (delta + sum(terms[1:])).ravel()
+        y_corr = y_new + correction
         self.modes = modes
         self.switches += crossings
         self.corrected += crossings
@@ -998,7 +1006,8 @@ class _Integrator:
         if t_new < self.horizon:
             self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
             self._maybe_go_stiff(t_new, y_corr)
-        return t_new, y_corr, _Corrected(dense, t_new, y_corr), None
+        t_first = t_old + h * min(starts, default=0.0)
+        return t_new, y_corr, _Corrected(dense, t_first, t_new, y_corr, correction), None
 
     def _maybe_go_stiff(self, t, y):
         if not self.auto or self.method == "Radau":
