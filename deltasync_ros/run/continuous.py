@@ -35,6 +35,7 @@ SWITCHING = ("auto", "located", "corrected", "stepped")
 CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this many agents on
 SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimated remainder
 CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
+CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
 
 
 class PAlphaTable:
@@ -626,6 +627,7 @@ class _Integrator:
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
+        self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
         self.switch_rtol = switch_rtol
         self.corrected = 0  # switches accounted for inside a step (no cut)
         self.cut_steps = 0  # steps ended early at a located switch
@@ -688,11 +690,12 @@ class _Integrator:
             self._reuse = reuse_jacobian
             options["jac"] = self._jac
         if first_step is not None:
-            first_step = min(first_step, self.horizon - t0)
+            first_step = min(first_step, self.horizon - t0, self.h_cap)
         self.solver = _SOLVERS[self.method](
             self.fun, t0, y0, self.horizon, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
+        self.solver.max_step = self.h_cap
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of
@@ -791,6 +794,9 @@ class _Integrator:
             returns = [r for r, hit in zip(returns, found, strict=True) if hit]
         self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
         if not changed and not returns:
+            if self.h_cap < np.inf:
+                self.h_cap *= CAP_RELAX
+                solver.max_step = self.h_cap
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
@@ -994,8 +1000,12 @@ class _Integrator:
         last, before = (float(np.max(np.abs(t) / scale)) for t in terms[-1:-3:-1])
         remainder = last * last / before if before > 0 else last
         if remainder > 1.0:
+            # the terms converge like (h |J|)^k: a shorter step next (delta_3^2 / delta_2 goes
+            # like h^5), relaxed again by each accepted step
+            self.h_cap = h * min(0.5, 0.9 * remainder ** -0.2)
             return None
         self.worst_remainder = max(self.worst_remainder, remainder)
+        self.h_cap *= CAP_RELAX
         correction = (delta + sum(terms[1:])).ravel()
         y_corr = y_new + correction
         self.modes = modes
