@@ -628,6 +628,7 @@ class _Integrator:
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
         self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
+        self.lu_reused = 0  # Radau restarts that kept the last step's factorizations
         self.switch_rtol = switch_rtol
         self.corrected = 0  # switches accounted for inside a step (no cut)
         self.cut_steps = 0  # steps ended early at a located switch
@@ -691,11 +692,21 @@ class _Integrator:
             options["jac"] = self._jac
         if first_step is not None:
             first_step = min(first_step, self.horizon - t0, self.h_cap)
+        old = getattr(self, "solver", None)
         self.solver = _SOLVERS[self.method](
             self.fun, t0, y0, self.horizon, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
         self.solver.max_step = self.h_cap
+        if (reuse_jacobian and isinstance(old, Radau) and self.method == "Radau"
+                and old.LU_real is not None and self.solver.h_abs == old.h_abs):
+            # Radau after a restart at a switch: the last step's factorizations are those of
+            # this step size and (reused) Jacobian; its simplified Newton iteration refactors
+            # if they no longer converge. A new LU per restart dominated at N = 1000.
+            new = self.solver
+            new.LU_real, new.LU_complex, new.current_jac = old.LU_real, old.LU_complex, False
+            new.h_abs_old, new.error_norm_old = old.h_abs_old, old.error_norm_old
+            self.lu_reused += 1
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of
@@ -1020,7 +1031,10 @@ class _Integrator:
         return t_new, y_corr, _Corrected(dense, t_first, t_new, y_corr, correction), None
 
     def _maybe_go_stiff(self, t, y):
-        if not self.auto or self.method == "Radau":
+        if not self.auto or self.method == "Radau" or self.correct:
+            # corrected (large N) stays explicit: there the chirp's top frequency (0.1 N rad/s)
+            # sets Radau's step at rtol 1e-10 below DOP853's stability-limited one (N = 1000,
+            # t = 11.9 s: 1.7e-4 s against ~5e-4 s, at ~50x the cost per step)
             return
         self._since_check += 1
         if self._since_check < STIFF_CHECK_EVERY:
