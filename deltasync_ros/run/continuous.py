@@ -806,7 +806,7 @@ class _Integrator:
         self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
         if not changed and not returns:
             if self.h_cap < np.inf:
-                self.h_cap *= CAP_RELAX
+                self._relax_cap()
                 solver.max_step = self.h_cap
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
@@ -1016,7 +1016,7 @@ class _Integrator:
             self.h_cap = h * min(0.5, 0.9 * remainder ** -0.2)
             return None
         self.worst_remainder = max(self.worst_remainder, remainder)
-        self.h_cap *= CAP_RELAX
+        self._relax_cap()
         correction = (delta + sum(terms[1:])).ravel()
         y_corr = y_new + correction
         self.modes = modes
@@ -1029,6 +1029,10 @@ class _Integrator:
             self._maybe_go_stiff(t_new, y_corr)
         t_first = t_old + h * min(starts, default=0.0)
         return t_new, y_corr, _Corrected(dense, t_first, t_new, y_corr, correction), None
+
+    def _relax_cap(self):
+        """The step cap grows by CAP_RELAX per accepted step; beyond the horizon it is gone."""
+        self.h_cap = self.h_cap * CAP_RELAX if self.h_cap < self.horizon else np.inf
 
     def _maybe_go_stiff(self, t, y):
         if not self.auto or self.method == "Radau" or self.correct:
