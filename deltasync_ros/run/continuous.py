@@ -601,22 +601,24 @@ def _gauss_legendre(count: int):
 
 
 class _Corrected:
-    """A corrected step's dense output: the frozen step's, plus the end's correction scaled
-    linearly in time from the step's first crossing (rho_i's error grows about linearly from
-    its crossing, x_i's quadratically: a sample inside the step is off by at most a fraction
-    of the correction; the step's end, where the next step starts, is corrected in full)."""
+    """A corrected step's dense output: the frozen step's plus, at each time, every switching
+    agent's own correction up to that time (delta0 and delta1 of ``_Integrator._corrected``,
+    by the same quadratures to that time), and the J terms (third order in the time since
+    the first crossing) scaled by the cube of the fraction of the step since then. The
+    step's end, where the next step starts, is corrected in full."""
 
-    def __init__(self, dense, t_first, t_end, y_end, correction):
-        self.dense, self.t_first, self.t_end = dense, t_first, t_end
-        self.y_end, self.correction = y_end, correction
+    def __init__(self, dense, t_old, t_first, t_end, y_end, local, coupled):
+        self.dense, self.t_old, self.t_first, self.t_end = dense, t_old, t_first, t_end
+        self.y_end, self.local, self.coupled = y_end, local, coupled
 
     def __call__(self, t):
         if t >= self.t_end:
             return self.y_end
+        x = (t - self.t_old) / (self.t_end - self.t_old)
         share = (t - self.t_first) / (self.t_end - self.t_first)
         if share <= 0.0:
             return self.dense(t)
-        return self.dense(t) + share * self.correction
+        return self.dense(t) + self.local(x) + share ** 3 * self.coupled
 
 
 class _Integrator:
@@ -1017,8 +1019,7 @@ class _Integrator:
             return None
         self.worst_remainder = max(self.worst_remainder, remainder)
         self._relax_cap()
-        correction = (delta + sum(terms[1:])).ravel()
-        y_corr = y_new + correction
+        y_corr = y_new + (delta + sum(terms[1:])).ravel()
         self.modes = modes
         self.switches += crossings
         self.corrected += crossings
@@ -1028,7 +1029,20 @@ class _Integrator:
             self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
             self._maybe_go_stiff(t_new, y_corr)
         t_first = t_old + h * min(starts, default=0.0)
-        return t_new, y_corr, _Corrected(dense, t_first, t_new, y_corr, correction), None
+        corrected_agents = [(c, int(i)) for c, i in enumerate(agents) if c in roots]
+
+        def local(x):
+            """delta0 + delta1 of every switching agent at x in the step (raveled)."""
+            out = np.zeros((dim, N))
+            for c, i in corrected_agents:
+                acc_x, I_x = moments(c, i, x, 1)
+                out[rho_row, i] = h * acc_x
+                out[:n, i] = -B @ (h * h * I_x[0])
+            return out.ravel()
+
+        coupled = sum(terms[1:]).ravel()
+        return t_new, y_corr, _Corrected(dense, t_old, t_first, t_new, y_corr, local,
+                                         coupled), None
 
     def _relax_cap(self):
         """The step cap grows by CAP_RELAX per accepted step; beyond the horizon it is gone."""

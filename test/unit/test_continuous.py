@@ -373,3 +373,17 @@ def test_the_switching_flag_is_refused_where_it_has_no_meaning():
     with pytest.raises(ValueError, match="noncollaborative"):
         scenario, design = load_and_design(COLLAB, "test")
         run_continuous(scenario, design, t_final=0.1, switching="corrected")
+
+
+def test_samples_inside_corrected_steps_are_those_of_exact_location():
+    """Every t_k sample inside a corrected step carries each switching agent's own correction
+    up to that time: the sampled rho, ||zeta|| and y agree with every switch located and cut
+    (measured 1.4e-8, 1.1e-8 and 9.9e-9 relative; the end's correction ramped from the first
+    crossing instead gave 1.8e-4 for rho)."""
+    scenario, design = _circulant(30, 2.0)
+    exact = run_continuous(scenario, design, switching="located").trajectory.arrays()
+    result = run_continuous(scenario, design, switching="corrected")
+    corrected = result.trajectory.arrays()
+    assert result.summary["switches_corrected"] > 20
+    for name in ("rho", "zeta_norm", "y"):
+        assert _rel(corrected[name], exact[name]) < 1e-7, name
