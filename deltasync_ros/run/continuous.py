@@ -872,10 +872,12 @@ class _Integrator:
 
         sigma_i(x), g_i(x) and ||g_i||^2 are polynomials on the step (the switching value of
         degree 2q, from the Chebyshev interpolation ``_crossings`` uses), so P0 and the w_k are
-        exact Gauss-Legendre quadratures. The remainder, the first term left out plus the
-        quadratic terms and J's variation, is estimated as |delta_K|^2 / |delta_(K-1)|
-        (geometric), each component relative to atol + switch_rtol times that component's
-        largest magnitude over the network; above 1, the correction is not used.
+        exact Gauss-Legendre quadratures. The truncation of the series (J frozen at Y(t*)) is
+        estimated as |delta_K|^2 / |delta_(K-1)| (geometric), each component relative to
+        atol + switch_rtol times that component's largest magnitude over the network; above
+        1, the correction is not used. Nothing estimates J's variation over the step or the
+        O(|delta|^2) terms: those are measured instead, against exact location (the tests,
+        and docs/benchmarks.md: final gains within 1.4e-8 at N = 100 over 30 s).
 
         A crossing that follows another switch it reads (the agent's own earlier crossing in
         the step, a return, or an in-neighbour's: the switching value reads x_j of both) is a
