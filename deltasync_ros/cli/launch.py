@@ -81,6 +81,10 @@ def add_parser(verbs) -> None:
                              "second (default 1; 0.5 is half speed)")
     parser.add_argument("--keep-logs", action="store_true",
                         help="keep the processes' logs (their folder is printed on stderr)")
+    parser.add_argument("--exec-agents", action="store_true",
+                        help="start every agent process as a fresh interpreter (default: "
+                             "forked from the launcher once it has imported and designed what "
+                             "they share, which saves each ~1.5 s of CPU and ~30 MB)")
     parser.add_argument("--inject-fault", action="append", default=[], metavar="I:KIND@K",
                         help=argparse.SUPPRESS)  # testing: crash|hang|drop|duplicate|nostart
     parser.set_defaults(run=run)
@@ -159,7 +163,8 @@ def run(args) -> int:
                         foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,
                         design=design, hosts=hosts, emulate_hosts=args.emulate_hosts,
                         realtime=args.realtime, rtf=1.0 if args.rtf is None else args.rtf,
-                        bag_target=args.out if staged is not None else None)
+                        bag_target=args.out if staged is not None else None,
+                        fork=not args.exec_agents)
         bag = "none" if not args.out else os.path.abspath(args.out)
         print(f"deltasync launch: run {launch.run_id}: domain {launch.domain.domain_id}, "
               f"namespace {launch.namespace}, bag {bag}", file=sys.stderr)

@@ -11,7 +11,6 @@ agents are stopped. Pure Python (no rclpy).
 
 from __future__ import annotations
 
-import gc
 import json
 import os
 import shutil
@@ -24,16 +23,26 @@ import time
 
 from deltasync_ros.errors import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_OK, InputError
 from deltasync_ros.ros import hosts as H
+from deltasync_ros.ros.forking import die_with_parent, fork_agent, preload
 from deltasync_ros.ros.launcher import (
     KILL_GRACE_S,
     POLL_S,
     SHUTDOWN_GRACE_S,
     DomainLock,
     _describe_exit,
-    _die_with_parent,
     _tail,
     write_params,
 )
+
+# An emulated host's agent processes share this machine's cores with the supervisor and with
+# every other emulated host's; on hosts of their own they would not. At the start the
+# supervisor's participant is the one every agent process must discover (2 endpoints per agent
+# process, each announced to every one of them), and at equal priority with 150 agent
+# processes (~900 DDS threads) its discovery thread fell behind: its socket queued 8 MB and
+# dropped most datagrams, the agents' retransmissions grew, and N = 150 in one process per
+# agent took ~110 s to start. Niced, so that the supervisor gets the cores when it needs them,
+# it starts in ~35 s (README, "Running across machines"). Real hosts are not niced.
+EMULATED_AGENT_NICE = 19
 
 
 def _emit(event: str, **fields) -> None:
@@ -49,71 +58,6 @@ def _ids(agents) -> str:
     if len(agents) > 2 and agents == list(range(agents[0], agents[-1] + 1)):
         return f"{agents[0]}-{agents[-1]}"
     return ",".join(map(str, agents))
-
-
-class Forked:
-    """An agent process forked from this one, with the ``Popen`` calls the watcher uses."""
-
-    def __init__(self, pid: int):
-        self.pid, self.returncode = pid, None
-
-    def poll(self):
-        if self.returncode is None:
-            try:
-                pid, status = os.waitpid(self.pid, os.WNOHANG)
-            except ChildProcessError:
-                self.returncode = EXIT_FAILED  # reaped elsewhere: its status is lost
-                return self.returncode
-            if pid:
-                self.returncode = os.waitstatus_to_exitcode(status)
-        return self.returncode
-
-    def send_signal(self, signum) -> None:
-        if self.poll() is None:
-            os.kill(self.pid, signum)
-
-
-def _fork_agent(argv: list, env: dict, log: str) -> Forked:
-    """Fork an agent process (``agent_node.main(argv)``) from this one, which has imported and
-    designed what it needs (``HostRun._preload``): its stdout and stderr go to ``log``, its
-    environment is ``env``, it dies with this process, as a ``Popen`` child would."""
-    out = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
-    sys.stdout.flush()
-    sys.stderr.flush()
-    pid = os.fork()
-    if pid:
-        os.close(out)
-        return Forked(pid)
-    code = EXIT_FAILED
-    try:  # the child: never returns into the caller
-        for signum in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(signum, signal.SIG_DFL)
-        _die_with_parent()
-        null = os.open(os.devnull, os.O_RDONLY)
-        os.dup2(null, 0)
-        os.dup2(out, 1)
-        os.dup2(out, 2)
-        os.closerange(3, 65536)  # the plan's pipe, the domain lock, the launcher's pipes
-        sys.stdin = open(0, encoding="utf-8", closefd=False)
-        sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)
-        sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)
-        os.environ.clear()
-        os.environ.update(env)
-        from deltasync_ros.ros import agent_node
-
-        code = agent_node.main(argv)
-    except SystemExit as exc:
-        code = exc.code if isinstance(exc.code, int) else EXIT_FAILED
-    except BaseException:  # noqa: BLE001 - the child reports anything, then exits
-        import traceback
-
-        traceback.print_exc()
-    finally:
-        try:
-            sys.stdout.flush()
-            sys.stderr.flush()
-        finally:
-            os._exit(code)
 
 
 class HostRun:
@@ -180,17 +124,11 @@ class HostRun:
     def _preload(scenario: str) -> bool:
         """Load what every agent process needs once, here, before forking them; False (each
         process is started afresh, and reports what is wrong itself) when that fails."""
-        try:
-            from deltasync_ros.ros import agent_node
-
-            agent_node.preload(scenario)
-        except Exception as exc:  # bad input: the agents' own one-line errors say what
-            print(f"deltasync host: note: agent processes started afresh ({exc})",
+        why = preload(scenario)
+        if why is not None:
+            print(f"deltasync host: note: agent processes started afresh ({why})",
                   file=sys.stderr, flush=True)
-            return False
-        gc.collect()
-        gc.freeze()  # what the forks share stays shared: no collection touches those pages
-        return True
+        return why is None
 
     def run(self) -> int:
         folder = tempfile.mkdtemp(prefix=f"deltasync-{self.plan['run_id']}-{self.name}-")
@@ -217,19 +155,21 @@ class HostRun:
             namespace, domain = self.plan["namespace"], int(self.plan["domain_id"])
             files = self._files(folder)
             forking = self.fork and self._preload(os.path.join(folder, "scenario.yaml"))
+            nice = EMULATED_AGENT_NICE if self.plan.get("emulated") else 0
             for agents, params, profile in files:
                 env = H.participant_env(os.environ, domain, profile)
                 log = os.path.join(folder, f"agents_{agents[0]}.log")
                 args = ["--agents", ",".join(map(str, agents)), "--ros-args", "-r",
                         f"__ns:={namespace}", "--params-file", params]
                 if forking:
-                    popen = _fork_agent(["agent_node", *args], env, log)
+                    popen = fork_agent(["agent_node", *args], env, log, nice=nice)
                 else:
                     with open(log, "wb") as handle:
                         popen = subprocess.Popen(
                             [self.python, "-m", "deltasync_ros.ros.agent_node", *args],
                             env=env, stdin=subprocess.DEVNULL, stdout=handle, stderr=handle,
-                            preexec_fn=_die_with_parent, close_fds=True)
+                            preexec_fn=lambda: (die_with_parent(), os.nice(nice)),
+                            close_fds=True)
                 children.append({"agents": agents, "popen": popen, "log": log,
                                  "reported": False})
             if self.watch_stdin:  # after the forks: a forked child gets no reader thread

@@ -8,7 +8,6 @@ the supervisor and removes what dead processes left behind. See docs/architectur
 
 from __future__ import annotations
 
-import ctypes
 import fcntl
 import json
 import math
@@ -24,6 +23,8 @@ import time
 from dataclasses import dataclass, field
 
 from deltasync_ros.errors import EXIT_FAILED, EXIT_INTERRUPTED, InputError
+from deltasync_ros.ros.forking import die_with_parent, fork_agent
+from deltasync_ros.ros.forking import preload as preload_agents
 from deltasync_ros.scenario import horizon_steps
 from deltasync_ros.wire import topics
 
@@ -221,15 +222,6 @@ def clean_shm(before: set, ours: set = frozenset()) -> list:
 
 
 # --- processes --------------------------------------------------------------------------------
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    try:
-        libc = ctypes.CDLL("libc.so.6", use_errno=True)
-        libc.prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-    os.setsid()
-
-
 def _rss_bytes(pid: int) -> int:
     try:
         with open(f"/proc/{pid}/status", encoding="ascii") as handle:
@@ -348,7 +340,7 @@ class Launch:
                  run_id: str | None = None, foxglove_port: int | None = None,
                  foxglove_rate: float = 20.0, design=None, hosts=None,
                  emulate_hosts: int | None = None, realtime: bool = False, rtf: float = 1.0,
-                 bag_target: str | None = None):
+                 bag_target: str | None = None, fork: bool = True):
         if discovery not in ("localhost", "subnet"):
             raise InputError(f"--discovery: expected localhost or subnet, found {discovery!r}")
         if transport not in TRANSPORTS:
@@ -393,6 +385,9 @@ class Launch:
         self.cpu_at_start, self.cpu_last = {}, {}
         self.k_at_cpu_last = 0  # the last step the supervisor had logged at that sample
         self.python = python or sys.executable
+        # one-host runs fork the agent processes from this one (ros/forking.py), unless asked
+        # not to or another interpreter is to run them
+        self.fork = bool(fork) and self.python == sys.executable
         if foxglove_port is not None and not 0 <= int(foxglove_port) <= 65535:
             raise InputError(f"--foxglove: expected a port in 0..65535, found {foxglove_port}")
         if not (foxglove_rate > 0 and math.isfinite(foxglove_rate)):
@@ -434,7 +429,8 @@ class Launch:
                 self.domain.release()
                 self.claim.release()
                 raise
-        self.claim.publish(self.identity(design))
+        self._identity = self.identity(design)
+        self.claim.publish(self._identity)
 
     def _plan_hosts(self, hosts, emulate_hosts, agents_per_process) -> None:
         """The plan of a run across hosts (``--hosts`` and/or ``--emulate-hosts``)."""
@@ -548,8 +544,43 @@ class Launch:
         with open(log, "wb") as handle:
             popen = subprocess.Popen(cmd, env=env, stdin=stdin,
                                      stdout=stdout if stdout is not None else handle,
-                                     stderr=handle, preexec_fn=_die_with_parent, close_fds=True)
+                                     stderr=handle, preexec_fn=die_with_parent, close_fds=True)
         return Child(name, popen, log)
+
+    def _start_agents(self, host_params: list, run_dir: str, env: dict) -> list:
+        """The agent processes of a one-host run: forked from this process once it has loaded
+        what they share (``forking.preload``), else fresh interpreters."""
+        why = preload_agents(os.path.abspath(self.scenario.source)) if self.fork else "off"
+        if why not in (None, "off"):
+            print(f"deltasync launch: note: agent processes started afresh ({why})",
+                  file=sys.stderr, flush=True)
+        children = []
+        for h, (agents, params) in enumerate(zip(self.hosts, host_params, strict=True)):
+            name, extra = f"agents_{h}", ["--agents", ",".join(map(str, agents))]
+            if why is None:
+                log = os.path.join(run_dir, f"{name}.log")
+                popen = fork_agent(["agent_node", *extra, "--ros-args", "-r",
+                                    f"__ns:={self.namespace}", "--params-file", params],
+                                   env, log)
+                child = Child(name, popen, log)
+            else:
+                child = self._spawn(name, "deltasync_ros.ros.agent_node", extra, params,
+                                    run_dir, env)
+            child.agents = agents
+            children.append(child)
+        return children
+
+    def _publish_processes(self, supervisor: Child, children: list) -> None:
+        """The run's processes in its registry entry: pid and agents of each (a forked agent
+        process keeps the launcher's command line, so this is how to find them)."""
+        processes = [{"name": "supervisor", "pid": supervisor.popen.pid}]
+        for child in children:
+            entry = {"name": child.name, "pid": child.popen.pid, "agents": child.agents}
+            if child.host is not None:
+                entry["host"] = child.host
+            processes.append(entry)
+        self._identity["processes"] = processes
+        self.claim.publish(self._identity)
 
     # -- the run -----------------------------------------------------------------------------
     def run(self) -> LaunchResult:
@@ -589,17 +620,14 @@ class Launch:
                         events.append(event)
 
             reader = threading.Thread(target=read_events, daemon=True)
-            reader.start()
             if self.plan is not None:  # every host starts its own agent processes
+                reader.start()
                 self._await_supervisor(supervisor, events, lock, state, t0)
                 hosts = self._start_hosts(run_dir, supervisor)
-            for h, (agents, params) in enumerate(zip(self.hosts if host_params else [],
-                                                     host_params, strict=True)):
-                child = self._spawn(f"agents_{h}", "deltasync_ros.ros.agent_node",
-                                    ["--agents", ",".join(map(str, agents))], params, run_dir,
-                                    env)
-                child.agents = agents
-                hosts.append(child)
+            else:  # forked before any thread of ours runs
+                hosts = self._start_agents(host_params, run_dir, env)
+                reader.start()
+            self._publish_processes(supervisor, hosts)
             outcome = self._watch(supervisor, hosts, events, lock, state, t0)
             reader.join(timeout=2.0)
         except BaseException:
@@ -883,7 +911,7 @@ class Launch:
             with open(log, "wb") as handle:
                 popen = subprocess.Popen(cmd, env=env, stdin=subprocess.PIPE,
                                          stdout=subprocess.PIPE, stderr=handle,
-                                         preexec_fn=_die_with_parent, close_fds=True)
+                                         preexec_fn=die_with_parent, close_fds=True)
             child = Child(f"host_{entry['name']}", popen, log, agents=agents,
                           host=entry["name"])
             try:

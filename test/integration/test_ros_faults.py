@@ -47,21 +47,39 @@ def _cmdline(pid: int) -> list:
 
 
 def _run_children(launcher: subprocess.Popen, timeout: float = 60.0) -> dict:
-    """{'supervisor': pid, agent id: pid} of a launch, once every process is up."""
+    """{'supervisor': pid, agent id: pid} of a launch, once every process is up: from the run's
+    registry entry (forked agent processes keep the launcher's command line), each pid checked
+    to be a live child of the launcher, an agent process named ds-agents-<its first agent>."""
+    from deltasync_ros.ros.registry import live_runs
+
     deadline = time.monotonic() + timeout
+    found = {}
     while time.monotonic() < deadline:
-        found = {}
-        for pid in _children(launcher.pid):
-            cmd = _cmdline(pid)
-            if "deltasync_ros.ros.supervisor_node" in cmd:
-                found["supervisor"] = pid
-            elif "deltasync_ros.ros.agent_node" in cmd and "--agents" in cmd:
-                for agent in cmd[cmd.index("--agents") + 1].split(","):
-                    found[int(agent)] = pid
-        if len(found) == 6:
-            return found
+        runs = [r for r in live_runs() if r.get("pid") == launcher.pid and r.get("processes")]
+        if runs:
+            children = set(_children(launcher.pid))
+            found = {}
+            for entry in runs[0]["processes"]:
+                assert entry["pid"] in children, (entry, children)
+                if entry["name"] == "supervisor":
+                    assert "deltasync_ros.ros.supervisor_node" in _cmdline(entry["pid"])
+                    found["supervisor"] = entry["pid"]
+                    continue
+                assert _comm(entry["pid"]) == f"ds-agents-{entry['agents'][0]}", entry
+                for agent in entry["agents"]:
+                    found[agent] = entry["pid"]
+            if len(found) == 6:
+                return found
         time.sleep(0.05)
     raise AssertionError(f"the run's processes did not all start: {found}")
+
+
+def _comm(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/comm", encoding="utf-8") as handle:
+            return handle.read().strip()
+    except OSError:
+        return ""
 
 
 def _alive(pid: int) -> bool:

@@ -128,12 +128,11 @@ def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path
 
 
 @needs_netns
-@pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
-                    reason="150 agent processes (~3 min on 2 cores, 2.6 GB): set "
-                           "DELTASYNC_HEAVY_TESTS=1")
 def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
-    (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each."""
+    (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each: bit-identical
+    to the reference, every agent process niced (the emulated hosts' agents share the cores
+    with the supervisor, README "Running across machines")."""
     path = tmp_path / "n150.yaml"
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
     path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
@@ -141,15 +140,43 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
     bag_path = tmp_path / "run.mcap"
     proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 3, "--agents-per-process",
                    1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 600)
-    out, err = proc.communicate(timeout=900)
+    try:
+        niceness = _agent_niceness(_wait_for_netns(f"{emu}_0", 3, proc), proc, 150)
+        out, err = proc.communicate(timeout=900)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
     assert proc.returncode == 0, err[-2000:]
+    assert set(niceness) == {19}, niceness  # README: emulated hosts' agents run at nice 19
     summary = json.loads(out)
     assert summary["ros"]["processes"] == 151
+    assert "agents 1-50 in 50 processes" in err and "agents 101-150 in 50 processes" in err
     expected, recorder = reference(str(path), 0.2)
     assert_summary_matches(summary, expected.summary)
     assert_bag_matches(bag_path, recorder, expected.summary["steps"])
     print(f"\nN = 150, one process per agent over 3 emulated hosts: exact, startup "
           f"{summary['ros']['startup_s']:.1f} s")
+
+
+def _agent_niceness(spaces: list, proc, count: int, timeout: float = 120.0) -> list:
+    """The nice values of the agent processes (``ds-agents-<id>``) in the emulated hosts,
+    once ``count`` of them run."""
+    deadline = time.monotonic() + timeout
+    found = {}
+    while time.monotonic() < deadline and proc.poll() is None and len(found) < count:
+        for space in spaces:
+            for pid in netns.netns_pids(space):
+                try:
+                    with open(f"/proc/{pid}/stat", encoding="utf-8") as handle:
+                        name, rest = handle.read().rsplit(")", 1)
+                except OSError:
+                    continue
+                if name.split("(", 1)[1].startswith("ds-agents-"):
+                    found[pid] = int(rest.split()[16])  # field 19: nice
+        time.sleep(0.2)
+    assert len(found) == count, f"{len(found)} agent processes found"
+    return sorted(found.values())
 
 
 # --- the ssh path ----------------------------------------------------------------------------
