@@ -550,7 +550,12 @@ class Launch:
     def _start_agents(self, host_params: list, run_dir: str, env: dict) -> list:
         """The agent processes of a one-host run: forked from this process once it has loaded
         what they share (``forking.preload``), else fresh interpreters."""
-        why = preload_agents(os.path.abspath(self.scenario.source)) if self.fork else "off"
+        if not self.fork:
+            why = "off"
+        elif threading.active_count() > 1:  # a fork copies no thread, but their held locks
+            why = "the launching process runs other threads"
+        else:
+            why = preload_agents(os.path.abspath(self.scenario.source))
         if why not in (None, "off"):
             print(f"deltasync launch: note: agent processes started afresh ({why})",
                   file=sys.stderr, flush=True)

@@ -76,3 +76,21 @@ def test_agent_sections_of_a_parameters_file_are_read_as_rcl_reads_them(tmp_path
                                                 "weights": [0.5], "steps": 9}
     assert sections["/**"] == {"steps": 7}
     assert set(sections) == {"/deltasync/r/agent_2", "/**"}
+
+
+
+def test_a_forked_agent_process_reports_like_a_popen_child(tmp_path):
+    """``fork_agent``: the child runs ``agent_node.main`` on the argv it is given, writes its
+    output to its log, and its exit code reaches ``poll``/``wait`` like a ``Popen`` child's (a
+    bad --agents is agent_node's one-line error and exit 2). Its name and niceness are checked
+    on 150 of them in test_ros_hosts."""
+    import os
+
+    from deltasync_ros.ros.forking import fork_agent
+
+    log = tmp_path / "agents.log"
+    child = fork_agent(["agent_node", "--agents", "0"], dict(os.environ), str(log))
+    assert child.stdin is None and child.stdout is None
+    assert child.wait(timeout=60) == 2 and child.poll() == 2
+    lines = [line for line in log.read_text().splitlines() if line.strip()]
+    assert lines == ["agent_node: error: --agents: expected ids >= 1, found '0'"], lines
