@@ -25,14 +25,18 @@ PR_SET_NAME = 15
 PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent() -> None:
+def die_with_parent(parent: int | None = None) -> None:
     """In a child (between fork and exec, or after a fork): SIGTERM when the parent dies, and
-    a session of its own (a Ctrl-C of the terminal reaches the launcher, which forwards it)."""
+    a session of its own (a Ctrl-C of the terminal reaches the launcher, which forwards it).
+    ``parent``: the pid of the parent before the fork; if it died before the death signal was
+    set, the child exits at once (it would never get that signal)."""
     try:
         libc = ctypes.CDLL("libc.so.6", use_errno=True)
         libc.prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
     except OSError:
         pass
+    if parent is not None and os.getppid() != parent:
+        os._exit(EXIT_FAILED)
     os.setsid()
 
 
@@ -99,6 +103,7 @@ def fork_agent(argv: list, env: dict, log: str, nice: int = 0) -> Forked:
     /dev/null, it keeps no descriptor of ours and dies with this process, as a ``Popen`` child
     with ``close_fds`` would. ``argv[argv.index('--agents') + 1]`` names it."""
     out = os.open(log, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
+    parent = os.getpid()
     sys.stdout.flush()
     sys.stderr.flush()
     pid = os.fork()
@@ -109,7 +114,7 @@ def fork_agent(argv: list, env: dict, log: str, nice: int = 0) -> Forked:
     try:  # the child: never returns into the caller
         for signum in (signal.SIGINT, signal.SIGTERM):
             signal.signal(signum, signal.SIG_DFL)
-        die_with_parent()
+        die_with_parent(parent)
         if nice:
             os.nice(nice)
         if "--agents" in argv:

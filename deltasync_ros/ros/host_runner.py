@@ -11,6 +11,7 @@ agents are stopped. Pure Python (no rclpy).
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shutil
@@ -43,6 +44,11 @@ from deltasync_ros.ros.launcher import (
 # agent took ~110 s to start. Niced, so that the supervisor gets the cores when it needs them,
 # it starts in ~35 s (README, "Running across machines"). Real hosts are not niced.
 EMULATED_AGENT_NICE = 19
+
+
+def _start_child(parent: int, nice: int) -> None:  # between fork and exec
+    die_with_parent(parent)
+    os.nice(nice)
 
 
 def _emit(event: str, **fields) -> None:
@@ -168,7 +174,7 @@ class HostRun:
                         popen = subprocess.Popen(
                             [self.python, "-m", "deltasync_ros.ros.agent_node", *args],
                             env=env, stdin=subprocess.DEVNULL, stdout=handle, stderr=handle,
-                            preexec_fn=lambda: (die_with_parent(), os.nice(nice)),
+                            preexec_fn=functools.partial(_start_child, os.getpid(), nice),
                             close_fds=True)
                 children.append({"agents": agents, "popen": popen, "log": log,
                                  "reported": False})

@@ -9,6 +9,7 @@ the supervisor and removes what dead processes left behind. See docs/architectur
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import math
 import os
@@ -544,22 +545,26 @@ class Launch:
         with open(log, "wb") as handle:
             popen = subprocess.Popen(cmd, env=env, stdin=stdin,
                                      stdout=stdout if stdout is not None else handle,
-                                     stderr=handle, preexec_fn=die_with_parent, close_fds=True)
+                                     stderr=handle, close_fds=True,
+                                     preexec_fn=functools.partial(die_with_parent, os.getpid()))
         return Child(name, popen, log)
 
-    def _start_agents(self, host_params: list, run_dir: str, env: dict) -> list:
-        """The agent processes of a one-host run: forked from this process once it has loaded
-        what they share (``forking.preload``), else fresh interpreters."""
+    def _start_agents(self, host_params: list, run_dir: str, env: dict, children: list) -> None:
+        """The agent processes of a one-host run, appended to ``children`` as each starts (so
+        that a failure half-way reaps the ones started): forked from this process once it has
+        loaded what they share (``forking.preload``), else fresh interpreters. Python threads
+        of the caller prevent the fork (it copies none of them, but the locks they hold); the
+        native thread pools loaded here (OpenBLAS's) shut down around a fork by themselves
+        (``pthread_atfork``)."""
         if not self.fork:
             why = "off"
-        elif threading.active_count() > 1:  # a fork copies no thread, but their held locks
-            why = "the launching process runs other threads"
+        elif threading.active_count() > 1:
+            why = "the launching process runs other Python threads"
         else:
             why = preload_agents(os.path.abspath(self.scenario.source))
         if why not in (None, "off"):
             print(f"deltasync launch: note: agent processes started afresh ({why})",
                   file=sys.stderr, flush=True)
-        children = []
         for h, (agents, params) in enumerate(zip(self.hosts, host_params, strict=True)):
             name, extra = f"agents_{h}", ["--agents", ",".join(map(str, agents))]
             if why is None:
@@ -573,7 +578,6 @@ class Launch:
                                     run_dir, env)
             child.agents = agents
             children.append(child)
-        return children
 
     def _publish_processes(self, supervisor: Child, children: list) -> None:
         """The run's processes in its registry entry: pid and agents of each (a forked agent
@@ -630,7 +634,7 @@ class Launch:
                 self._await_supervisor(supervisor, events, lock, state, t0)
                 hosts = self._start_hosts(run_dir, supervisor)
             else:  # forked before any thread of ours runs
-                hosts = self._start_agents(host_params, run_dir, env)
+                self._start_agents(host_params, run_dir, env, hosts)
                 reader.start()
             self._publish_processes(supervisor, hosts)
             outcome = self._watch(supervisor, hosts, events, lock, state, t0)

@@ -60,18 +60,19 @@ def _run_children(launcher: subprocess.Popen, timeout: float = 60.0) -> dict:
             children = set(_children(launcher.pid))
             found = {}
             for entry in runs[0]["processes"]:
-                assert entry["pid"] in children, (entry, children)
-                if entry["name"] == "supervisor":
-                    assert "deltasync_ros.ros.supervisor_node" in _cmdline(entry["pid"])
-                    found["supervisor"] = entry["pid"]
+                pid = entry["pid"]
+                if pid not in children:
                     continue
-                assert _comm(entry["pid"]) == f"ds-agents-{entry['agents'][0]}", entry
-                for agent in entry["agents"]:
-                    found[agent] = entry["pid"]
+                if entry["name"] == "supervisor":
+                    if "deltasync_ros.ros.supervisor_node" in _cmdline(pid):
+                        found["supervisor"] = pid
+                elif _comm(pid) == f"ds-agents-{entry['agents'][0]}":  # named once it runs
+                    found.update((agent, pid) for agent in entry["agents"])
             if len(found) == 6:
                 return found
         time.sleep(0.05)
-    raise AssertionError(f"the run's processes did not all start: {found}")
+    raise AssertionError(f"the run's processes did not all start as children of the launcher, "
+                         f"named as the registry says: {found}")
 
 
 def _comm(pid: int) -> str:
