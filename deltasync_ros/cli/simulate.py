@@ -78,8 +78,12 @@ def dt_min_line(summary: dict) -> str | None:
     floor = counts.get("dt_min", 0)
     if not floor:
         return None
-    return (f"  adaptive step held at dt_min on {floor} of {sum(counts.values())} steps (the "
-            f"rule asked for less): the tolerance was not met there; lower simulation.dt_min")
+    excess = summary.get("dt_min_excess") or {}
+    asked = ("the rule asked for less" if not excess else
+             f"the rule asked for up to {excess['max']:.3g} times less, {excess['mean']:.3g} "
+             f"on average")
+    return (f"  adaptive step held at dt_min on {floor} of {sum(counts.values())} steps ({asked}"
+            f"): the tolerance was not met there; lower simulation.dt_min")
 
 
 def human_summary(summary: dict, name: str) -> str:

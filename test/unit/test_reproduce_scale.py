@@ -27,6 +27,8 @@ def complete(tmp_path_factory):
 def test_a_row_is_complete_and_a_rerun_skips_it(complete, capsys):
     (row,) = rows_of(complete)
     assert not row["partial"] and row["t_reached"] == pytest.approx(0.2)
+    assert row["recent"] is None and row["dt_min"] == 0.01 / 512
+    assert sum(row["dt_limited_by"].values()) > 0 and row["dt_min_excess"] is None
     assert row["cpu_s"] > 0 and row["steps"] > 0 and row["N"] == 5
     assert os.path.exists(os.path.join(complete, "scale.png"))
     assert scale.main(["--out", complete, "--t-final", "0.2"] + CASE) == 0
@@ -40,6 +42,12 @@ def test_a_cpu_limited_row_is_partial_and_more_time_replaces_it(tmp_path, capsys
     (row,) = rows_of(out)
     assert row["partial"] and 0 < row["t_reached"] < 5 and row["cpu_limit_s"] == 0.3
     assert row["failure"].startswith("at t = ")
+    # the rate it ended with: no step is shorter than dt_min, and the bracket is ordered
+    recent = row["recent"]
+    assert 0 <= recent["t_from"] < recent["t_to"] <= row["t_reached"]
+    assert 0 < recent["steps_per_sim_s"] <= 1.0 / row["dt_min"] * (1 + 1e-12)
+    at_rate, at_floor, traced = scale.estimates(row)
+    assert traced and row["cpu_s"] < at_rate <= at_floor
     table = open(os.path.join(out, "table.md"), encoding="utf-8").read()
     assert "Stopped at the CPU limit" in table and "| noncollaborative | vicsek | 5 |" in table
     assert not os.path.exists(os.path.join(out, "scale.png"))  # the figure has final rows only
