@@ -79,9 +79,12 @@ def dt_min_line(summary: dict) -> str | None:
     if not floor:
         return None
     excess = summary.get("dt_min_excess") or {}
-    asked = ("the rule asked for less" if not excess else
-             f"the rule asked for up to {excess['max']:.3g} times less, {excess['mean']:.3g} "
-             f"on average")
+    asked = "the rule asked for less"
+    if excess:
+        asked = (f"the hold error up to {excess['max']:.3g} times the tolerance, "
+                 f"{excess['mean']:.3g} on average")
+        if excess["stability"]:
+            asked += f"; {excess['stability']} of them above the stability bound too"
     return (f"  adaptive step held at dt_min on {floor} of {sum(counts.values())} steps ({asked}"
             f"): the tolerance was not met there; lower simulation.dt_min")
 

@@ -100,8 +100,9 @@ class StepClock:
         self._radius = {}  # spectral radius by gains
         # which bound set the steps planned from telemetry (the summary's dt_limited_by)
         self.limited_by = {"accuracy": 0, "stability": 0, "dt_max": 0, "dt_min": 0}
-        # on the steps held at dt_min: dt_min / h* (h* the rule's step), largest and summed
-        self._excess_max, self._excess_sum = 0.0, 0.0
+        # on the steps held at dt_min: dt_min / (the accuracy bound), largest and summed, and
+        # how many of them had dt_min above the stability bound too
+        self._excess_max, self._excess_sum, self._unstable = 0.0, 0.0, 0
 
     # -- times --------------------------------------------------------------------------------
     @property
@@ -170,9 +171,10 @@ class StepClock:
                     self.limited_by["dt_max"] += 1
                 elif self.dt_max / (1 << j) > limit:
                     self.limited_by["dt_min"] += 1
-                    excess = self.dt_max / (1 << j) / limit
+                    excess = self.dt_max / (1 << j) / accuracy
                     self._excess_max = max(self._excess_max, excess)
                     self._excess_sum += excess
+                    self._unstable += int(self.dt_max / (1 << j) > stability)
                 else:
                     self.limited_by["accuracy" if accuracy <= stability else "stability"] += 1
                 j = max(j, self.level[-1] - 1)  # at most doubled from one step to the next
@@ -257,18 +259,19 @@ class StepClock:
         return max(out, 1e-300)
 
     def describe(self) -> dict:
-        """The summary's step fields. ``dt_min_excess``: on the steps held at dt_min, the
-        largest and the mean of dt_min / h* (h* the rule's own step, min of the accuracy and
-        stability bounds): the factor by which those steps exceeded what the rule asked for, so
-        the hold error there reached up to that multiple of the tolerance (None when dt_min
-        held no step)."""
+        """The summary's step fields. ``dt_min_excess`` (None when dt_min held no step): on the
+        steps held at dt_min, ``max`` and ``mean`` of dt_min / h_acc (h_acc the accuracy bound),
+        the multiple of the tolerance the hold error reached there to first order (below 1 when
+        only the stability bound was below dt_min), and ``stability``: how many of those steps
+        had dt_min above the stability bound theta / r as well."""
         count = self.planned
         if not self.adaptive:
             return {"step": "fixed", "dt_min_used": self.tick, "dt_max_used": self.tick}
         used = [self.dt_max / (1 << j) for j in self.level[:count]]
         floor = self.limited_by["dt_min"]
         excess = None if not floor else {"max": self._excess_max,
-                                         "mean": self._excess_sum / floor}
+                                         "mean": self._excess_sum / floor,
+                                         "stability": self._unstable}
         return {"step": "adaptive", "dt_min_used": min(used) if used else None,
                 "dt_max_used": max(used) if used else None,
                 "dt_limited_by": dict(self.limited_by), "dt_min_excess": excess}

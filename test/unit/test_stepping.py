@@ -133,9 +133,9 @@ def test_the_rule_is_deterministic_and_the_supervisor_gets_the_same_steps(circul
 
 def test_the_summary_says_when_dt_min_held_the_step_back(monkeypatch):
     """dt_min close to dt_max on a run whose hold error wants smaller steps: the rule is cut at
-    dt_min, the summary counts it and says by how much (dt_min / h*, h* the rule's step, as
-    recomputed here from the bounds the clock planned with), and the human summary says the
-    tolerance was not met."""
+    dt_min, the summary counts it and says by how much (dt_min over the accuracy bound, and how
+    many of those steps were above the stability bound, as recomputed here from the bounds the
+    clock planned with), and the human summary says the tolerance was not met."""
     from deltasync_ros.cli.simulate import human_summary
 
     planned = []
@@ -157,13 +157,15 @@ def test_the_summary_says_when_dt_min_held_the_step_back(monkeypatch):
     scenario, design = scenario_and_design(adaptive_text(t_final=0.5, dt_min=0.005))
     s = run_lockstep(scenario, design, keep_trajectory=False).summary
     assert s["dt_limited_by"]["dt_min"] > 0 and s["dt_min_used"] == 0.005
-    excess = [0.005 / min(bounds) for bounds in planned if min(bounds) < 0.005]
+    held = [(acc, stab) for acc, stab in planned if min(acc, stab) < 0.005]
+    excess = [0.005 / acc for acc, _ in held]
     assert len(excess) == s["dt_limited_by"]["dt_min"]
-    assert s["dt_min_excess"] == {"max": max(excess), "mean": sum(excess) / len(excess)}
+    assert s["dt_min_excess"] == {"max": max(excess), "mean": sum(excess) / len(excess),
+                                  "stability": sum(stab < 0.005 for _, stab in held)}
     assert s["dt_min_excess"]["max"] >= s["dt_min_excess"]["mean"] > 1.0
     text = human_summary(s, scenario.name)
     assert f"held at dt_min on {s['dt_limited_by']['dt_min']} of" in text
-    assert f"up to {s['dt_min_excess']['max']:.3g} times less" in text
+    assert f"hold error up to {s['dt_min_excess']['max']:.3g} times the tolerance" in text
     assert "lower simulation.dt_min" in text
     scenario, design = scenario_and_design(adaptive_text(t_final=0.5))
     s = run_lockstep(scenario, design, keep_trajectory=False).summary
