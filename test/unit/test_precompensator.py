@@ -8,10 +8,11 @@ precompensators are refused naming what fails.
 
 import numpy as np
 import pytest
-from bank import run_bank_agent
+from bank import bank_scenario, frozen_run, quasi_static_level, run_bank_agent
 from systems import assumption2_system, nonuniform_rank_system, wide_nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
+from deltasync_ros.design import synthesize
 from deltasync_ros.design.collaborative import synthesize_collaborative
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import AssumptionError, DesignError
@@ -221,7 +222,6 @@ def test_the_lag_pole_avoids_a_zero_of_the_agent():
 
 def test_the_example_scenario():
     scenario = load_scenario("config/examples/collab_mixed_degrees_n4.yaml")
-    from deltasync_ros.design import synthesize
 
     design = synthesize(scenario.model, scenario.protocol)
     pre = design.precompensator
@@ -278,26 +278,42 @@ def test_lags_attenuate_better_than_integrators_at_the_starting_gain():
         assert _dc_gain(plain) < _dc_gain(lags) < _dc_gain(integrators) / 1.5, seed
 
 
-@pytest.mark.parametrize("seed", [6, 3])  # m = 2 stable A (n~ = 6), m = 3 unstable (n~ = 10)
+# One agent of each structure that the frozen-gain analysis (bank.quasi_static_level) puts well
+# below delta at the starting gains: m = 2 stable (6), m = 3 unstable (3), m = 2 unstable (18,
+# max Re lambda(A) = 2.79, which diverged in the lock-step engine at dt = 0.002), m = 3 neutral
+# (1), m = 2 neutral (4).
+@pytest.mark.parametrize("seed", [6, 3, 18, 1, 4])
 def test_bank_agents_reach_delta_with_the_precompensator(seed):
-    """N = 3 on a directed graph, chirp disturbance, 3 s (bank.py; the whole bank and the
-    conjecture are in scripts/bench_precompensator). Agent 6 missed delta with integrators."""
-    record = run_bank_agent(seed)
+    """N = 3 on a directed graph, chirp disturbance, 3 s, the continuous engine (the closed loop
+    of the theorem; bank.py; the whole bank and the conjecture are in
+    scripts/bench_precompensator): delta reached over the last 20 %, no failure."""
+    record = run_bank_agent(seed, engine="continuous")
     assert record["designed"] and record["failure"] is None, record
     assert record["coherent"], record
-    assert record["max_zeta_tail"] <= record["delta"]
+    assert record["max_zeta_tail"] <= record["delta"], record
+    assert record["max_czeta_tilde_tail"] <= record["delta"], record
 
 
-def test_an_unstable_bank_agent_reaches_delta_in_the_continuous_engine():
-    """Agent 18 (m = 2, orders (1, 2), max Re lambda(A) = 2.79) diverges in the lock-step
-    engine at dt = 0.002: the held samples are off by about dt |ds/dt|, and the agents' common
-    trajectory grows like exp(2.79 t). With live sums (the protocol of the theorem) the same
-    3 s run reaches delta with the gains it starts with (README, "Theorem 2a on a random
-    bank")."""
-    record = run_bank_agent(18, engine="continuous")
-    assert record["designed"] and record["failure"] is None, record
-    assert record["coherent"] and record["max_zeta_tail"] <= record["delta"], record
-    assert record["rho_max"] < 2.0 and record["gains_settled"], record
+def test_a_bank_miss_is_the_level_the_frozen_gains_predict():
+    """Agent 23 (m = 3, orders (2, 3, 3) -> (4, 4, 4), A stable, ||C E|| = 11.6) misses delta.
+    With rho_i and alpha_i frozen the network is LTI: the level a slowly varying disturbance
+    drives zeta to, over the last 20 % of 3 s, is above delta at every alpha a 3 s run reaches
+    (alpha_i(0) = 20, rate <= 1), whatever rho is; on the chirp's first period (63 s) it is above
+    delta/2 (where (protocol2.3) would stop alpha) even at alpha = 10^6 (README, "Why the
+    misses miss")."""
+    scenario = bank_scenario(23)
+    design = synthesize(scenario.model, scenario.protocol)
+    tail, period = np.linspace(2.4, 3.0, 61), np.linspace(0.0, 63.0, 631)
+    level = quasi_static_level(design, scenario, 23.0, tail)
+    assert level > 2 * design.delta
+    # rho only scales the observer injection: the level is the alpha loop's
+    for rho in (0.3, 100.0):
+        assert quasi_static_level(design, scenario, 23.0, tail, rho=rho) == pytest.approx(
+            level, rel=0.03)
+    assert quasi_static_level(design, scenario, 1e6, period) > design.delta / 2
+    # the quasi-static level is the frozen network's response within 15 %
+    times, zeta = frozen_run(design, scenario, 23.0, 3.0)
+    assert np.max(zeta[times >= 2.4]) == pytest.approx(level, rel=0.15)
 
 
 def test_the_bench_refuses_a_bad_agent_list_in_one_line():
