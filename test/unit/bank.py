@@ -166,6 +166,18 @@ def frozen_network(design, scenario, alphas, rhos):
     return M, W, Z
 
 
+class UnstableFrozenNetwork(ValueError):
+    """The frozen-gain network is not Hurwitz: its DC gain and steady level mean nothing."""
+
+
+def _require_stable(M):
+    """Raise UnstableFrozenNetwork unless every eigenvalue of M has Re < 0 (a singular M, a
+    neutral mode, is refused the same way)."""
+    top = float(np.max(np.linalg.eigvals(M).real))
+    if not top < 0:
+        raise UnstableFrozenNetwork(f"frozen network unstable (max Re lambda = {top:.3g})")
+
+
 def _disturbance(scenario, times):
     """w at ``times``, shape (len(times), N q), agent-major."""
     values = scenario.build_disturbance().sample_nodes(np.asarray(times, float))  # (N, T, q)
@@ -176,8 +188,10 @@ def quasi_static_level(design, scenario, alpha, times, rho=1.0) -> float:
     """max over ``times`` and agents of ||zeta_i|| for zeta = G(0) w(t), G the frozen network's
     transfer matrix from w to zeta: the level a slowly varying disturbance drives zeta to.
 
-    The chirp's frequencies 0.1 i + 0.02 t are at most 0.36 rad/s on the bank's 3 s."""
+    The chirp's frequencies 0.1 i + 0.02 t are at most 0.36 rad/s on the bank's 3 s. Raises
+    UnstableFrozenNetwork when the frozen network is not Hurwitz."""
     M, W, Z = frozen_network(design, scenario, alpha, rho)
+    _require_stable(M)
     G0 = -Z @ np.linalg.solve(M, W)
     zeta = (G0 @ _disturbance(scenario, times).T).reshape(-1, design.model.p, len(times))
     return float(np.max(np.linalg.norm(zeta, axis=1)))
@@ -188,6 +202,7 @@ def frozen_run(design, scenario, alpha, t_final, h=0.01, rho=1.0):
     linearly over each step of ``h`` and the LTI system integrated exactly (matrix
     exponential)."""
     M, W, Z = frozen_network(design, scenario, alpha, rho)
+    _require_stable(M)
     nx, nw = M.shape[0], W.shape[1]
     big = np.zeros((nx + 2 * nw, nx + 2 * nw))
     big[:nx, :nx], big[:nx, nx:nx + nw] = M * h, W * h

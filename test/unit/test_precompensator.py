@@ -8,7 +8,13 @@ precompensators are refused naming what fails.
 
 import numpy as np
 import pytest
-from bank import bank_scenario, frozen_run, quasi_static_level, run_bank_agent
+from bank import (
+    UnstableFrozenNetwork,
+    bank_scenario,
+    frozen_run,
+    quasi_static_level,
+    run_bank_agent,
+)
 from systems import assumption2_system, nonuniform_rank_system, wide_nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
@@ -292,6 +298,15 @@ def test_bank_agents_reach_delta_with_the_precompensator(seed):
     assert record["coherent"], record
     assert record["max_zeta_tail"] <= record["delta"], record
     assert record["max_czeta_tilde_tail"] <= record["delta"], record
+    if seed == 18:  # unstable A: it reaches delta with the gains it starts with
+        assert record["rho_max"] < 2.0 and record["gains_settled"], record
+
+
+def test_a_bank_agent_reaches_delta_in_the_lock_step_engine():
+    """The reference engine (held samples over dt = 0.002) on agent 6, which it passes too."""
+    record = run_bank_agent(6, engine="lockstep")
+    assert record["designed"] and record["failure"] is None, record
+    assert record["coherent"] and record["max_zeta_tail"] <= record["delta"], record
 
 
 def test_a_bank_miss_is_the_level_the_frozen_gains_predict():
@@ -311,6 +326,11 @@ def test_a_bank_miss_is_the_level_the_frozen_gains_predict():
         assert quasi_static_level(design, scenario, 23.0, tail, rho=rho) == pytest.approx(
             level, rel=0.03)
     assert quasi_static_level(design, scenario, 1e6, period) > design.delta / 2
+    # with the observer off (rho = 0) an unstable agent's frozen network is not Hurwitz: refused
+    unstable = bank_scenario(18)
+    with pytest.raises(UnstableFrozenNetwork, match="frozen network unstable"):
+        quasi_static_level(synthesize(unstable.model, unstable.protocol), unstable, 20.0, tail,
+                           rho=0.0)
     # the quasi-static level is the frozen network's response within 15 %
     times, zeta = frozen_run(design, scenario, 23.0, 3.0)
     assert np.max(zeta[times >= 2.4]) == pytest.approx(level, rel=0.15)
@@ -327,3 +347,10 @@ def test_the_bench_refuses_a_bad_agent_list_in_one_line():
                             text=True, timeout=120)
     assert result.returncode == 2 and result.stdout == ""
     assert "--seeds: expected comma-separated integers, found '12,x'" in result.stderr
+    for bad, message in ((["--frozen", "100"], "--frozen: only with --quasi-static"),
+                         (["--quasi-static", "--frozen", "1"], "--frozen: expected a horizon"),
+                         (["--eta-margin", "nan"], "--eta-margin: expected a positive number")):
+        result = subprocess.run([sys.executable, script, *bad], capture_output=True, text=True,
+                                timeout=120)
+        assert result.returncode == 2 and result.stdout == "", bad
+        assert message in result.stderr and len(result.stderr.strip().splitlines()[-1]) > 0
