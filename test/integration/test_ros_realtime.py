@@ -56,7 +56,7 @@ def _relative(a, b) -> np.ndarray:
 @pytest.mark.parametrize("stem, t_final, extra", [
     ("noncollab_vicsek_n5", 3.0, []),
     ("collab_vicsek_n5", 2.0, []),
-    ("collab_vicsek_n25", 2.0, []),  # grouped: 2 agent processes
+    ("noncollab_vicsek_n25", 7.0, []),  # grouped: 2 agent processes
 ])
 def test_realtime_against_lockstep(ros_runner, tmp_path, stem, t_final, extra):
     bag = tmp_path / "rt.mcap"
@@ -88,9 +88,7 @@ def test_realtime_against_lockstep(ros_runner, tmp_path, stem, t_final, extra):
     # against the lock-step engine
     reference = run_lockstep(scenario, design, t_final=t_final, keep_trajectory=False).summary
     # each horizon is one at which the lock-step run reaches delta with a margin (tail
-    # max||zeta||/delta 0.80, 0.28, 0.70), so that an equal verdict says something (the
-    # noncollaborative N = 25 run needs 7 s for that, i.e. 70 s of wall time at R = 0.1; the
-    # collaborative one 2 s)
+    # max||zeta||/delta 0.80, 0.28, 0.70), so that an equal verdict says something
     assert reference["coherent"] and reference["max_zeta_tail"] < 0.85 * reference["delta"]
     assert summary["coherent"] == reference["coherent"]
     change = _relative(summary["rho_final"], reference["rho_final"])
