@@ -23,6 +23,9 @@ def add_parser(verbs) -> None:
                              "workers")
     parser.add_argument("--no-figures", action="store_true", help="write results.csv only")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--recompute-stale", action="store_true",
+                        help="run again the stored cells that other code computed (default: "
+                             "reuse them, with a warning)")
     parser.set_defaults(run=run)
 
 
@@ -57,8 +60,13 @@ def run(args) -> int:
           file=sys.stderr, flush=True)
     with StopFlag() as stop:
         outcome = run_sweep(spec, workers=args.workers, dask=args.dask, progress=progress,
-                            stop=stop, figures=not args.no_figures)
+                            stop=stop, figures=not args.no_figures,
+                            recompute_stale=args.recompute_stale)
     progress.close("interrupted" if outcome.interrupted else None)
+    if outcome.stale:
+        print(f"deltasync sweep: warning: {outcome.stale} reused cells were computed by other "
+              f"code than this deltasync_ros (--recompute-stale runs them again)",
+              file=sys.stderr, flush=True)
     ok = sum(1 for row in outcome.rows if row["status"] == "ok")
     coherent = sum(1 for row in outcome.rows if row["summary"].get("coherent") is True)
     print(f"sweep {spec.name}: {len(outcome.rows)}/{len(spec.cells)} cells in "

@@ -23,6 +23,26 @@ from deltasync_ros.files import atomic_path, clean_json
 STORE = "cells.jsonl"
 RESULTS = "results.csv"
 LOCK = ".sweep.lock"
+
+
+@functools.lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """SHA-256 (20 hex digits) of the installed package's Python sources: the code that computed
+    a cell. Stored in each cell's record, so that a resumed sweep can tell results of other code
+    (the cell key leaves the code out on purpose: results stay shared across versions)."""
+    import hashlib
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    digest = hashlib.sha256()
+    for folder, dirs, files in os.walk(root):
+        dirs[:] = sorted(d for d in dirs if d != "__pycache__")
+        for name in sorted(files):
+            if name.endswith(".py"):
+                path = os.path.join(folder, name)
+                digest.update(os.path.relpath(path, root).encode() + b"\0")
+                with open(path, "rb") as handle:
+                    digest.update(handle.read() + b"\0")
+    return digest.hexdigest()[:20]
 STATUSES = ("ok", "failed", "error")  # error: not the run's failure but ours; rerun on resume
 FIXED_COLUMNS = ("cell", "status", "failure")
 DERIVED_COLUMNS = ("zeta_tail_over_delta", "czeta_tail_over_delta", "rho_final_max",
@@ -81,10 +101,11 @@ def run_cell(text: str, base_dir: str, engine: str) -> dict:
         if isinstance(failure, KeyboardInterrupt):
             raise failure
         return {"status": status, "failure": None if failure is None else one_line(failure, 300),
-                "summary": clean_json(result.summary), "wall_s": time.perf_counter() - start}
+                "summary": clean_json(result.summary), "wall_s": time.perf_counter() - start,
+                "code": code_fingerprint()}
     except (RunFailed, InputError) as exc:
         return {"status": "failed", "failure": one_line(exc, 300), "summary": None,
-                "wall_s": time.perf_counter() - start}
+                "wall_s": time.perf_counter() - start, "code": code_fingerprint()}
     except KeyboardInterrupt:
         raise
     except Exception as exc:  # a bug: a row that says so; resume runs the cell again
@@ -251,6 +272,7 @@ class Outcome:
 
     def __init__(self):
         self.ran = self.reused = self.failed = self.errors = 0
+        self.stale = 0  # reused cells whose record names other code (or none: older stores)
         self.rows = []
         self.interrupted = False
         self.wall_s = 0.0
@@ -335,10 +357,12 @@ def _executor(workers: int, dask: str | None):
 
 
 def run_sweep(spec, *, workers: int | None = None, dask: str | None = None, progress=None,
-              stop=None, figures: bool = True) -> Outcome:
+              stop=None, figures: bool = True, recompute_stale: bool = False) -> Outcome:
     """Run every cell of ``spec`` not yet in OUT/cells.jsonl, then write results.csv and the
     figures. ``stop`` (an Event-like) ends it early: running cells are dropped, finished
-    ones stay (a rerun resumes)."""
+    ones stay (a rerun resumes). A stored cell computed by other code (its record's ``code``
+    is not ``code_fingerprint()``) is reused and counted in ``Outcome.stale``, or run again
+    with ``recompute_stale``; its new record then supersedes the old line."""
     os.makedirs(spec.out, exist_ok=True)
     store = Store(spec.out)
     outcome = Outcome()
@@ -347,9 +371,13 @@ def run_sweep(spec, *, workers: int | None = None, dask: str | None = None, prog
         errors = {}  # this run's internal errors: in the table, not in the store
         todo = []
         seen = set()
+        here = code_fingerprint()
         for cell in spec.cells:
-            if cell.key in store.records:
+            record = store.records.get(cell.key)
+            stale = record is not None and record.get("code") != here
+            if record is not None and not (stale and recompute_stale):
                 outcome.reused += 1
+                outcome.stale += stale
             elif cell.key not in seen:  # two axis values can resolve to one scenario
                 seen.add(cell.key)
                 todo.append(cell)

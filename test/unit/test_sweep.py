@@ -14,7 +14,7 @@ import pytest
 
 from deltasync_ros.cli.main import main
 from deltasync_ros.sweep import load_spec, run_sweep
-from deltasync_ros.sweep.runner import RESULTS, STORE, Store
+from deltasync_ros.sweep.runner import RESULTS, STORE, Store, code_fingerprint
 
 TIMING = ("wall_s", "steps_per_s")
 
@@ -114,6 +114,33 @@ def test_resume_does_no_work_and_gives_the_same_csv(tmp_path, paper):
         assert {k: v for k, v in new.items() if k not in TIMING} == \
             {k: v for k, v in old.items() if k not in TIMING}
     assert len(store.read_bytes().split(b"\n")) == 5  # 4 records and the final newline
+
+
+def test_cells_of_other_code_are_reused_with_a_warning_or_recomputed(tmp_path, paper):
+    out = tmp_path / "out"
+    path = _spec(tmp_path, paper, GRID.format(out=out))
+    code, _, _ = _cli("sweep", path, "--workers", "1", "--quiet", "--no-figures")
+    assert code == 0
+    store = out / STORE
+    records = [json.loads(line) for line in store.read_text().splitlines()]
+    assert {r["code"] for r in records} == {code_fingerprint()}
+    assert len(code_fingerprint()) == 20
+    # two cells as an older deltasync_ros left them: another fingerprint, and none at all
+    records[0]["code"] = "0" * 20
+    del records[2]["code"]
+    store.write_text("".join(json.dumps(r) + "\n" for r in records))
+    code, stdout, stderr = _cli("sweep", path, "--workers", "1", "--quiet", "--no-figures")
+    assert code == 0 and "0 run now, 4 reused" in stdout
+    assert "warning: 2 reused cells were computed by other code" in stderr
+    code, stdout, stderr = _cli("sweep", path, "--workers", "1", "--quiet", "--no-figures",
+                                "--recompute-stale")
+    assert code == 0 and "2 run now, 2 reused" in stdout and "warning" not in stderr
+    reader = Store(str(out))
+    latest = reader.records  # the new lines supersede the stale ones
+    reader.close()
+    assert len(latest) == 4 and {r["code"] for r in latest.values()} == {code_fingerprint()}
+    code, stdout, stderr = _cli("sweep", path, "--workers", "1", "--quiet", "--no-figures")
+    assert "0 run now, 4 reused" in stdout and "warning" not in stderr
 
 
 def test_a_diverging_cell_is_a_row_with_its_failure(tmp_path, paper):
