@@ -262,7 +262,8 @@ class _KernelBase:
     def divergence(self, state: AgentState, bound: float):
         """(agent index, detail) of the first agent whose state is non-finite or > bound."""
         Z = state.Z
-        if np.all(np.isfinite(Z)) and np.max(np.abs(Z)) <= bound:
+        largest = np.max(np.abs(Z))  # nan when any entry is
+        if largest <= bound and largest < np.inf:
             return None
         wrong = ~np.all(np.isfinite(Z), axis=0) | np.any(np.abs(Z) > bound, axis=0)
         i = int(np.flatnonzero(wrong)[0])
@@ -337,18 +338,21 @@ class NoncollaborativeKernel(_KernelBase):
         rows, W, AB, d = self.rows, self.W, self.AB, self.d
 
         def signals(Z, tau=0.0):
-            V = np.concatenate([degree * Z[:n], Z[n : n + n1]])
-            L = W(V) - _held(held, slope, tau)
+            # V = [xs; xi_hat_1] passed as its rows (LinearMap reads V[j]: no concatenation)
+            L = W([*(degree * Z[:n]), *Z[n : n + n1]])
+            L -= _held(held, slope, tau)
             level = colsum(L[rows["xi_hat"]] * L[rows["Pxi"]])  # xi_hat^T P xi_hat
             return L, level
 
         def rates(Z, w, sig):
             L, level = sig
             g = L[rows["g"]]  # B~^T P xi_hat
-            rho_dot = np.where(level >= d, colsum(g * g), 0.0)  # (protocol): rho_i'
+            dZ = np.empty(Z.shape)
             u = -Z[n + n1] * g  # u_i = -rho_i B~^T P xi_hat_i
-            x_dot = AB(np.concatenate([Z[:n], u, w]))  # A x + B u + E w
-            return np.concatenate([x_dot, L[rows["xi1_dot"]], rho_dot[None]])
+            AB([*Z[:n], *u, *w], out=dZ[:n])  # x_i' = A x + B u + E w
+            dZ[n : n + n1] = L[rows["xi1_dot"]]
+            dZ[n + n1] = np.where(level >= d, colsum(g * g), 0.0)  # (protocol): rho_i'
+            return dZ
 
         return _Field(signals, rates)
 

@@ -13,22 +13,55 @@ import numpy as np
 class LinearMap:
     """y = M v for component-major batches v of shape (c, k), summed in a fixed column order.
 
-    Columns of M that are exactly zero are skipped (adding 0 * v_j changes no bit but the sign
-    of a zero); each kept column is stored as an (r, 1) array, so one product is two ufuncs.
+    Row r of y is the sum of M[r, j] v_j over the nonzero entries of row r, in increasing j,
+    each term one elementwise product (none for an entry 1.0, whose product is v_j itself, or
+    -1.0, added as a subtraction) and one addition, and a row equal to an earlier one is copied
+    from it: the same operations for 1 and 1000 agents, so the same bits. Skipping the
+    zero entries (adding 0 * v_j changes no bit but the sign of an exact zero, or a 0 * inf)
+    keeps the sums as they were with every column of M, and halves the work of the sparse
+    maps of the protocols.
     """
 
     def __init__(self, M: np.ndarray):
         M = np.asarray(M, dtype=np.float64)
         self.shape = M.shape
         self.columns = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
+        self.rows = []  # per row: ("copy", an earlier identical row) or its nonzero entries
+        for r in range(M.shape[0]):
+            entries = [(j, float(M[r, j])) for j in range(M.shape[1]) if M[r, j] != 0.0]
+            same = [s for s in range(r) if entries and self.rows[s] == entries]
+            self.rows.append(entries if not same else ("copy", same[0]))
 
-    def __call__(self, v: np.ndarray) -> np.ndarray:
-        if not self.columns:
-            return np.zeros((self.shape[0], v.shape[1]))
-        j, col = self.columns[0]
-        out = col * v[j]  # a fresh array, so accumulating in place is safe (same rounding)
-        for j, col in self.columns[1:]:
-            out += col * v[j]
+    def __call__(self, v, out: np.ndarray | None = None) -> np.ndarray:
+        """M v. ``v`` is a (c, k) array or any sequence of c rows of shape (k,) (so that a
+        caller can pass the rows of several arrays without concatenating them); ``out``, an
+        (r, k) array to write into (rows of the same trailing shape: any batch shape works)."""
+        shape = np.shape(v[0])  # (k,), or whatever trailing shape the batch has
+        if out is None:
+            out = np.empty((self.shape[0],) + shape)
+        term = None
+        for r, entries in enumerate(self.rows):
+            row = out[r]
+            if not entries:
+                row[...] = 0.0
+                continue
+            if entries[0] == "copy":  # the same entries as an earlier row: the same bits
+                row[...] = out[entries[1]]
+                continue
+            j, c = entries[0]
+            if c == 1.0:
+                row[...] = v[j]
+            else:
+                np.multiply(v[j], c, out=row)
+            for j, c in entries[1:]:
+                if c == 1.0:
+                    row += v[j]
+                elif c == -1.0:  # a + (-1) v is a - v, bit for bit
+                    row -= v[j]
+                else:
+                    if term is None:
+                        term = np.empty(shape)
+                    row += np.multiply(v[j], c, out=term)
         return out
 
 

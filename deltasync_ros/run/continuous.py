@@ -137,8 +137,9 @@ class _DenseMap:
         for j, column in linear_map.columns:
             self.M[:, j] = column[:, 0]
 
-    def __call__(self, v):
-        return self.M @ v
+    def __call__(self, v, out=None):
+        # v: an array or a sequence of rows, as LinearMap takes it
+        return np.matmul(self.M, v if isinstance(v, np.ndarray) else np.array(v), out=out)
 
 
 def blas_kernel(kernel):

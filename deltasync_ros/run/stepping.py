@@ -211,9 +211,9 @@ class StepClock:
             allowed = np.where(self.adapting(telemetry),
                                self.tolerance * np.maximum(scale, self.delta),
                                max(self.tolerance, ZETA_TOLERANCE) * self.delta)
-            with np.errstate(divide="ignore"):
-                room = np.where(rate > 0, allowed / rate, np.inf)
-            accuracy = float(np.min(room))
+            # allowed / rate where the sum moves, inf where it does not (no warning, no copy)
+            room = np.divide(allowed, rate, out=np.full(rate.shape, np.inf), where=rate > 0)
+            accuracy = float(room.min())
             stability = STABILITY_THETA / self.radius(telemetry)
             self.bounds[target] = (accuracy, stability)
         self._previous = ({name: np.array(v, float) for name, v in sums.items()}, self.dt(k)

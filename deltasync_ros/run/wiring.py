@@ -8,11 +8,12 @@ exactly what every agent node does with its own row.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
 from deltasync_ros.graphs import in_neighbour_rows
-from deltasync_ros.kernel import in_degree, neighbour_slots, weighted_sum
+from deltasync_ros.kernel import in_degree, neighbour_slots
 
 
 @dataclass(frozen=True, eq=False)
@@ -42,8 +43,33 @@ class Wiring:
                            slots=max([len(r) for r in self.rows] + [1]), timed=timed)
 
     def sums(self, values: dict) -> dict:
-        """sum_j a_ij v_j for every exchanged signal (y, and x_hat when collaborative)."""
-        return {
-            name: weighted_sum(self.weights, v[self.index], self.mask)
-            for name, v in values.items()
-        }
+        """sum_j a_ij v_j for every exchanged signal (y, and x_hat when collaborative).
+
+        The same operations as ``weighted_sum(weights, v[index], mask)`` (what every agent
+        node does with its own row), in the same order, so the same bits: slot by slot,
+        acc + a_is v_j(i,s), kept where the slot is real. A slot that is real for every agent
+        needs no selection, and each slot gathers only its own column of neighbours.
+        """
+        slots = self._slots
+        out = {}
+        for name, v in values.items():
+            acc = np.zeros((v.shape[0], v.shape[1]))
+            for index, weight, mask in slots:
+                term = v[index]
+                term *= weight  # a_is v_j, then acc + a_is v_j (both operations commute)
+                term += acc
+                acc = term if mask is None else np.where(mask, term, acc)
+            out[name] = acc
+        return out
+
+    @cached_property
+    def _slots(self) -> list:
+        """Per neighbour slot: (0-based neighbour of every agent, a_is as (N, 1), the slot's
+        mask as (N, 1), or None where every agent has that slot)."""
+        out = []
+        for s in range(self.index.shape[1]):
+            mask = self.mask[:, s : s + 1]
+            out.append((np.ascontiguousarray(self.index[:, s]),
+                        np.ascontiguousarray(self.weights[:, s : s + 1]),
+                        None if mask.all() else np.ascontiguousarray(mask)))
+        return out
