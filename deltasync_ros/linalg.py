@@ -7,19 +7,29 @@ and 121 agents (BLAS ``@`` may reorder sums by operand size). Hot-path arrays ar
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
-class LinearMap:
-    """y = M v for component-major batches v of shape (c, k), summed in a fixed column order.
+# A numpy call costs about as much as this many elementwise operations (a speed heuristic
+# only: which way a LinearMap sums changes no bit, see LinearMap)
+CALL_COST_ELEMENTS = 300
 
-    Row r of y is the sum of M[r, j] v_j over the nonzero entries of row r, in increasing j,
-    each term one elementwise product (none for an entry 1.0, whose product is v_j itself, or
-    -1.0, added as a subtraction) and one addition, and a row equal to an earlier one is copied
-    from it: the same operations for 1 and 1000 agents, so the same bits. Skipping the
-    zero entries (adding 0 * v_j changes no bit but the sign of an exact zero, or a 0 * inf)
-    keeps the sums as they were with every column of M, and halves the work of the sparse
-    maps of the protocols.
+
+class LinearMap:
+    """y = M v for component-major batches v of shape (c, k), summed in a fixed order.
+
+    Row r of y is the sum of M[r, j] v_j over the nonzero entries of row r, in increasing j
+    (adding 0 * v_j changes no bit of a finite sum but the sign of an exact zero), and every
+    zero of the result is +0 (y + 0.0). Two ways compute exactly that, chosen by the batch size
+    for speed: column by column over whole (r, k) arrays (few numpy calls: small batches, one
+    agent node), or row by row over the nonzero entries only (an entry 1.0 is no product, -1.0
+    a subtraction, and a row equal to an earlier one is copied from it: least arithmetic, for
+    large batches). A partial sum that differs between the two only by the sign of a zero gives
+    the same sum once a nonzero term is added, so for finite inputs both give the same bits:
+    the same for 1 and 1000 agents. (A non-finite input, a diverged state, may leave a NaN
+    where 0 * inf was skipped.)
     """
 
     def __init__(self, M: np.ndarray):
@@ -27,16 +37,28 @@ class LinearMap:
         self.shape = M.shape
         self.columns = [(j, M[:, j : j + 1].copy()) for j in range(M.shape[1]) if np.any(M[:, j])]
         self.rows = []  # per row: ("copy", an earlier identical row) or its nonzero entries
+        row_calls = 1  # numpy calls of the row way (the last: y + 0.0), each over k elements
         for r in range(M.shape[0]):
             entries = [(j, float(M[r, j])) for j in range(M.shape[1]) if M[r, j] != 0.0]
             same = [s for s in range(r) if entries and self.rows[s] == entries]
             self.rows.append(entries if not same else ("copy", same[0]))
+            row_calls += 1 if same or not entries else 1 + sum(
+                1 if c in (1.0, -1.0) else 2 for _, c in entries[1:])
+        # the batch size from which the row way is the cheaper: the column way makes
+        # 2 columns numpy calls over r k elements each
+        rows = M.shape[0]
+        col_calls = 2 * max(len(self.columns), 1)
+        saved = col_calls * rows - (row_calls - 1 + rows)  # elements per agent
+        self.row_batch = (math.inf if saved <= 0 else
+                          max(row_calls - col_calls, 0) * CALL_COST_ELEMENTS / saved)
 
     def __call__(self, v, out: np.ndarray | None = None) -> np.ndarray:
         """M v. ``v`` is a (c, k) array or any sequence of c rows of shape (k,) (so that a
         caller can pass the rows of several arrays without concatenating them); ``out``, an
         (r, k) array to write into (rows of the same trailing shape: any batch shape works)."""
         shape = np.shape(v[0])  # (k,), or whatever trailing shape the batch has
+        if math.prod(shape) < self.row_batch:
+            return self._by_columns(v, shape, out)
         if out is None:
             out = np.empty((self.shape[0],) + shape)
         term = None
@@ -62,6 +84,20 @@ class LinearMap:
                     if term is None:
                         term = np.empty(shape)
                     row += np.multiply(v[j], c, out=term)
+        out += 0.0  # -0 to +0, nothing else
+        return out
+
+    def _by_columns(self, v, shape, out):
+        if not self.columns:
+            if out is None:
+                return np.zeros((self.shape[0],) + shape)
+            out[...] = 0.0
+            return out
+        j, col = self.columns[0]
+        out = np.multiply(col, v[j], out=out)  # a fresh array (or the caller's)
+        for j, col in self.columns[1:]:
+            out += col * v[j]
+        out += 0.0  # -0 to +0, nothing else
         return out
 
 

@@ -252,3 +252,70 @@ def test_first_hold_extrapolates_the_neighbour_terms_linearly():
         first.step(state, degree, sums, np.zeros((4, 3, design.model.q)), 0.01, 1)
     with pytest.raises(ValueError, match="hold: expected one of zero, first"):
         make_kernel(design, hold="second")
+
+
+def test_linear_map_sums_the_same_bits_by_rows_and_by_columns():
+    """Both ways of LinearMap (whole columns for small batches, nonzero entries row by row for
+    large ones) give the same bits, zeros of either sign and entries of +-1 included."""
+    from deltasync_ros.linalg import LinearMap
+
+    rng = np.random.default_rng(7)
+    M = rng.standard_normal((9, 6))
+    M[rng.random(M.shape) < 0.4] = 0.0
+    M[0] = [1.0, 0.0, -1.0, 0.0, 1.0, 0.0]
+    M[3] = M[1]  # a duplicate row is copied
+    M[5] = 0.0  # an empty row
+    M[:, 4] = 0.0  # a zero column
+    M[6, :] = [-1.0, 2.0, 0.0, 1.0, 0.0, -0.5]
+    M[7, :] = [0.0, 0.0, 1.0, 0.0, 0.0, 0.0]  # by rows v_2 itself; by columns 0 v_0 + ... + v_2
+    v = rng.standard_normal((6, 700))
+    v[:, :40] = 0.0
+    v[::2, 20:60] = -0.0  # exact zeros of both signs: sums that are exactly zero
+    v[1, 100:110] = -v[2, 100:110]
+    linear = LinearMap(M)
+    assert 0 < linear.row_batch < 700
+    by_rows = linear(v)
+    by_columns = linear._by_columns(v, v.shape[1:], None)
+    assert by_rows.tobytes() == by_columns.tobytes()
+    assert not np.any(np.signbit(by_rows) & (by_rows == 0.0))  # zeros are +0
+    assert np.allclose(by_rows, M @ v, rtol=1e-12, atol=1e-12)
+    # a sequence of rows and a caller's array give the same bits too
+    out = np.empty_like(by_rows)
+    assert linear(list(v), out=out) is out and out.tobytes() == by_rows.tobytes()
+    # and one agent at a time (columns) equals the batch (rows)
+    alone = np.concatenate([linear(v[:, i : i + 1]) for i in range(v.shape[1])], axis=1)
+    assert alone.tobytes() == by_rows.tobytes()
+
+
+def test_a_batch_above_the_row_way_equals_each_agent_alone():
+    """N = 200: the engine's maps sum by rows, every agent alone by columns; same bits."""
+    import dataclasses
+    from types import MappingProxyType
+
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    n = 200
+    graph = {"kind": "circulant", "n": n, "offsets": [1, 2], "directed": True}
+    scenario = dataclasses.replace(scenario, graph=MappingProxyType(graph), n_agents=n,
+                                   simulation=dataclasses.replace(scenario.simulation, x0=None))
+    kernel = make_kernel(design)
+    assert 1 < kernel.W.row_batch < n  # the batch takes the row way, one agent does not
+    wiring = Wiring.from_graph(scenario.build_graph())
+    disturbance = scenario.build_disturbance()
+    dt, substeps = 0.01, 1
+    batch = kernel.initial_state(scenario.initial_states())
+    singles = [kernel.initial_state(scenario.initial_states()[i : i + 1]) for i in range(n)]
+    for k in range(3):
+        times = step_times(k, dt, substeps)
+        w_nodes = np.stack([disturbance.sample_all(t) for t in times], axis=1)
+        outputs = [kernel.outputs(s) for s in singles]
+        new = []
+        for i, single in enumerate(singles):
+            row = wiring.rows[i]
+            weights = np.array([[a for _, a in row]])
+            sums = {"y": _own_row_sums(kernel, row, outputs, "y")}
+            new.append(kernel.step(single, in_degree(weights), sums, w_nodes[i : i + 1], dt,
+                                   substeps))
+        singles = new
+        batch = _step_all(kernel, wiring, batch, w_nodes, dt, substeps)
+        stacked = np.concatenate([s.Z for s in singles], axis=1)
+        assert stacked.tobytes() == batch.Z.tobytes(), f"step {k}"
