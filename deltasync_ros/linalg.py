@@ -11,7 +11,6 @@ import math
 
 import numpy as np
 
-
 # A numpy call costs about as much as this many elementwise operations (a speed heuristic
 # only: which way a LinearMap sums changes no bit, see LinearMap)
 CALL_COST_ELEMENTS = 300
@@ -56,7 +55,7 @@ class LinearMap:
         """M v. ``v`` is a (c, k) array or any sequence of c rows of shape (k,) (so that a
         caller can pass the rows of several arrays without concatenating them); ``out``, an
         (r, k) array to write into (rows of the same trailing shape: any batch shape works)."""
-        shape = np.shape(v[0])  # (k,), or whatever trailing shape the batch has
+        shape = v[0].shape  # (k,), or whatever trailing shape the batch has
         if math.prod(shape) < self.row_batch:
             return self._by_columns(v, shape, out)
         if out is None:

@@ -49,7 +49,8 @@ def test_a_cpu_limited_row_is_partial_and_more_time_replaces_it(tmp_path, capsys
     at_rate, at_floor, traced = scale.estimates(row)
     assert traced and row["cpu_s"] < at_rate <= at_floor
     table = open(os.path.join(out, "table.md"), encoding="utf-8").read()
-    assert "Stopped at the CPU limit" in table and "| noncollaborative | vicsek | 5 |" in table
+    assert "Stopped before the horizon" in table and "| noncollaborative | vicsek | 5 |" in table
+    assert row["stopped_by"] == "cpu_limit"
     assert not os.path.exists(os.path.join(out, "scale.png"))  # the figure has final rows only
     # the same limit again: done; a larger one: rerun, and the later row wins
     assert scale.main(["--out", out, "--t-final", "5", "--cpu-limit", "0.3"] + CASE) == 0
@@ -64,3 +65,26 @@ def test_a_bad_cpu_limit_is_refused(tmp_path):
     with pytest.raises(SystemExit) as exc:
         scale.main(["--out", str(tmp_path), "--cpu-limit", "0"] + CASE)
     assert exc.value.code == 2
+
+
+def test_a_signal_ends_the_row_as_partial_and_no_further_row_runs(tmp_path, capsys):
+    """SIGTERM during a row: it ends at a step boundary, is recorded (stopped_by), and the
+    next case (collaborative) is not started; a rerun without a limit runs the row again."""
+    import signal
+    import threading
+
+    out = str(tmp_path)
+    before = signal.getsignal(signal.SIGTERM)
+    timer = threading.Timer(1.5, os.kill, (os.getpid(), signal.SIGTERM))
+    timer.start()
+    try:
+        assert scale.main(["--out", out, "--t-final", "30", "--graph", "vicsek", "--n", "5",
+                           "--quiet"]) == 0
+    finally:
+        timer.cancel()
+    (row,) = rows_of(out)
+    assert row["partial"] and row["stopped_by"] == "SIGTERM" and row["cpu_limit_s"] is None
+    assert 0 < row["t_reached"] < 30 and row["protocol"] == "noncollaborative"
+    assert "stopped by SIGTERM" in capsys.readouterr().out
+    assert signal.getsignal(signal.SIGTERM) == before  # the handler is restored
+    assert not scale.is_done(row, None)
