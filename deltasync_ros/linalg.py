@@ -54,7 +54,8 @@ class LinearMap:
     def __call__(self, v, out: np.ndarray | None = None) -> np.ndarray:
         """M v. ``v`` is a (c, k) array or any sequence of c rows of shape (k,) (so that a
         caller can pass the rows of several arrays without concatenating them); ``out``, an
-        (r, k) array to write into (rows of the same trailing shape: any batch shape works)."""
+        (r, k) array to write into. Rows of any one trailing shape of one or more axes work in
+        both ways, e.g. (k1, k2) with y of shape (r, k1, k2)."""
         shape = v[0].shape  # (k,), or whatever trailing shape the batch has
         if math.prod(shape) < self.row_batch:
             return self._by_columns(v, shape, out)
@@ -92,9 +93,13 @@ class LinearMap:
                 return np.zeros((self.shape[0],) + shape)
             out[...] = 0.0
             return out
-        j, col = self.columns[0]
+        # each column (r, 1) broadcast against rows of shape (k,); (r, 1, 1) against (k1, k2)
+        # (as (r, 1) it would pair r with k1: wrong, and silently so when r == k1)
+        columns = self.columns if len(shape) == 1 else [
+            (j, col.reshape((-1,) + (1,) * len(shape))) for j, col in self.columns]
+        j, col = columns[0]
         out = np.multiply(col, v[j], out=out)  # a fresh array (or the caller's)
-        for j, col in self.columns[1:]:
+        for j, col in columns[1:]:
             out += col * v[j]
         out += 0.0  # -0 to +0, nothing else
         return out

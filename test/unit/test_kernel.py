@@ -285,6 +285,12 @@ def test_linear_map_sums_the_same_bits_by_rows_and_by_columns():
     # and one agent at a time (columns) equals the batch (rows)
     alone = np.concatenate([linear(v[:, i : i + 1]) for i in range(v.shape[1])], axis=1)
     assert alone.tobytes() == by_rows.tobytes()
+    # rows of a 2-D trailing shape, (k1, k2) with k1 == r == 9 (where a column (r, 1) would
+    # broadcast against k1 without an error): both ways give M v slice by slice
+    cube = v[:, :630].reshape(6, 9, 70)
+    for y in (linear(cube), linear._by_columns(cube, cube.shape[1:], None)):
+        assert y.shape == (9, 9, 70)
+        assert y.tobytes() == by_rows[:, :630].reshape(9, 9, 70).tobytes()
 
 
 def test_a_batch_above_the_row_way_equals_each_agent_alone():
