@@ -168,6 +168,79 @@ def smallest_eta(A: np.ndarray) -> float:
     return max(0.0, -2.0 * float(np.min(np.linalg.eigvals(A).real)))
 
 
+# A candidate rule that chooses eta from the loop the observer serves (``loop_eta``). It is
+# evaluated on the Theorem 2a bank and the paper's agents (README, "Theorem 2a on a random bank",
+# "The eta rule") and is NOT the design's default, which stays smallest_eta(A) + ETA_MARGIN.
+# The observer's slowest mode is placed this many times faster than the fastest mode of the
+# (are) loop at alpha0 (the low end of the usual 2-6x separation of observer and state feedback),
+LOOP_ETA_FACTOR = 2.0
+# with Q's eigenvalues kept this factor inside the guard [Q_EIG_MIN, Q_EIG_MAX].
+LOOP_ETA_Q_SAFETY = 1e3
+
+
+@dataclass(frozen=True)
+class LoopEta:
+    """The outcome of ``loop_eta``: eta, and what chose it."""
+
+    eta: float
+    target: float  # the eta the loop asks for (before the conditioning cap)
+    loop_speed: float  # max |lambda| of A_eps - alpha0 B B^T P_alpha0
+    limited_by: str  # "loop" (target reached), "conditioning" (capped) or "floor" (the rule's)
+    q_range: tuple  # (min, max) eigenvalue of Q at eta
+
+
+def loop_eta(A, B, C, epsilon: float, alpha0: float, factor: float = LOOP_ETA_FACTOR,
+             safety: float = LOOP_ETA_Q_SAFETY, iterations: int = 40) -> LoopEta:
+    """eta of (are0) chosen from the loop the observer serves, within Q's conditioning.
+
+    The observer of (protocol2.1) with rho_i times the in-degree equal to 1 is A - Q C^T C,
+    whose eigenvalues are -(lambda_i(A) + eta) (with X = Q^-1, (are0) reads
+    (A + eta/2 I)^T X + X (A + eta/2 I) = C^T C, so Q C^T C = A + eta I + Q A^T X): its
+    slowest mode is at -(eta + min Re lambda(A)). The loop it serves is the (are) feedback at
+    the starting gain, A_eps - alpha0 B B^T P_alpha0 (alpha0 = 1 when it is 0), whose fastest
+    mode has speed w = max |lambda|. Target: eta* = factor * w - min Re lambda(A), and never
+    below the design's rule smallest_eta(A) + ETA_MARGIN. When Q(eta*) has an eigenvalue
+    outside [Q_EIG_MIN * safety, Q_EIG_MAX / safety], or (are0) cannot be solved accurately
+    there, eta is the largest value between the rule's and eta* that keeps Q inside (bisection;
+    Q's largest eigenvalue grows with eta); if even the rule's eta is outside, the rule's eta.
+    """
+    A, B, C = (np.asarray(M, float) for M in (A, B, C))
+    floor = smallest_eta(A) + ETA_MARGIN
+    alpha = float(alpha0) if alpha0 > 0 else 1.0
+    solver = PAlphaSolver(A, B, C, epsilon)
+    loop = np.linalg.eigvals(solver.A_eps - alpha * B @ B.T @ solver.cold(alpha))
+    speed = float(np.max(np.abs(loop)))
+    target = max(floor, factor * speed - float(np.min(np.linalg.eigvals(A).real)))
+    low, high = Q_EIG_MIN * safety, Q_EIG_MAX / safety
+
+    def q_range(eta):
+        """Q's eigenvalue range at eta, or None when (are0) is refused or Q is out of range."""
+        try:
+            eigs = np.linalg.eigvalsh(are0_solution(A, C, eta))
+        except DesignError:
+            return None
+        return (float(eigs[0]), float(eigs[-1])) if low <= eigs[0] and eigs[-1] <= high else None
+
+    found = q_range(target)
+    if found is not None:
+        return LoopEta(target, target, speed, "loop", found)
+    found = q_range(floor)
+    if found is None:
+        eigs = np.linalg.eigvalsh(are0_solution(A, C, floor))
+        return LoopEta(floor, target, speed, "floor", (float(eigs[0]), float(eigs[-1])))
+    good, bad = floor, target
+    for _ in range(iterations):
+        middle = 0.5 * (good + bad)
+        inside = q_range(middle)
+        if inside is None:
+            bad = middle
+        else:
+            good, found = middle, inside
+        if bad - good <= 1e-3 * good:
+            break
+    return LoopEta(good, target, speed, "conditioning", found)
+
+
 def are0_solution(A: np.ndarray, C: np.ndarray, eta: float) -> np.ndarray:
     """Q > 0 of (are0), A Q + Q A^T - Q C^T C Q + eta Q = 0, via its Lyapunov form.
 

@@ -15,7 +15,7 @@ from systems import nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
 from deltasync_ros.design import synthesize
-from deltasync_ros.design.collaborative import smallest_eta
+from deltasync_ros.design.collaborative import loop_eta, smallest_eta, synthesize_collaborative
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import InputError
 from deltasync_ros.graphs.analysis import laplacian_matrix
@@ -33,16 +33,21 @@ ALPHA0 = 20.0  # alpha_i(0): the adaptation of alpha (rate <= 1) is slow on shor
 ENGINE = "continuous"  # the bench's default: the protocol of the theorem, without held samples
 ENGINES = ("lockstep", "continuous")  # the reference engine (held samples) or live sums
 STEPS = ("fixed", "adaptive")  # simulation.step of the lock-step engine
+ETA_RULES = ("margin", "loop")  # the design's rule (smallest + margin), or collaborative.loop_eta
 
 
 def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
                   dt: float = DT, d: float = D, alpha0: float = ALPHA0, step: str = "fixed",
-                  eta_margin: float | None = None):
+                  eta_margin: float | None = None, eta_rule: str = "margin"):
     """The scenario of bank agent ``seed``: chirp disturbance, x_i(0) ~ N(0, I) from ``seed``.
 
     ``step: adaptive`` makes dt the largest step dt_max (dt_min its default, dt_max / 512).
     ``eta_margin``: protocol.eta = smallest_eta(A~) + eta_margin for the agent as designed
-    (with its precompensator or without); None keeps the design's rule (margin ETA_MARGIN)."""
+    (with its precompensator or without); None keeps the design's rule (margin ETA_MARGIN).
+    ``eta_rule="loop"``: protocol.eta from ``collaborative.loop_eta`` (the candidate rule that
+    chooses eta from the loop it serves) for the agent as designed, at its eps and alpha0."""
+    if eta_rule not in ETA_RULES or (eta_rule == "loop" and eta_margin is not None):
+        raise ValueError(f"eta_rule/eta_margin: {eta_rule!r}/{eta_margin!r}")
     model = nonuniform_rank_system(seed)
     protocol = {"kind": "collaborative", "d": d, "alpha0": alpha0,
                 "precompensator": precompensator}
@@ -50,6 +55,11 @@ def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FI
         A = (model.A if precompensator == "none"
              else precomp.augment(model, *precomp.construct(model)).A)
         protocol["eta"] = smallest_eta(A) + eta_margin
+    if eta_rule == "loop":
+        design = synthesize_collaborative(model, d=d, alpha0=alpha0,
+                                          precompensator=precompensator)
+        A, B, C = design.model.A, design.model.B, design.model.C
+        protocol["eta"] = loop_eta(A, B, C, design.epsilon, alpha0).eta
     data = {
         "model": {key: getattr(model, key).tolist() for key in "ABCE"},
         "protocol": protocol,
@@ -86,7 +96,7 @@ def synthesis_residual(design) -> float:
 def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
                    dt: float = DT, d: float = D, alpha0: float = ALPHA0,
                    engine: str = ENGINE, step: str = "fixed",
-                   eta_margin: float | None = None) -> dict:
+                   eta_margin: float | None = None, eta_rule: str = "margin") -> dict:
     """Design and simulate bank agent ``seed``; a dict of what happened (never raises).
 
     ``engine``: "lockstep" (the reference engine: the neighbours' samples held over each step
@@ -94,14 +104,17 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
     with live sums, summarized on the same t_k grid; ``dt`` is then only that grid)."""
     if engine not in ENGINES or step not in STEPS:
         raise ValueError(f"engine/step: unknown {engine!r}/{step!r}")
-    start = time.perf_counter()
-    scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0, step, eta_margin)
-    record = {"seed": seed, "structure": structure_label(scenario.model),
+    start, cpu = time.perf_counter(), time.process_time()
+    record = {"seed": seed, "structure": structure_label(nonuniform_rank_system(seed)),
               "precompensator": precompensator, "t_final": t_final, "dt": dt, "d": d,
               "alpha0": alpha0, "engine": engine, "step": step}
     if eta_margin is not None:
         record["eta_margin"] = eta_margin
+    if eta_rule != "margin":
+        record["eta_rule"] = eta_rule
     try:
+        scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0, step, eta_margin,
+                                 eta_rule)
         design = synthesize(scenario.model, scenario.protocol)
     except InputError as exc:
         record.update(designed=False, error=str(exc), coherent=False,
@@ -126,6 +139,7 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
         gains_settled=summary["gains_settled"],
         gains_tail_change=summary["gains_tail_change"],
         wall_s=time.perf_counter() - start,
+        cpu_s=time.process_time() - cpu,  # this process's CPU: the cost on a loaded machine
     )
     return record
 

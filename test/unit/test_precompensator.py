@@ -19,7 +19,17 @@ from systems import assumption2_system, nonuniform_rank_system, wide_nonuniform_
 
 from deltasync_ros.design import precompensator as precomp
 from deltasync_ros.design import synthesize
-from deltasync_ros.design.collaborative import synthesize_collaborative
+from deltasync_ros.design.collaborative import (
+    ETA_MARGIN,
+    LOOP_ETA_FACTOR,
+    LOOP_ETA_Q_SAFETY,
+    Q_EIG_MAX,
+    Q_EIG_MIN,
+    are0_solution,
+    loop_eta,
+    smallest_eta,
+    synthesize_collaborative,
+)
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import AgentModel, analyze, system_structure
@@ -349,8 +359,87 @@ def test_the_bench_refuses_a_bad_agent_list_in_one_line():
     assert "--seeds: expected comma-separated integers, found '12,x'" in result.stderr
     for bad, message in ((["--frozen", "100"], "--frozen: only with --quasi-static"),
                          (["--quasi-static", "--frozen", "1"], "--frozen: expected a horizon"),
-                         (["--eta-margin", "nan"], "--eta-margin: expected a positive number")):
+                         (["--eta-margin", "nan"], "--eta-margin: expected a positive number"),
+                         (["--eta-margin", "3", "--eta-rule", "loop"],
+                          "--eta-margin: only with --eta-rule margin")):
         result = subprocess.run([sys.executable, script, *bad], capture_output=True, text=True,
                                 timeout=120)
         assert result.returncode == 2 and result.stdout == "", bad
         assert message in result.stderr and len(result.stderr.strip().splitlines()[-1]) > 0
+
+
+def _paper_agent():
+    """Example 2's agent (agent-g-noise-Example2), the collaborative paper scenarios'."""
+    A = np.array([[-1.0, 1, 0], [0, -2, 1], [0, 0, -3]])
+    B = np.ones((3, 1))
+    C = np.array([[1.0, 0, 1]])
+    return AgentModel.from_matrices(A, B, C, np.array([[1.0], [0], [1]]))
+
+
+@pytest.mark.parametrize("model, way, alpha0, limited_by", [
+    (nonuniform_rank_system(6), "auto", 20.0, "loop"),
+    (nonuniform_rank_system(0), "auto", 20.0, "conditioning"),
+    (nonuniform_rank_system(44), "auto", 20.0, "floor"),
+    (nonuniform_rank_system(24), "none", 20.0, "conditioning"),
+    (_paper_agent(), None, 1.0, "loop"),
+])
+def test_the_loop_eta_rule(model, way, alpha0, limited_by):
+    """collaborative.loop_eta, the candidate rule that is not the default (README, "The eta
+    rule"): the observer A - Q C^T C has the modes -(lambda_i(A) + eta); the rule puts its
+    slowest LOOP_ETA_FACTOR times as fast as the fastest mode of the (are) loop at alpha0, or
+    stops at the largest eta that keeps Q inside the guard's range shrunk by LOOP_ETA_Q_SAFETY,
+    and never goes below the design's rule."""
+    design = synthesize_collaborative(model, d=1.0, alpha0=alpha0, precompensator=way)
+    A, B, C = design.model.A, design.model.B, design.model.C
+    rule = loop_eta(A, B, C, design.epsilon, alpha0)
+    assert rule.limited_by == limited_by
+    floor = smallest_eta(A) + ETA_MARGIN
+    low, high = Q_EIG_MIN * LOOP_ETA_Q_SAFETY, Q_EIG_MAX / LOOP_ETA_Q_SAFETY
+
+    def eigs_of_q(eta):
+        return np.linalg.eigvalsh(are0_solution(A, C, eta))
+
+    # the identity the rule rests on (the observer's modes are clustered like A's, so computed
+    # eigenvalues of A - Q C^T C carry errors of order eps^(1/k) times ||Q C^T C||)
+    Q = are0_solution(A, C, rule.eta)
+    slowest = rule.eta + float(np.min(np.linalg.eigvals(A).real))
+    observer = np.linalg.eigvals(A - Q @ C.T @ C)
+    assert float(np.min(-observer.real)) == pytest.approx(slowest, rel=1e-3)
+    loop = np.linalg.eigvals(A + design.epsilon * np.eye(A.shape[0])
+                             - alpha0 * B @ B.T @ design.p_alpha_solver().cold(alpha0))
+    assert rule.loop_speed == pytest.approx(np.max(np.abs(loop)))
+    if limited_by == "floor":  # even the design's rule is outside the safe range: kept as is
+        eigs = eigs_of_q(floor)
+        assert rule.eta == floor and not low <= eigs[0] <= eigs[-1] <= high
+        return
+    eigs = eigs_of_q(rule.eta)
+    assert low <= eigs[0] and eigs[-1] <= high and rule.eta >= floor
+    if limited_by == "loop":
+        assert slowest >= LOOP_ETA_FACTOR * rule.loop_speed * (1 - 1e-9)
+        assert rule.eta == rule.target
+    else:  # the largest eta below the target that keeps Q inside (to the bisection's 0.2 %)
+        assert rule.eta < rule.target and slowest < LOOP_ETA_FACTOR * rule.loop_speed
+        assert eigs_of_q(rule.eta * 1.002)[-1] > high
+
+
+def test_the_bench_prints_the_pass_count(tmp_path):
+    """scripts/bench_precompensator on one short agent (32: m = 2, orders (1, 2), A stable; the
+    continuous engine, 3 s): its line, its --out record, and the pass count they give."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    script = os.path.join(os.path.dirname(__file__), "..", "..", "scripts",
+                          "bench_precompensator")
+    out = tmp_path / "records.jsonl"
+    result = subprocess.run([sys.executable, script, "--seeds", "32", "--out", str(out)],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    (record,) = [json.loads(line) for line in out.read_text().splitlines()]
+    assert record["designed"] and record["coherent"], record
+    assert record["max_zeta_tail"] <= record["delta"], record
+    lines = result.stdout.splitlines()
+    assert any(line.startswith("  agent  32") and "delta reached" in line for line in lines)
+    assert any(line.startswith("precompensator auto: 1 agents, designed 1, delta reached 1/1")
+               for line in lines), result.stdout
