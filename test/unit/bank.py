@@ -15,7 +15,12 @@ from systems import nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
 from deltasync_ros.design import synthesize
-from deltasync_ros.design.collaborative import loop_eta, smallest_eta, synthesize_collaborative
+from deltasync_ros.design.collaborative import (
+    LOOP_ETA_FACTOR,
+    loop_eta,
+    smallest_eta,
+    synthesize_collaborative,
+)
 from deltasync_ros.design.riccati import PAlphaSolver
 from deltasync_ros.errors import InputError
 from deltasync_ros.graphs.analysis import laplacian_matrix
@@ -38,14 +43,16 @@ ETA_RULES = ("margin", "loop")  # the design's rule (smallest + margin), or coll
 
 def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
                   dt: float = DT, d: float = D, alpha0: float = ALPHA0, step: str = "fixed",
-                  eta_margin: float | None = None, eta_rule: str = "margin"):
+                  eta_margin: float | None = None, eta_rule: str = "margin",
+                  eta_factor: float = LOOP_ETA_FACTOR):
     """The scenario of bank agent ``seed``: chirp disturbance, x_i(0) ~ N(0, I) from ``seed``.
 
     ``step: adaptive`` makes dt the largest step dt_max (dt_min its default, dt_max / 512).
     ``eta_margin``: protocol.eta = smallest_eta(A~) + eta_margin for the agent as designed
     (with its precompensator or without); None keeps the design's rule (margin ETA_MARGIN).
     ``eta_rule="loop"``: protocol.eta from ``collaborative.loop_eta`` (the candidate rule that
-    chooses eta from the loop it serves) for the agent as designed, at its eps and alpha0."""
+    chooses eta from the loop it serves) for the agent as designed, at its eps and alpha0, with
+    the observer ``eta_factor`` times as fast as the loop."""
     if eta_rule not in ETA_RULES or (eta_rule == "loop" and eta_margin is not None):
         raise ValueError(f"eta_rule/eta_margin: {eta_rule!r}/{eta_margin!r}")
     model = nonuniform_rank_system(seed)
@@ -59,7 +66,7 @@ def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FI
         design = synthesize_collaborative(model, d=d, alpha0=alpha0,
                                           precompensator=precompensator)
         A, B, C = design.model.A, design.model.B, design.model.C
-        protocol["eta"] = loop_eta(A, B, C, design.epsilon, alpha0).eta
+        protocol["eta"] = loop_eta(A, B, C, design.epsilon, alpha0, factor=eta_factor).eta
     data = {
         "model": {key: getattr(model, key).tolist() for key in "ABCE"},
         "protocol": protocol,
@@ -96,7 +103,8 @@ def synthesis_residual(design) -> float:
 def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
                    dt: float = DT, d: float = D, alpha0: float = ALPHA0,
                    engine: str = ENGINE, step: str = "fixed",
-                   eta_margin: float | None = None, eta_rule: str = "margin") -> dict:
+                   eta_margin: float | None = None, eta_rule: str = "margin",
+                   eta_factor: float = LOOP_ETA_FACTOR) -> dict:
     """Design and simulate bank agent ``seed``; a dict of what happened (never raises).
 
     ``engine``: "lockstep" (the reference engine: the neighbours' samples held over each step
@@ -111,10 +119,10 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
     if eta_margin is not None:
         record["eta_margin"] = eta_margin
     if eta_rule != "margin":
-        record["eta_rule"] = eta_rule
+        record.update(eta_rule=eta_rule, eta_factor=eta_factor)
     try:
         scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0, step, eta_margin,
-                                 eta_rule)
+                                 eta_rule, eta_factor)
         design = synthesize(scenario.model, scenario.protocol)
     except InputError as exc:
         record.update(designed=False, error=str(exc), coherent=False,
