@@ -190,19 +190,24 @@ class LoopEta:
 
 
 def loop_eta(A, B, C, epsilon: float, alpha0: float, factor: float = LOOP_ETA_FACTOR,
-             safety: float = LOOP_ETA_Q_SAFETY, iterations: int = 40) -> LoopEta:
+             safety: float = LOOP_ETA_Q_SAFETY, iterations: int = 40,
+             grid_points: int = 64) -> LoopEta:
     """eta of (are0) chosen from the loop the observer serves, within Q's conditioning.
 
     The observer of (protocol2.1) with rho_i times the in-degree equal to 1 is A - Q C^T C,
     whose eigenvalues are -(lambda_i(A) + eta) (with X = Q^-1, (are0) reads
     (A + eta/2 I)^T X + X (A + eta/2 I) = C^T C, so Q C^T C = A + eta I + Q A^T X): its
     slowest mode is at -(eta + min Re lambda(A)). The loop it serves is the (are) feedback at
-    the starting gain, A_eps - alpha0 B B^T P_alpha0 (alpha0 = 1 when it is 0), whose fastest
-    mode has speed w = max |lambda|. Target: eta* = factor * w - min Re lambda(A), and never
+    the starting gain, taken as (are) poses it, on the shifted A_eps = A + eps I:
+    A_eps - alpha0 B B^T P_alpha0 (alpha0 = 1 when it is 0), whose fastest mode has speed
+    w = max |lambda| (the plant's own loop A - alpha0 B B^T P_alpha0 is faster by at most
+    eps <= 0.1). Target: eta* = factor * w - min Re lambda(A), and never
     below the design's rule smallest_eta(A) + ETA_MARGIN. When Q(eta*) has an eigenvalue
     outside [Q_EIG_MIN * safety, Q_EIG_MAX / safety], or (are0) cannot be solved accurately
     there, eta is the largest value between the rule's and eta* that keeps Q inside (bisection;
-    Q's largest eigenvalue grows with eta); if even the rule's eta is outside, the rule's eta.
+    Q's largest eigenvalue grows with eta). When the rule's eta itself is outside (Q's smallest
+    eigenvalue can be the one out of range there), ``grid_points`` values up to eta* are tried
+    and the bisection starts from the largest one inside; if none is, the rule's eta.
     """
     A, B, C = (np.asarray(M, float) for M in (A, B, C))
     floor = smallest_eta(A) + ETA_MARGIN
@@ -225,10 +230,15 @@ def loop_eta(A, B, C, epsilon: float, alpha0: float, factor: float = LOOP_ETA_FA
     if found is not None:
         return LoopEta(target, target, speed, "loop", found)
     found = q_range(floor)
-    if found is None:
-        eigs = np.linalg.eigvalsh(are0_solution(A, C, floor))
-        return LoopEta(floor, target, speed, "floor", (float(eigs[0]), float(eigs[-1])))
     good, bad = floor, target
+    if found is None:  # Q's smallest eigenvalue may be what is out of range: search upward
+        grid = np.linspace(floor, target, grid_points + 1)[1:-1]
+        inside = [(eta, q) for eta, q in ((eta, q_range(eta)) for eta in grid) if q is not None]
+        if not inside:
+            eigs = np.linalg.eigvalsh(are0_solution(A, C, floor))
+            return LoopEta(floor, target, speed, "floor", (float(eigs[0]), float(eigs[-1])))
+        good, found = inside[-1]
+        bad = grid[np.searchsorted(grid, good) + 1] if good < grid[-1] else target
     for _ in range(iterations):
         middle = 0.5 * (good + bad)
         inside = q_range(middle)
