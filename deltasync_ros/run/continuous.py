@@ -33,8 +33,8 @@ SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 step
 _SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
 SWITCHING = ("auto", "located", "corrected", "stepped")
 CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this many agents on
-SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimated remainder
-CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
+SWITCH_RTOL = 1e-10  # corrected switches: the bound on the correction's estimated remainder
+CORRECTION_TERMS = 5  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
 
 
@@ -339,6 +339,29 @@ class NetworkField:
             values["g"] = g.reshape(g.shape[0], k, M)
         return values
 
+    def switching_pairs(self, Zc: np.ndarray, cols: np.ndarray, agents) -> dict:
+        """The switching value of agents[r] at state r, for every r at once: Zc (dim, len(cols),
+        R) holds the states' components of the agents ``cols`` (sorted, which must include
+        each agent and its in-neighbours); the result per law (R,)."""
+        idx = np.asarray(agents, dtype=np.int64)
+        wiring, kernel = self.wiring, self.kernel
+        dim, R = Zc.shape[0], idx.size
+        index = wiring.index[idx]  # (R, s)
+        slots = index.shape[1]
+        at = np.arange(R)
+        own = Zc[:, np.searchsorted(cols, idx), at]  # (dim, R)
+        where = np.clip(np.searchsorted(cols, index), 0, cols.size - 1)  # padding: masked
+        sources = Zc[:, where, at[:, None]].reshape(dim, R * slots)
+        extra = {}
+        if self.collaborative:  # the switching values do not involve the gain
+            extra = {"K": np.zeros((kernel.m, kernel.n, R))}
+        outputs = kernel.outputs(AgentState(sources))
+        sums = {name: weighted_sum(wiring.weights[idx], v.reshape((R, slots, -1)),
+                                   wiring.mask[idx])
+                for name, v in outputs.items()}
+        field = kernel._field(AgentState(own, extra), self.degree[idx], sums)
+        return self._switching(field.signals(own))
+
     def switching(self, Z: np.ndarray) -> dict:
         return self._switching(self._field(Z)[2])
 
@@ -527,43 +550,73 @@ def _chebyshev(degree: int):
     return _CHEBYSHEV[degree]
 
 
-def _clenshaw(c: list, x: float) -> float:
-    """The Chebyshev series with coefficients ``c`` at 2 x - 1 (Clenshaw's recurrence)."""
+def _clenshaw(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Chebyshev series at 2 x - 1, column by column: coef (M, k), x (k,) (Clenshaw's
+    recurrence, elementwise, so each column's value is that of the scalar recurrence)."""
     s2 = 2.0 * (2.0 * x - 1.0)
-    b1 = b2 = 0.0
-    for ck in c[:0:-1]:
+    b1 = np.zeros_like(x)
+    b2 = np.zeros_like(x)
+    for ck in coef[:0:-1]:
         b1, b2 = ck + s2 * b1 - b2, b1
-    return c[0] + 0.5 * s2 * b1 - b2
+    return coef[0] + 0.5 * s2 * b1 - b2
 
 
 def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
     """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
     by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
     halves the stale end's value) until the bracket is below ``xtol``. Returns the end of each
-    bracket where the series is >= 0. Scalar floats: usually one or two agents switch."""
-    out = np.empty(coef.shape[1])
-    for col in range(coef.shape[1]):
-        c = coef[:, col].tolist()
-        lo, hi, f_lo, f_hi = float(a[col]), float(b[col]), float(fa[col]), float(fb[col])
-        moved = 0
+    bracket where the series is >= 0. All columns at once (a step of a large network has
+    hundreds of crossings); each column's arithmetic is the scalar iteration's, elementwise."""
+    coef = np.asarray(coef, float)
+    lo, hi = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
+    f_lo, f_hi = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
+    moved = np.zeros(lo.shape, dtype=np.int8)
+    for _ in range(iterations):
+        active = np.flatnonzero(hi - lo > xtol)
+        if active.size == 0:
+            break
+        l, u, fl, fu, m = lo[active], hi[active], f_lo[active], f_hi[active], moved[active]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = (l * fu - u * fl) / (fu - fl)
+        x = np.where((fu != fl) & (l < x) & (x < u), x, 0.5 * (l + u))
+        fx = _clenshaw(coef[:, active], x)
+        right = fx >= 0  # the root is at or left of x
+        lo[active] = np.where(right, l, x)
+        hi[active] = np.where(right, x, u)
+        f_lo[active] = np.where(right, np.where(m == 1, fl * 0.5, fl), fx)
+        f_hi[active] = np.where(right, fx, np.where(m == -1, fu * 0.5, fu))
+        moved[active] = np.where(right, 1, -1)
+    return hi
+
+
+def _roots(coef, a, b, fa, fb, xtol, iterations: int = 8):
+    """``_illinois``'s roots by safeguarded Newton iterations, for the many crossings of a
+    corrected step: from the secant point of each bracket, x -= f / f' (f' from the
+    derivative's series) while the iterate stays in its bracket; then a bracket of width
+    ``xtol`` around each converged iterate is checked to hold the sign change, and its end
+    where the series is >= 0 is the root. Columns where that fails go to ``_illinois``. The
+    polynomials are smooth on the grid's brackets, so two or three iterations converge."""
+    coef = np.asarray(coef, float)
+    a, b = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
+    fa, fb = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
+    der = 2.0 * chebyshev.chebder(coef, axis=0)  # d/dx of the series in 2 x - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(fb != fa, (a * fb - b * fa) / (fb - fa), 0.5 * (a + b))
+        x = np.where((a < x) & (x < b), x, 0.5 * (a + b))
+        good = np.ones(x.shape, dtype=bool)
         for _ in range(iterations):
-            if hi - lo <= xtol:
+            step = _clenshaw(coef, x) / _clenshaw(der, x)
+            x = x - np.where(np.isfinite(step), step, 0.0)
+            good &= np.isfinite(step) & (a <= x) & (x <= b)
+            if not np.any(good & (np.abs(step) > 0.25 * xtol)):
                 break
-            x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
-            if not lo < x < hi:
-                x = 0.5 * (lo + hi)
-            fx = _clenshaw(c, x)
-            if fx >= 0:  # the root is at or left of x
-                hi, f_hi = x, fx
-                if moved == 1:
-                    f_lo *= 0.5
-                moved = 1
-            else:
-                lo, f_lo = x, fx
-                if moved == -1:
-                    f_hi *= 0.5
-                moved = -1
-        out[col] = hi
+    lo, hi = np.maximum(a, x - 0.5 * xtol), np.minimum(b, x + 0.5 * xtol)
+    f_lo, f_hi = _clenshaw(coef, lo), _clenshaw(coef, hi)
+    ok = good & (f_hi >= 0) & ((f_lo < 0) | (lo == a))
+    out = hi.copy()
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        out[bad] = _illinois(coef[:, bad], a[bad], b[bad], fa[bad], fb[bad], xtol)
     return out
 
 
@@ -598,6 +651,53 @@ def _gauss_legendre(count: int):
         x, w = np.polynomial.legendre.leggauss(count)
         _GAUSS[count] = (0.5 * (x + 1.0), 0.5 * w)
     return _GAUSS[count]
+
+
+class _Switchers:
+    """The agents that switch inside a corrected step, and the integrals of their correction.
+
+    Per agent c: the Chebyshev series (in 2 x - 1) of g_c(x) = B~^T P xi_hat_c (``coef_g``,
+    (k, M, m)) and of int_0^x |g_c|^2 (``antider``, (M + 1, k)), its (at most two) crossings
+    (``roots``, (k, 2), inf where there is none), the side of its threshold at x = 0
+    (``side0``) and its frozen mode (``frozen``). ``moments`` integrates any of them to any
+    x, all at once, by Gauss-Legendre quadrature on the pieces between the crossings.
+    """
+
+    def __init__(self, coef_g, antider, roots, side0, frozen, nodes: int):
+        self.coef_g, self.antider, self.roots = coef_g, antider, roots
+        self.side0, self.frozen = side0, frozen
+        self.gl_x, self.gl_w = _gauss_legendre(nodes)
+        # on each of the three pieces [0, r1], [r1, r2], [r2, x]: sigma_c - sigma_c^frozen
+        on = side0[:, None] != (np.arange(3) % 2 == 1)[None, :]
+        self.jump = on.astype(float) - frozen.astype(float)[:, None]
+
+    def moments(self, c, upto, count: int):
+        """For agents c (P,) up to x = upto (P,): (int_0^upto (sigma - sigma_frozen) g^2 dx,
+        [int_0^upto (upto - x)^k / k! P0(x) g(x) dx for k < count]), shapes (P,), (P, count,
+        m), with P0(x) = int_0^x (sigma - sigma_frozen) g^2."""
+        c = np.asarray(c, dtype=np.int64)
+        upto = np.asarray(upto, float)
+        clipped = np.minimum(self.roots[c], upto[:, None])  # no crossing: a piece of width 0
+        edges = np.concatenate([np.zeros((c.size, 1)), clipped, upto[:, None]], axis=1)
+        a, b = edges[:, :-1], edges[:, 1:]  # (P, 3)
+        width, jump = b - a, self.jump[c]
+        xs = a[..., None] + width[..., None] * self.gl_x  # (P, 3, n)
+        top = self.antider.shape[0] - 1
+        V = chebyshev.chebvander(2 * np.concatenate([xs, a[..., None], b[..., None]], axis=2)
+                                 - 1, top)  # (P, 3, n + 2, top + 1)
+        G = np.einsum("pqnt,tp->pqn", V, self.antider[:, c])
+        inc = jump * (G[..., -1] - G[..., -2])  # each piece's share of P0
+        before = np.stack([np.zeros(c.size), inc[:, 0], inc[:, 0] + inc[:, 1]], axis=1)
+        P0 = before[..., None] + jump[..., None] * (G[..., :-2] - G[..., -2:-1])
+        gx = np.einsum("pqnt,ptm->pqnm", V[..., :-2, :top], self.coef_g[c])
+        weights = width[..., None] * self.gl_w * P0  # (P, 3, n)
+        lever = upto[:, None, None] - xs
+        I = np.empty((c.size, count, gx.shape[-1]))
+        factorial = 1.0
+        for k in range(count):
+            I[:, k] = np.einsum("pqn,pqnm->pm", weights * lever ** k / factorial, gx)
+            factorial *= k + 1
+        return (inc[:, 0] + inc[:, 1]) + inc[:, 2], I
 
 
 class _Corrected:
@@ -904,102 +1004,87 @@ class _Integrator:
         coef_g = np.einsum("ab,mkb->kam", inverse, batch["g"])  # (k, M, m)
         coef_g2 = inverse @ np.sum(batch["g"] ** 2, axis=0).T  # (M, k)
         on_grid = grid_vander @ coef_gap  # (G, k)
-        xtol = 1e-14 * max(1.0, abs(t_new)) / h
         K = CORRECTION_TERMS
-        gl_x, gl_w = _gauss_legendre((3 * degree + K + 2) // 2 + 1)
-        factorials = [float(math.factorial(k)) for k in range(K)]
         kernel = field.kernel
         B = field.fused.B if field.fused is not None else _dense(kernel.AB)[
             :, kernel.n : kernel.n + kernel.m]
         n, rho_row = kernel.n, kernel.rho_row
-        frozen = self.modes["rho"]
-        delta = np.zeros((dim, N))
-        w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
-        crossings, starts = 0, []
-        sides, roots = {}, {}
-        for c, i in enumerate(agents):
-            side = on_grid[:, c] >= 0
-            found = []
-            for j in np.flatnonzero(side[1:] != side[:-1]):
-                sign = 1.0 if side[j + 1] else -1.0  # the root where sign * gap turns >= 0
-                found.append(float(_illinois(sign * coef_gap[:, c : c + 1], grid[j : j + 1],
-                                             grid[j + 1 : j + 2],
-                                             sign * on_grid[j : j + 1, c],
-                                             sign * on_grid[j + 1 : j + 2, c], xtol)[0]))
-            if len(found) > 2:
-                self.uncorrectable += 1
-                return None
-            if found or bool(side[0]) != bool(frozen[i]):  # else: a change at the end only
-                sides[c], roots[c] = bool(side[0]), found
-        antider = _antiderivative(coef_g2.shape[0]) @ coef_g2  # int_0^x g^2 dx, (M + 1, k)
-        top = antider.shape[0] - 1
-
-        def moments(c, i, upto, count):
-            """(int_0^upto (sigma - sigma_frozen) g^2, [int_0^upto (upto - x)^k / k! P0 g])."""
-            edges = [0.0] + [r for r in roots[c] if r < upto] + [upto]
-            acc, I = 0.0, np.zeros((count, B.shape[1]))
-            for piece, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
-                on = sides[c] != bool(piece % 2)  # the sides alternate at each root
-                jump = float(on) - float(frozen[i] > 0)
-                if b <= a:
-                    continue
-                xs = a + (b - a) * gl_x
-                V = chebyshev.chebvander(2 * np.append(xs, (a, b)) - 1, top)
-                G = V @ antider[:, c]
-                P0 = acc + jump * (G[:-2] - G[-2])
-                gx = V[:-2, :top] @ coef_g[c]  # (n_gl, m)
-                for k in range(count):
-                    I[k] += ((b - a) * gl_w * (upto - xs) ** k / factorials[k] * P0) @ gx
-                acc += jump * (G[-1] - G[-2])
-            return acc, I
-
+        frozen = self.modes["rho"][agents] > 0
+        # every crossing of every agent at once: one root per sign change on the grid
+        side = on_grid >= 0
+        changes = side[1:] != side[:-1]  # (G - 1, k)
+        count = changes.sum(axis=0)
+        if np.any(count > 2):
+            self.uncorrectable += 1
+            return None
+        c_of, j_of = np.nonzero(changes.T)  # by agent, then in time
+        sign = np.where(side[j_of + 1, c_of], 1.0, -1.0)  # the root where sign * gap turns >= 0
+        found = _roots(sign * coef_gap[:, c_of], grid[j_of], grid[j_of + 1],
+                          sign * on_grid[j_of, c_of], sign * on_grid[j_of + 1, c_of],
+                          1e-14 * max(1.0, abs(t_new)) / h)
+        rank = np.arange(c_of.size) - np.searchsorted(c_of, c_of)  # 0: first root, 1: second
+        roots = np.full((agents.size, 2), np.inf)
+        roots[c_of, rank] = found
+        side0 = side[0]
+        # the agents with a crossing, or on the other side from the step's start (else: a
+        # change at the end only, which the next step's modes take up)
+        keep = np.flatnonzero((count > 0) | (side0 != frozen))
+        sw = _Switchers(coef_g[keep], _antiderivative(coef_g2.shape[0]) @ coef_g2[:, keep],
+                        roots[keep], side0[keep], frozen[keep], (3 * degree + K + 2) // 2 + 1)
         # A crossing after another switch that it reads (agent i's own earlier crossing, or
         # an in-neighbour's) is one of X = Y + delta: shift it by -delta gap / gap', with
         # delta1 (x_j of those agents) at the crossing. Switching values read x_j directly.
-        position = {int(i): c for c, i in enumerate(agents) if c in roots}
-        for c in list(roots):
-            i = int(agents[c])
-            sources = [position[int(j)] for j in wiring.index[i][wiring.mask[i]]
-                       if int(j) in position and int(j) != i]
-            shifted = []
-            for r_index, r in enumerate(roots[c]):
-                readers = [s for s in sources if roots[s] and roots[s][0] < r]
-                if r_index > 0 or not sides[c] == bool(frozen[i]):
-                    readers.append(c)
-                if not readers:
-                    shifted.append(r)
-                    continue
-                Zr = np.zeros((dim, N))
-                Zr[:, cols] = restricted(t_old + r * h).reshape(dim, cols.size)
-                moved = Zr.copy()
-                for s_c in readers:
-                    j = int(agents[s_c])
-                    moved[:n, j] += -B @ (h * h * moments(s_c, j, r, 1)[1][0])
-                change = float(field.switching_of(moved, [i])["rho"][0]
-                               - field.switching_of(Zr, [i])["rho"][0])
-                slope = 2.0 * float(chebyshev.chebval(2 * r - 1,
-                                                      chebyshev.chebder(coef_gap[:, c])))
-                r_new = r - change / slope if slope != 0 else r
-                self.shifts += 1
-                shifted.append(r_new)
-            if any(not 0.0 < r < 1.0 for r in shifted) or shifted != sorted(shifted):
+        # All such crossings at once, each from the unshifted crossings of the step.
+        ids = agents[keep]
+        first = np.where(count[keep] > 0, roots[keep, 0], 0.0)  # each one's first switch
+        at = np.flatnonzero(np.isfinite(sw.roots.ravel()))
+        s_c, s_rank = at // 2, at % 2  # (S,) the crossing's agent (in keep) and rank
+        s_r = sw.roots[s_c, s_rank]
+        index, mask = wiring.index[ids[s_c]], wiring.mask[ids[s_c]]  # (S, slots)
+        where = np.clip(np.searchsorted(ids, index), 0, ids.size - 1)
+        reads = (mask & (ids[where] == index) & (index != ids[s_c][:, None])
+                 & (first[where] < s_r[:, None]))
+        own = (s_rank > 0) | (sw.side0[s_c] != sw.frozen[s_c])
+        pair_s = np.concatenate([np.nonzero(reads)[0], np.flatnonzero(own)])
+        pair_c = np.concatenate([where[reads], s_c[own]])
+        moving = np.unique(pair_s)
+        if moving.size:
+            local = np.searchsorted(moving, pair_s)
+            _, I = sw.moments(pair_c, s_r[pair_s], 1)
+            d1 = -(B @ (h * h * I[:, 0]).T).T  # (P, n): delta1 in x_j at the crossing
+            Yr = restricted(t_old + s_r[moving] * h).reshape(dim, cols.size, moving.size)
+            moved = Yr.copy()
+            view = moved[:n].transpose(1, 2, 0)  # (cols, S', n)
+            np.add.at(view, (np.searchsorted(cols, ids[pair_c]), local), d1)
+            who = ids[s_c[moving]]
+            both = field.switching_pairs(np.concatenate([moved, Yr], axis=2), cols,
+                                         np.concatenate([who, who]))["rho"]
+            change = both[: moving.size] - both[moving.size :]
+            slope_coef = chebyshev.chebder(coef_gap[:, keep[s_c[moving]]], axis=0)
+            slope = 2.0 * np.einsum("st,ts->s", chebyshev.chebvander(
+                2 * s_r[moving] - 1, slope_coef.shape[0] - 1), slope_coef)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                shifted = np.where(slope != 0, s_r[moving] - change / slope, s_r[moving])
+            self.shifts += moving.size
+            sw.roots[s_c[moving], s_rank[moving]] = shifted
+            r = sw.roots
+            if (np.any(~((r > 0.0) & (r < 1.0)) & np.isfinite(r))
+                    or np.any(r[:, 1] < r[:, 0])):
                 self.uncorrectable += 1
                 return None
-            roots[c] = shifted
-        for c, i in enumerate(agents):
-            if c not in roots:
-                continue
-            crossings += len(roots[c])
-            starts.append(roots[c][0] if roots[c] else 0.0)
-            acc, I = moments(c, i, 1.0, K)
-            delta[rho_row, i] += h * acc
-            for k in range(1, K + 1):
-                w[k, :n, i] = -B @ (h ** (k + 1) * I[k - 1])
+        delta = np.zeros((dim, N))
+        w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
+        crossings = int(np.isfinite(sw.roots).sum())
+        starts = np.where(np.isfinite(sw.roots[:, 0]), sw.roots[:, 0], 0.0)
+        acc, I = sw.moments(np.arange(ids.size), np.ones(ids.size), K)
+        delta[rho_row, ids] += h * acc
+        for k in range(1, K + 1):
+            w[k, :n, ids] = -(B @ (h ** (k + 1) * I[:, k - 1]).T).T  # (P, n): ids first
         delta[:n] += w[1, :n]
         modes = {"rho": natural["rho"].copy()}
         shape = field.shape
         x_star = 1.0
-        if starts:
+        if starts.size:
             x_star = float(np.mean(starts)) + 0.75 * (1.0 - float(np.mean(starts)))
         t_star = t_old + x_star * h
         y_star = (y_new if x_star >= 1.0 else dense(t_star)).reshape(shape)
@@ -1030,16 +1115,15 @@ class _Integrator:
         if t_new < self.horizon:
             self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
             self._maybe_go_stiff(t_new, y_corr)
-        t_first = t_old + h * min(starts, default=0.0)
-        corrected_agents = [(c, int(i)) for c, i in enumerate(agents) if c in roots]
+        t_first = t_old + h * (float(np.min(starts)) if starts.size else 0.0)
+        everyone = np.arange(ids.size)
 
         def local(x):
             """delta0 + delta1 of every switching agent at x in the step (raveled)."""
             out = np.zeros((dim, N))
-            for c, i in corrected_agents:
-                acc_x, I_x = moments(c, i, x, 1)
-                out[rho_row, i] = h * acc_x
-                out[:n, i] = -B @ (h * h * I_x[0])
+            acc_x, I_x = sw.moments(everyone, np.full(ids.size, x), 1)
+            out[rho_row, ids] = h * acc_x
+            out[:n, ids] = -(B @ (h * h * I_x[:, 0]).T)
             return out.ravel()
 
         coupled = sum(terms[1:]).ravel()

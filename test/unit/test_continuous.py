@@ -306,14 +306,14 @@ def test_corrected_switches_agree_with_exact_location_and_do_not_end_the_step():
     for n in (30, 60):
         exact, corrected = runs[n, "located"], runs[n, "corrected"]
         assert corrected["switching"] == "corrected" and exact["switching"] == "located"
-        # measured 1.6e-8 (N = 30) and 4.8e-9 (N = 60)
+        # measured 4.3e-9 (N = 30) and 4.8e-9 (N = 60)
         assert _rel(corrected["rho_final"], exact["rho_final"]) < 1e-7
         assert exact["cut_steps"] == exact["mode_switches"] > 30
         assert corrected["switches_corrected"] > 0.7 * corrected["mode_switches"]
         assert corrected["cut_steps"] == corrected["correction_fallbacks"]
         assert corrected["integrator_steps"] < exact["integrator_steps"]
     # twice the agents, about twice the switches: the located run's steps grow with them,
-    # the corrected run's do not (85 and 85 measured; the chirp's top frequency doubles too)
+    # the corrected run's do not (88 and 95 measured; the chirp's top frequency doubles too)
     assert runs[60, "located"]["mode_switches"] > 1.6 * runs[30, "located"]["mode_switches"]
     assert (runs[60, "located"]["integrator_steps"]
             > runs[30, "located"]["integrator_steps"] + 20)
