@@ -259,6 +259,7 @@ class NetworkField:
         ids = self._agents.astype(np.float64)
         self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
         self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
+        self._branch = None  # split jumps: round(i t) of the sawtooth between two of its jumps
         self._w_shape = (getattr(disturbance, "q", 1), shape[1])
         self.shape = shape
         self.n_agents = shape[1]
@@ -428,12 +429,33 @@ class NetworkField:
             return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
-            return self._components(it - np.round(it))
+            return self._components(it - (np.round(it) if self._branch is None
+                                          else self._branch))
         with np.errstate(all="ignore"):
             values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
         if not np.isfinite(values).all():
             self.disturbance.sample_all(t)
         return np.asarray(values, float).T
+
+    def next_jump(self, t: float) -> float:
+        """The first time after t at which w jumps, or inf (w continuous). The sawtooth (w_i2)
+        jumps where i t = k + 1/2; jumps of several agents within 1e-12 s count as one."""
+        if self._sawtooth is None:
+            return math.inf
+        i = self._sawtooth
+        k = np.floor(i * t - 0.5) + 1.0
+        times = (k + 0.5) / i
+        times = np.where(times <= t, (k + 1.5) / i, times)
+        first = float(np.min(times))
+        return float(np.max(times[times <= first + 1e-12 * max(1.0, first)]))
+
+    def hold_branch(self, t0: float, t1: float | None) -> None:
+        """Between two jumps w is smooth: from now on evaluate it on its branch over (t0, t1),
+        so that a step ending at a jump sees its left limit and the next one its right limit
+        (None: w as defined, at every t)."""
+        if self._sawtooth is not None:
+            self._branch = (None if t1 is None or not math.isfinite(t1)
+                            else np.round(self._sawtooth * (0.5 * (t0 + t1))))
 
     def sparsity(self) -> sparse.csc_matrix:
         """Jacobian pattern of the raveled component-major state (index c N + i): agent i's
@@ -620,6 +642,9 @@ def _roots(coef, a, b, fa, fb, xtol, iterations: int = 8):
     return out
 
 
+_NOTHING = object()  # _corrected: no crossing inside the step after all
+
+
 class _Lazy:
     """A step's dense output, built only if a sample falls inside the step."""
 
@@ -725,8 +750,11 @@ class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
     def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True,
-                 locator="polynomial", correct=False, switch_rtol=SWITCH_RTOL):
+                 locator="polynomial", correct=False, switch_rtol=SWITCH_RTOL, split=True):
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
+        self.split = split  # stop at the known jumps of w (``NetworkField.next_jump``)
+        self.jumps = 0  # restarts at a jump of w
+        self._h_free = None  # the last step size that no jump cut short
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
         self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
@@ -792,11 +820,16 @@ class _Integrator:
                 self._jacobian = SparseJacobian(self.field)
             self._reuse = reuse_jacobian
             options["jac"] = self._jac
+        bound = self.horizon
+        if self.split:  # w jumps there: the step ends at the jump, the next starts after it
+            bound = min(self.horizon, self.field.next_jump(t0))
+            self.field.hold_branch(t0, bound)
+        self.bound = bound
         if first_step is not None:
-            first_step = min(first_step, self.horizon - t0, self.h_cap)
+            first_step = min(first_step, bound - t0, self.h_cap)
         old = getattr(self, "solver", None)
         self.solver = _SOLVERS[self.method](
-            self.fun, t0, y0, self.horizon, rtol=self.rtol, atol=self.atol,
+            self.fun, t0, y0, bound, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
         self.solver.max_step = self.h_cap
@@ -878,6 +911,11 @@ class _Integrator:
 
     def step(self):
         """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
+        if self.solver.status == "finished" and self.solver.t < self.horizon:
+            # the last step ended at a jump of w: go on from its other side, at the step size
+            # the error control had before the jump cut its step short
+            self.jumps += 1
+            self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
         self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None
@@ -888,6 +926,8 @@ class _Integrator:
         self.steps += 1
         self.method_steps[self.method] = self.method_steps.get(self.method, 0) + 1
         t_old, t_new, y_new = solver.t_old, solver.t, solver.y
+        if t_new < self.bound:
+            self._h_free = solver.h_abs
         if not self.locate:
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, _Lazy(solver), None
@@ -901,11 +941,23 @@ class _Integrator:
             for i in np.flatnonzero((seen[law] != self.modes[law])
                                     & (natural[law] == self.modes[law]))]
         dense = None
-        if returns:
+        candidates = returns
+        if returns and not self.correct:  # corrected: _corrected searches them anyway
             dense = solver.dense_output()
-            times, found = self._crossings(dense, t_old, t_new, returns, found=True)
-            returns = [r for r, hit in zip(returns, found, strict=True) if hit]
+            returns = self._returns(dense, t_old, t_new, returns)
         self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
+        if self.correct and (changed or returns):
+            dense = solver.dense_output()
+            steps = [(law, i, int(self.modes[law][i]), int(natural[law][i]))
+                     for law, i in changed] + returns
+            done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
+            if done is not None and done is not _NOTHING:
+                return done
+            if done is None:
+                self.fallbacks += 1
+                returns = self._returns(dense, t_old, t_new, candidates)
+            else:  # no crossing inside: the stages only came near the threshold
+                returns = []
         if not changed and not returns:
             if self.h_cap < np.inf:
                 self._relax_cap()
@@ -922,11 +974,6 @@ class _Integrator:
             dense = solver.dense_output()
         steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
         steps += returns
-        if self.correct:
-            done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
-            if done is not None:
-                return done
-            self.fallbacks += 1
         self.cut_steps += 1
         if self.locator == "brentq":
             times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
@@ -948,6 +995,14 @@ class _Integrator:
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
+
+    def _returns(self, dense, t_old, t_new, returns):
+        """The crossings and returns within the step among the candidates (agents that a
+        stage saw on the other side) that the switching polynomial shows."""
+        if not returns:
+            return []
+        _, found = self._crossings(dense, t_old, t_new, returns, found=True)
+        return [r for r, hit in zip(returns, found, strict=True) if hit]
 
     def _corrected(self, dense, t_old, t_new, y_new, steps, natural):
         """The step as taken, with every switch inside it accounted for by a local correction
@@ -1029,6 +1084,8 @@ class _Integrator:
         # the agents with a crossing, or on the other side from the step's start (else: a
         # change at the end only, which the next step's modes take up)
         keep = np.flatnonzero((count > 0) | (side0 != frozen))
+        if keep.size == 0:  # no crossing inside the step: the caller goes on as without one
+            return _NOTHING
         sw = _Switchers(coef_g[keep], _antiderivative(coef_g2.shape[0]) @ coef_g2[:, keep],
                         roots[keep], side0[keep], frozen[keep], (3 * degree + K + 2) // 2 + 1)
         # A crossing after another switch that it reads (agent i's own earlier crossing, or
@@ -1166,6 +1223,7 @@ def run_continuous(
     switch_rtol: float = SWITCH_RTOL,
     p_alpha: str = "table",
     blas: bool = True,
+    split_jumps: bool = True,
     keep_trajectory=True,
     progress=None,
     on_time=None,
@@ -1202,8 +1260,14 @@ def run_continuous(
     blas : bool
         True (default): the kernel's linear maps as BLAS products and the neighbour sums as a
         sparse product (``blas_kernel``): the same field up to rounding, ~3x cheaper.
-        ``method="DOP853", switching="stepped", p_alpha="exact", blas=False`` is the
-        engine's first version, which ``scripts/bench_continuous`` compares against.
+        ``method="DOP853", switching="stepped", p_alpha="exact", blas=False,
+        split_jumps=False`` is the engine's first version, which ``scripts/bench_continuous``
+        compares against.
+    split_jumps : bool
+        True (default): every step ends at the next jump of w (the sawtooth's, whose times
+        are known from its definition, ``NetworkField.next_jump``) and the next starts on its
+        other side, w evaluated on its smooth branch in between; False: the integrator steps
+        across the jumps (its error control then crosses each with rejected steps).
     on_time : callable, optional
         ``on_time(t, horizon, wall_seconds)`` after every integrator step (the sim time
         reached), for progress displays.
@@ -1261,7 +1325,8 @@ def run_continuous(
     next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
     integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
                              locate=switching in ("located", "corrected"), locator=locator,
-                             correct=switching == "corrected", switch_rtol=switch_rtol)
+                             correct=switching == "corrected", switch_rtol=switch_rtol,
+                             split=split_jumps)
     t = 0.0
     while failure is None and next_k <= steps:
         t_end, y_end, dense, message = integrator.step()
@@ -1308,6 +1373,7 @@ def run_continuous(
     summary["worst_remainder"] = float(integrator.worst_remainder)
     summary["crossings_shifted"] = int(integrator.shifts)
     summary["jacobians"] = int(integrator.jacobians)
+    summary["jumps_split"] = int(integrator.jumps)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
     return RunResult(summary, trajectory, last, failure)
