@@ -682,8 +682,8 @@ class _Switchers:
     """The agents that switch inside a corrected step, and the integrals of their correction.
 
     Per agent c: the Chebyshev series (in 2 x - 1) of g_c(x) = B~^T P xi_hat_c (``coef_g``,
-    (k, M, m)) and of int_0^x |g_c|^2 (``antider``, (M + 1, k)), its (at most two) crossings
-    (``roots``, (k, 2), inf where there is none), the side of its threshold at x = 0
+    (k, M, m)) and of int_0^x |g_c|^2 (``antider``, (M + 1, k)), its crossings in time order
+    (``roots``, (k, R), inf after its last), the side of its threshold at x = 0
     (``side0``) and its frozen mode (``frozen``). ``moments`` integrates any of them to any
     x, all at once, by Gauss-Legendre quadrature on the pieces between the crossings.
     """
@@ -692,8 +692,8 @@ class _Switchers:
         self.coef_g, self.antider, self.roots = coef_g, antider, roots
         self.side0, self.frozen = side0, frozen
         self.gl_x, self.gl_w = _gauss_legendre(nodes)
-        # on each of the three pieces [0, r1], [r1, r2], [r2, x]: sigma_c - sigma_c^frozen
-        on = side0[:, None] != (np.arange(3) % 2 == 1)[None, :]
+        # on each piece [0, r1], [r1, r2], ..., [r_R, x]: sigma_c - sigma_c^frozen
+        on = side0[:, None] != (np.arange(roots.shape[1] + 1) % 2 == 1)[None, :]
         self.jump = on.astype(float) - frozen.astype(float)[:, None]
 
     def moments(self, c, upto, count: int):
@@ -704,25 +704,27 @@ class _Switchers:
         upto = np.asarray(upto, float)
         clipped = np.minimum(self.roots[c], upto[:, None])  # no crossing: a piece of width 0
         edges = np.concatenate([np.zeros((c.size, 1)), clipped, upto[:, None]], axis=1)
-        a, b = edges[:, :-1], edges[:, 1:]  # (P, 3)
+        a, b = edges[:, :-1], edges[:, 1:]  # (P, R + 1)
         width, jump = b - a, self.jump[c]
-        xs = a[..., None] + width[..., None] * self.gl_x  # (P, 3, n)
+        xs = a[..., None] + width[..., None] * self.gl_x  # (P, R + 1, n)
         top = self.antider.shape[0] - 1
         V = chebyshev.chebvander(2 * np.concatenate([xs, a[..., None], b[..., None]], axis=2)
-                                 - 1, top)  # (P, 3, n + 2, top + 1)
+                                 - 1, top)  # (P, R + 1, n + 2, top + 1)
         G = np.einsum("pqnt,tp->pqn", V, self.antider[:, c])
         inc = jump * (G[..., -1] - G[..., -2])  # each piece's share of P0
-        before = np.stack([np.zeros(c.size), inc[:, 0], inc[:, 0] + inc[:, 1]], axis=1)
+        before = np.zeros_like(inc)  # P0 at each piece's start
+        for q in range(1, inc.shape[1]):
+            before[:, q] = before[:, q - 1] + inc[:, q - 1]
         P0 = before[..., None] + jump[..., None] * (G[..., :-2] - G[..., -2:-1])
         gx = np.einsum("pqnt,ptm->pqnm", V[..., :-2, :top], self.coef_g[c])
-        weights = width[..., None] * self.gl_w * P0  # (P, 3, n)
+        weights = width[..., None] * self.gl_w * P0  # (P, R + 1, n)
         lever = upto[:, None, None] - xs
         I = np.empty((c.size, count, gx.shape[-1]))
         factorial = 1.0
         for k in range(count):
             I[:, k] = np.einsum("pqn,pqnm->pm", weights * lever ** k / factorial, gx)
             factorial *= k + 1
-        return (inc[:, 0] + inc[:, 1]) + inc[:, 2], I
+        return before[:, -1] + inc[:, -1], I
 
 
 class _Corrected:
@@ -1038,8 +1040,9 @@ class _Integrator:
         the step, a return, or an in-neighbour's: the switching value reads x_j of both) is a
         crossing of X, which Y's switching value misplaces by O(|delta1| / |value'|): it is
         moved by -(value(Y + delta1) - value(Y)) / value' at the crossing (Newton), with delta1
-        of those agents at that time. More than two crossings of one agent in a step, or a
-        moved crossing that leaves the step or passes another, is not corrected.
+        of those agents at that time. An agent may cross any number of times in the step (each
+        piece between two crossings is one quadrature). A moved crossing that leaves the step
+        or passes another is not corrected (and the next step is halved).
         """
         field, solver = self.field, self.solver
         dim, N = field.shape
@@ -1069,16 +1072,13 @@ class _Integrator:
         side = on_grid >= 0
         changes = side[1:] != side[:-1]  # (G - 1, k)
         count = changes.sum(axis=0)
-        if np.any(count > 2):
-            self.uncorrectable += 1
-            return None
         c_of, j_of = np.nonzero(changes.T)  # by agent, then in time
         sign = np.where(side[j_of + 1, c_of], 1.0, -1.0)  # the root where sign * gap turns >= 0
         found = _roots(sign * coef_gap[:, c_of], grid[j_of], grid[j_of + 1],
                           sign * on_grid[j_of, c_of], sign * on_grid[j_of + 1, c_of],
                           1e-14 * max(1.0, abs(t_new)) / h)
-        rank = np.arange(c_of.size) - np.searchsorted(c_of, c_of)  # 0: first root, 1: second
-        roots = np.full((agents.size, 2), np.inf)
+        rank = np.arange(c_of.size) - np.searchsorted(c_of, c_of)  # 0: first root, 1: second..
+        roots = np.full((agents.size, max(1, int(count.max(initial=0)))), np.inf)
         roots[c_of, rank] = found
         side0 = side[0]
         # the agents with a crossing, or on the other side from the step's start (else: a
@@ -1095,7 +1095,7 @@ class _Integrator:
         ids = agents[keep]
         first = np.where(count[keep] > 0, roots[keep, 0], 0.0)  # each one's first switch
         at = np.flatnonzero(np.isfinite(sw.roots.ravel()))
-        s_c, s_rank = at // 2, at % 2  # (S,) the crossing's agent (in keep) and rank
+        s_c, s_rank = np.divmod(at, sw.roots.shape[1])  # (S,) the crossing's agent, rank
         s_r = sw.roots[s_c, s_rank]
         index, mask = wiring.index[ids[s_c]], wiring.mask[ids[s_c]]  # (S, slots)
         where = np.clip(np.searchsorted(ids, index), 0, ids.size - 1)
@@ -1125,9 +1125,11 @@ class _Integrator:
             self.shifts += moving.size
             sw.roots[s_c[moving], s_rank[moving]] = shifted
             r = sw.roots
-            if (np.any(~((r > 0.0) & (r < 1.0)) & np.isfinite(r))
-                    or np.any(r[:, 1] < r[:, 0])):
+            with np.errstate(invalid="ignore"):  # inf - inf: no crossing there
+                disorder = np.any(np.diff(r, axis=1) < 0)
+            if np.any(~((r > 0.0) & (r < 1.0)) & np.isfinite(r)) or disorder:
                 self.uncorrectable += 1
+                self.h_cap = min(self.h_cap, 0.5 * h)  # fewer crossings in the next step
                 return None
         delta = np.zeros((dim, N))
         w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
