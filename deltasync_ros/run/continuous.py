@@ -917,6 +917,10 @@ class _Integrator:
             # the last step ended at a jump of w: go on from its other side, at the step size
             # the error control had before the jump cut its step short
             self.jumps += 1
+            if (self.auto and not self.correct and self.method != "Radau"
+                    and len(self.cuts) == SWITCH_WINDOW):
+                # jumps (and switches), not accuracy, set the step: RK45's cheaper stages
+                self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
             self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
@@ -947,7 +951,8 @@ class _Integrator:
         if returns and not self.correct:  # corrected: _corrected searches them anyway
             dense = solver.dense_output()
             returns = self._returns(dense, t_old, t_new, returns)
-        self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
+        at_jump = self.bound < self.horizon and t_new >= self.bound
+        self.cuts = (self.cuts + [bool(changed or returns or at_jump)])[-SWITCH_WINDOW:]
         if self.correct and (changed or returns):
             dense = solver.dense_output()
             steps = [(law, i, int(self.modes[law][i]), int(natural[law][i]))
