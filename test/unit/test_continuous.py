@@ -387,3 +387,45 @@ def test_samples_inside_corrected_steps_are_those_of_exact_location():
     assert result.summary["switches_corrected"] > 20
     for name in ("rho", "zeta_norm", "y"):
         assert _rel(corrected[name], exact[name]) < 1e-7, name
+
+
+SAWTOOTH = "config/paper/noncollab_vicsek_n25_sawtooth.yaml"
+
+
+def test_next_jump_is_the_sawtooths_first_jump_after_t():
+    """(w_i2) jumps where i t = k + 1/2: between t and next_jump(t) no agent's round(i t)
+    changes, and just after it some agent's does; on the held branch w is smooth there."""
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape)
+    ids = np.arange(1, scenario.n_agents + 1, dtype=float)
+    rng = np.random.default_rng(3)
+    for t in np.concatenate([rng.uniform(0, 5, 40), [0.0, 0.5, 1.5 / 3]]):
+        nxt = field.next_jump(float(t))
+        assert t < nxt <= t + 1.0 / ids[-1] + 1e-12  # agent N jumps every 1/N s
+        inside = np.linspace(t, nxt, 7)[1:-1]
+        rounds = np.round(np.outer(inside, ids))
+        assert np.all(rounds == rounds[0])
+        assert np.any(np.round((nxt + 1e-9) * ids) != rounds[0])
+        field.hold_branch(float(t), nxt)
+        for x in (nxt, nxt - 1e-12):  # the left limit at the jump itself
+            np.testing.assert_allclose(field._w(x)[0], ids * x - rounds[0], atol=1e-9)
+        field.hold_branch(float(t), None)
+
+
+def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
+    """Split at the sawtooth's jumps, the default run agrees with rtol 1e-12 to 1e-9
+    (measured 7.7e-14 over 1 s); stepping across them costs many rejected steps and is
+    further off (measured 1.8e-8 over 1 s, 30x the right-hand sides)."""
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    runs = {name: run_continuous(scenario, design, t_final=0.2, keep_trajectory=False,
+                                 **kw).summary
+            for name, kw in (("split", {}), ("tight", {"rtol": 1e-12, "atol": 1e-14}),
+                             ("stepped", {"split_jumps": False}))}
+    ids = np.arange(1, scenario.n_agents + 1)
+    jumps = {round((k + 0.5) / i, 9) for i in ids for k in range(int(0.2 * i) + 1)
+             if (k + 0.5) / i < 0.2}
+    assert runs["split"]["jumps_split"] == len(jumps)
+    assert runs["stepped"]["jumps_split"] == 0
+    assert _rel(runs["split"]["rho_final"], runs["tight"]["rho_final"]) < 1e-9
+    assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
