@@ -33,9 +33,10 @@ SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 step
 _SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
 SWITCHING = ("auto", "located", "corrected", "stepped")
 CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this many agents on
-SWITCH_RTOL = 1e-10  # corrected switches: the bound on the correction's estimated remainder
+SWITCH_RTOL = 1e-9  # corrected switches: the bound on the correction's estimated remainder
 CORRECTION_TERMS = 5  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
+VARIATION_CHECK = True  # corrected switches: estimate J's variation over the step (delta2)
 
 
 class PAlphaTable:
@@ -1163,6 +1164,15 @@ class _Integrator:
                                                       keepdims=True)
         last, before = (float(np.max(np.abs(t) / scale)) for t in terms[-1:-3:-1])
         remainder = last * last / before if before > 0 else last
+        if VARIATION_CHECK and remainder <= 1.0 and K >= 2:
+            # J's variation over the step: delta2 with J at a second point, nearer the
+            # crossings; their difference bounds what freezing J at Y(t*) costs delta2
+            x_b = float(np.mean(starts)) + 0.25 * (1.0 - float(np.mean(starts)))
+            t_b = t_old + x_b * h
+            y_b = dense(t_b).reshape(shape)
+            f_b = field.rates(t_b, y_b, modes)
+            moved = field.rates(t_b, y_b + w[2], modes) - f_b
+            remainder = max(remainder, float(np.max(np.abs(moved - terms[1]) / scale)))
         if remainder > 1.0:
             # the terms converge like (h |J|)^k: a shorter step next (delta_3^2 / delta_2 goes
             # like h^5), relaxed again by each accepted step
