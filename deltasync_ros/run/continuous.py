@@ -33,10 +33,10 @@ SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 step
 _SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
 SWITCHING = ("auto", "located", "corrected", "stepped")
 CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this many agents on
-SWITCH_RTOL = 1e-9  # corrected switches: the bound on the correction's estimated remainder
-CORRECTION_TERMS = 5  # corrected switches: delta1 .. delta_K of the Picard series
+SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimated remainder
+CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
-VARIATION_CHECK = True  # corrected switches: estimate J's variation over the step (delta2)
+VARIATION_CHECK = False  # corrected switches: estimate J's variation over the step (delta2)
 
 
 class PAlphaTable:

@@ -306,16 +306,15 @@ def test_corrected_switches_agree_with_exact_location_and_do_not_end_the_step():
     for n in (30, 60):
         exact, corrected = runs[n, "located"], runs[n, "corrected"]
         assert corrected["switching"] == "corrected" and exact["switching"] == "located"
-        # measured 1.3e-10 (N = 30) and 1.3e-10 (N = 60)
+        # measured 3.2e-9 (N = 30) and 4.8e-9 (N = 60)
         assert _rel(corrected["rho_final"], exact["rho_final"]) < 1e-7
         assert exact["cut_steps"] == exact["mode_switches"] > 30
         assert corrected["switches_corrected"] > 0.7 * corrected["mode_switches"]
         assert corrected["cut_steps"] == corrected["correction_fallbacks"]
         assert corrected["integrator_steps"] < exact["integrator_steps"]
     # twice the agents, about twice the switches: the located run takes one more step per
-    # switch (39 -> 72 switches, 113 -> 145 steps measured), the corrected run's steps grow
-    # by less than half of that (105 -> 118: the refused corrections, more of them where
-    # more agents cross in one step; the chirp's top frequency doubles too)
+    # switch (39 -> 72 switches, 113 -> 145 steps measured), the corrected run's steps do not
+    # grow (98 -> 97; the chirp's top frequency doubles too)
     grown = {s: runs[60, s]["integrator_steps"] - runs[30, s]["integrator_steps"]
              for s in ("located", "corrected")}
     assert runs[60, "located"]["mode_switches"] > 1.6 * runs[30, "located"]["mode_switches"]
