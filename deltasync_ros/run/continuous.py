@@ -1338,40 +1338,43 @@ def run_continuous(
         last = AgentState(Z, state0.extra)
         return True
 
-    y0 = state0.Z.ravel().copy()
-    next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
-    integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
-                             locate=switching in ("located", "corrected"), locator=locator,
-                             correct=switching == "corrected", switch_rtol=switch_rtol,
-                             split=split_jumps)
-    t = 0.0
-    while failure is None and next_k <= steps:
-        t_end, y_end, dense, message = integrator.step()
-        if message is not None:
-            failure = DivergenceError(0, float(t_end), f"the integrator failed ({message})",
-                                      "try the lockstep engine")
-            break
-        while next_k <= steps and (grid[next_k] <= t_end or next_k == steps and
-                                   t_end >= horizon):
-            Z = y_end if grid[next_k] >= t_end else dense(grid[next_k])
-            if not sample(next_k, np.asarray(Z).reshape(shape).copy()):
+    try:
+        y0 = state0.Z.ravel().copy()
+        next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
+        integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
+                                 locate=switching in ("located", "corrected"), locator=locator,
+                                 correct=switching == "corrected", switch_rtol=switch_rtol,
+                                 split=split_jumps)
+        t = 0.0
+        while failure is None and next_k <= steps:
+            t_end, y_end, dense, message = integrator.step()
+            if message is not None:
+                failure = DivergenceError(0, float(t_end), f"the integrator failed ({message})",
+                                          "try the lockstep engine")
                 break
-            next_k += 1
-            if progress is not None:
-                progress(next_k - 1, steps, time.perf_counter() - start)
-        if not np.all(np.isfinite(y_end)) or np.max(np.abs(y_end)) > sim.divergence_bound:
-            if failure is None:
-                state = field.state(y_end.reshape(shape))
-                bad = kernel.divergence(state, sim.divergence_bound) or (0, "state")
-                failure = DivergenceError(bad[0] + 1, float(t_end), bad[1],
-                                          "the continuous engine diverged too")
-            break
-        t = t_end
-        if on_time is not None:
-            on_time(t, horizon, time.perf_counter() - start)
-        if interrupt is not None and interrupt.is_set() and next_k <= steps:
-            failure = RunInterrupted(f"at t = {t:.6g} s reached (of {horizon:g} s)")
-            break
+            while next_k <= steps and (grid[next_k] <= t_end or next_k == steps and
+                                       t_end >= horizon):
+                Z = y_end if grid[next_k] >= t_end else dense(grid[next_k])
+                if not sample(next_k, np.asarray(Z).reshape(shape).copy()):
+                    break
+                next_k += 1
+                if progress is not None:
+                    progress(next_k - 1, steps, time.perf_counter() - start)
+            if not np.all(np.isfinite(y_end)) or np.max(np.abs(y_end)) > sim.divergence_bound:
+                if failure is None:
+                    state = field.state(y_end.reshape(shape))
+                    bad = kernel.divergence(state, sim.divergence_bound) or (0, "state")
+                    failure = DivergenceError(bad[0] + 1, float(t_end), bad[1],
+                                              "the continuous engine diverged too")
+                break
+            t = t_end
+            if on_time is not None:
+                on_time(t, horizon, time.perf_counter() - start)
+            if interrupt is not None and interrupt.is_set() and next_k <= steps:
+                failure = RunInterrupted(f"at t = {t:.6g} s reached (of {horizon:g} s)")
+                break
+    finally:  # the field's w as defined again, for any later use of it
+        field.hold_branch(0.0, None)
     wall = time.perf_counter() - start
     summary = acc.summary(rho_final=kernel.rho(last),
                           alpha_final=kernel.alpha(last), t_final=horizon, wall_s=wall)

@@ -430,3 +430,25 @@ def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
     assert runs["stepped"]["jumps_split"] == 0
     assert _rel(runs["split"]["rho_final"], runs["tight"]["rho_final"]) < 1e-9
     assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
+
+
+def test_a_split_run_leaves_w_as_defined(monkeypatch):
+    """The branch a split run holds w on between two jumps ends with the run: afterwards the
+    field's w is the sawtooth as defined again (i t - round(i t)) at every t."""
+    from deltasync_ros.run import continuous
+
+    fields = []
+
+    class Recorded(continuous.NetworkField):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            fields.append(self)
+
+    monkeypatch.setattr(continuous, "NetworkField", Recorded)
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    result = run_continuous(scenario, design, t_final=0.05, keep_trajectory=False)
+    assert result.summary["jumps_split"] > 0
+    (field,) = fields
+    ids = np.arange(1, scenario.n_agents + 1, dtype=float)
+    for t in (0.3, 0.71, 2.0):  # none on the branch of the run's last step
+        np.testing.assert_array_equal(field._w(t)[0], ids * t - np.round(ids * t))
