@@ -417,7 +417,10 @@ def test_next_jump_is_the_sawtooths_first_jump_after_t():
 def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
     """Split at the sawtooth's jumps, the default run agrees with rtol 1e-12 to 1e-9
     (measured 7.7e-14 over 1 s); stepping across them costs many rejected steps and is
-    further off (measured 1.8e-8 over 1 s, 30x the right-hand sides)."""
+    further off (measured 1.8e-8 over 1 s, 30x the right-hand sides). The tight reference
+    splits too, on the same branches: the run that steps across the jumps, w as defined at
+    every t, is the independent check of the branch held between two jumps (measured 5.8e-9
+    over these 0.2 s; w on a wrong branch up to a jump is off by 1 there)."""
     scenario, design = load_and_design(SAWTOOTH, "test")
     runs = {name: run_continuous(scenario, design, t_final=0.2, keep_trajectory=False,
                                  **kw).summary
@@ -429,6 +432,7 @@ def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
     assert runs["split"]["jumps_split"] == len(jumps)
     assert runs["stepped"]["jumps_split"] == 0
     assert _rel(runs["split"]["rho_final"], runs["tight"]["rho_final"]) < 1e-9
+    assert _rel(runs["split"]["rho_final"], runs["stepped"]["rho_final"]) < 1e-7
     assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
 
 
