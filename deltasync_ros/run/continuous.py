@@ -824,6 +824,11 @@ class _Integrator:
             self._reuse = reuse_jacobian
             options["jac"] = self._jac
         bound = self.horizon
+        last = getattr(self, "bound", None)
+        if self.split and last is not None and last < self.horizon and t0 >= last:
+            # a restart at the jump the last step ended at (from here, a switch handled
+            # there, or a change of method): every jump reached counts once
+            self.jumps += 1
         if self.split:  # w jumps there: the step ends at the jump, the next starts after it
             bound = min(self.horizon, self.field.next_jump(t0))
             self.field.hold_branch(t0, bound)
@@ -917,7 +922,6 @@ class _Integrator:
         if self.solver.status == "finished" and self.solver.t < self.horizon:
             # the last step ended at a jump of w: go on from its other side, at the step size
             # the error control had before the jump cut its step short
-            self.jumps += 1
             if (self.auto and not self.correct and self.method != "Radau"
                     and len(self.cuts) == SWITCH_WINDOW):
                 # jumps (and switches), not accuracy, set the step: RK45's cheaper stages
