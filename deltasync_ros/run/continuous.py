@@ -1103,7 +1103,9 @@ class _Integrator:
         # delta1 (x_j of those agents) at the crossing. Switching values read x_j directly.
         # All such crossings at once, each from the unshifted crossings of the step.
         ids = agents[keep]
-        first = np.where(count[keep] > 0, roots[keep, 0], 0.0)  # each one's first switch
+        # where each one's correction begins: its first switch, or x = 0 for one that starts
+        # the step on the other side from its frozen mode (sigma - sigma_frozen != 0 from 0)
+        first = np.where(sw.side0 == sw.frozen, roots[keep, 0], 0.0)
         at = np.flatnonzero(np.isfinite(sw.roots.ravel()))
         s_c, s_rank = np.divmod(at, sw.roots.shape[1])  # (S,) the crossing's agent, rank
         s_r = sw.roots[s_c, s_rank]
@@ -1193,7 +1195,8 @@ class _Integrator:
         if t_new < self.horizon:
             self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
             self._maybe_go_stiff(t_new, y_corr)
-        t_first = t_old + h * (float(np.min(starts)) if starts.size else 0.0)
+        begins = np.where(sw.side0 == sw.frozen, starts, 0.0)  # as ``first``, moved roots
+        t_first = t_old + h * (float(np.min(begins)) if begins.size else 0.0)
         everyone = np.arange(ids.size)
 
         def local(x):
