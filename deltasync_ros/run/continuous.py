@@ -963,6 +963,10 @@ class _Integrator:
             steps = [(law, i, int(self.modes[law][i]), int(natural[law][i]))
                      for law, i in changed] + returns
             done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
+            if done is _NOTHING and changed:
+                # a change at the step's end only: nothing to correct inside the step, and no
+                # cut; the next step starts in the modes of its start
+                return self._at_end(t_new, y_new, dense, natural, len(changed))
             if done is not None and done is not _NOTHING:
                 return done
             if done is None:
@@ -1007,6 +1011,19 @@ class _Integrator:
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
+
+    def _at_end(self, t_new, y_new, dense, natural, changes):
+        """corrected: the step as taken, where the only switches are at its end (a zero
+        correction): the modes become the natural ones there and the integrator restarts."""
+        self.modes = {"rho": natural["rho"].copy()}
+        self.switches += changes
+        self.corrected += changes
+        if self.cuts:
+            self.cuts[-1] = False
+        self._relax_cap()
+        if t_new < self.horizon:
+            self._start(t_new, y_new, self.solver.h_abs, reuse_jacobian=True)
+        return t_new, y_new, dense, None
 
     def _returns(self, dense, t_old, t_new, returns):
         """The crossings and returns within the step among the candidates (agents that a
