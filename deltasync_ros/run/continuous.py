@@ -36,6 +36,7 @@ CORRECT_FROM = 100  # switching auto: per-agent corrected switches from this man
 SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimated remainder
 CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
+VARIATION_CHECK = False  # corrected switches: estimate J's variation over the step (delta2)
 
 
 class PAlphaTable:
@@ -260,6 +261,7 @@ class NetworkField:
         ids = self._agents.astype(np.float64)
         self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
         self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
+        self._branch = None  # split jumps: round(i t) of the sawtooth between two of its jumps
         self._w_shape = (getattr(disturbance, "q", 1), shape[1])
         self.shape = shape
         self.n_agents = shape[1]
@@ -340,6 +342,29 @@ class NetworkField:
             values["g"] = g.reshape(g.shape[0], k, M)
         return values
 
+    def switching_pairs(self, Zc: np.ndarray, cols: np.ndarray, agents) -> dict:
+        """The switching value of agents[r] at state r, for every r at once: Zc (dim, len(cols),
+        R) holds the states' components of the agents ``cols`` (sorted, which must include
+        each agent and its in-neighbours); the result per law (R,)."""
+        idx = np.asarray(agents, dtype=np.int64)
+        wiring, kernel = self.wiring, self.kernel
+        dim, R = Zc.shape[0], idx.size
+        index = wiring.index[idx]  # (R, s)
+        slots = index.shape[1]
+        at = np.arange(R)
+        own = Zc[:, np.searchsorted(cols, idx), at]  # (dim, R)
+        where = np.clip(np.searchsorted(cols, index), 0, cols.size - 1)  # padding: masked
+        sources = Zc[:, where, at[:, None]].reshape(dim, R * slots)
+        extra = {}
+        if self.collaborative:  # the switching values do not involve the gain
+            extra = {"K": np.zeros((kernel.m, kernel.n, R))}
+        outputs = kernel.outputs(AgentState(sources))
+        sums = {name: weighted_sum(wiring.weights[idx], v.reshape((R, slots, -1)),
+                                   wiring.mask[idx])
+                for name, v in outputs.items()}
+        field = kernel._field(AgentState(own, extra), self.degree[idx], sums)
+        return self._switching(field.signals(own))
+
     def switching(self, Z: np.ndarray) -> dict:
         return self._switching(self._field(Z)[2])
 
@@ -406,12 +431,33 @@ class NetworkField:
             return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
-            return self._components(it - np.round(it))
+            return self._components(it - (np.round(it) if self._branch is None
+                                          else self._branch))
         with np.errstate(all="ignore"):
             values = self.disturbance._evaluate(self._agents, np.array([float(t)]))[0]
         if not np.isfinite(values).all():
             self.disturbance.sample_all(t)
         return np.asarray(values, float).T
+
+    def next_jump(self, t: float) -> float:
+        """The first time after t at which w jumps, or inf (w continuous). The sawtooth (w_i2)
+        jumps where i t = k + 1/2; jumps of several agents within 1e-12 s count as one."""
+        if self._sawtooth is None:
+            return math.inf
+        i = self._sawtooth
+        k = np.floor(i * t - 0.5) + 1.0
+        times = (k + 0.5) / i
+        times = np.where(times <= t, (k + 1.5) / i, times)
+        first = float(np.min(times))
+        return float(np.max(times[times <= first + 1e-12 * max(1.0, first)]))
+
+    def hold_branch(self, t0: float, t1: float | None) -> None:
+        """Between two jumps w is smooth: from now on evaluate it on its branch over (t0, t1),
+        so that a step ending at a jump sees its left limit and the next one its right limit
+        (None: w as defined, at every t)."""
+        if self._sawtooth is not None:
+            self._branch = (None if t1 is None or not math.isfinite(t1)
+                            else np.round(self._sawtooth * (0.5 * (t0 + t1))))
 
     def sparsity(self) -> sparse.csc_matrix:
         """Jacobian pattern of the raveled component-major state (index c N + i): agent i's
@@ -528,44 +574,77 @@ def _chebyshev(degree: int):
     return _CHEBYSHEV[degree]
 
 
-def _clenshaw(c: list, x: float) -> float:
-    """The Chebyshev series with coefficients ``c`` at 2 x - 1 (Clenshaw's recurrence)."""
+def _clenshaw(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Chebyshev series at 2 x - 1, column by column: coef (M, k), x (k,) (Clenshaw's
+    recurrence, elementwise, so each column's value is that of the scalar recurrence)."""
     s2 = 2.0 * (2.0 * x - 1.0)
-    b1 = b2 = 0.0
-    for ck in c[:0:-1]:
+    b1 = np.zeros_like(x)
+    b2 = np.zeros_like(x)
+    for ck in coef[:0:-1]:
         b1, b2 = ck + s2 * b1 - b2, b1
-    return c[0] + 0.5 * s2 * b1 - b2
+    return coef[0] + 0.5 * s2 * b1 - b2
 
 
 def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
     """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
     by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
     halves the stale end's value) until the bracket is below ``xtol``. Returns the end of each
-    bracket where the series is >= 0. Scalar floats: usually one or two agents switch."""
-    out = np.empty(coef.shape[1])
-    for col in range(coef.shape[1]):
-        c = coef[:, col].tolist()
-        lo, hi, f_lo, f_hi = float(a[col]), float(b[col]), float(fa[col]), float(fb[col])
-        moved = 0
+    bracket where the series is >= 0. All columns at once (a step of a large network has
+    hundreds of crossings); each column's arithmetic is the scalar iteration's, elementwise."""
+    coef = np.asarray(coef, float)
+    lo, hi = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
+    f_lo, f_hi = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
+    moved = np.zeros(lo.shape, dtype=np.int8)
+    for _ in range(iterations):
+        active = np.flatnonzero(hi - lo > xtol)
+        if active.size == 0:
+            break
+        l, u, fl, fu, m = lo[active], hi[active], f_lo[active], f_hi[active], moved[active]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x = (l * fu - u * fl) / (fu - fl)
+        x = np.where((fu != fl) & (l < x) & (x < u), x, 0.5 * (l + u))
+        fx = _clenshaw(coef[:, active], x)
+        right = fx >= 0  # the root is at or left of x
+        lo[active] = np.where(right, l, x)
+        hi[active] = np.where(right, x, u)
+        f_lo[active] = np.where(right, np.where(m == 1, fl * 0.5, fl), fx)
+        f_hi[active] = np.where(right, fx, np.where(m == -1, fu * 0.5, fu))
+        moved[active] = np.where(right, 1, -1)
+    return hi
+
+
+def _roots(coef, a, b, fa, fb, xtol, iterations: int = 8):
+    """``_illinois``'s roots by safeguarded Newton iterations, for the many crossings of a
+    corrected step: from the secant point of each bracket, x -= f / f' (f' from the
+    derivative's series) while the iterate stays in its bracket; then a bracket of width
+    ``xtol`` around each converged iterate is checked to hold the sign change, and its end
+    where the series is >= 0 is the root. Columns where that fails go to ``_illinois``. The
+    polynomials are smooth on the grid's brackets, so two or three iterations converge."""
+    coef = np.asarray(coef, float)
+    a, b = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
+    fa, fb = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
+    der = 2.0 * chebyshev.chebder(coef, axis=0)  # d/dx of the series in 2 x - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x = np.where(fb != fa, (a * fb - b * fa) / (fb - fa), 0.5 * (a + b))
+        x = np.where((a < x) & (x < b), x, 0.5 * (a + b))
+        good = np.ones(x.shape, dtype=bool)
         for _ in range(iterations):
-            if hi - lo <= xtol:
+            step = _clenshaw(coef, x) / _clenshaw(der, x)
+            x = x - np.where(np.isfinite(step), step, 0.0)
+            good &= np.isfinite(step) & (a <= x) & (x <= b)
+            if not np.any(good & (np.abs(step) > 0.25 * xtol)):
                 break
-            x = (lo * f_hi - hi * f_lo) / (f_hi - f_lo) if f_hi != f_lo else 0.5 * (lo + hi)
-            if not lo < x < hi:
-                x = 0.5 * (lo + hi)
-            fx = _clenshaw(c, x)
-            if fx >= 0:  # the root is at or left of x
-                hi, f_hi = x, fx
-                if moved == 1:
-                    f_lo *= 0.5
-                moved = 1
-            else:
-                lo, f_lo = x, fx
-                if moved == -1:
-                    f_hi *= 0.5
-                moved = -1
-        out[col] = hi
+    lo, hi = np.maximum(a, x - 0.5 * xtol), np.minimum(b, x + 0.5 * xtol)
+    f_lo, f_hi = _clenshaw(coef, lo), _clenshaw(coef, hi)
+    ok = good & (f_hi >= 0) & ((f_lo < 0) | (lo == a))
+    out = hi.copy()
+    bad = np.flatnonzero(~ok)
+    if bad.size:
+        out[bad] = _illinois(coef[:, bad], a[bad], b[bad], fa[bad], fb[bad], xtol)
     return out
+
+
+_NOTHING = object()  # _corrected: no crossing inside the step after all
 
 
 class _Lazy:
@@ -601,6 +680,55 @@ def _gauss_legendre(count: int):
     return _GAUSS[count]
 
 
+class _Switchers:
+    """The agents that switch inside a corrected step, and the integrals of their correction.
+
+    Per agent c: the Chebyshev series (in 2 x - 1) of g_c(x) = B~^T P xi_hat_c (``coef_g``,
+    (k, M, m)) and of int_0^x |g_c|^2 (``antider``, (M + 1, k)), its crossings in time order
+    (``roots``, (k, R), inf after its last), the side of its threshold at x = 0
+    (``side0``) and its frozen mode (``frozen``). ``moments`` integrates any of them to any
+    x, all at once, by Gauss-Legendre quadrature on the pieces between the crossings.
+    """
+
+    def __init__(self, coef_g, antider, roots, side0, frozen, nodes: int):
+        self.coef_g, self.antider, self.roots = coef_g, antider, roots
+        self.side0, self.frozen = side0, frozen
+        self.gl_x, self.gl_w = _gauss_legendre(nodes)
+        # on each piece [0, r1], [r1, r2], ..., [r_R, x]: sigma_c - sigma_c^frozen
+        on = side0[:, None] != (np.arange(roots.shape[1] + 1) % 2 == 1)[None, :]
+        self.jump = on.astype(float) - frozen.astype(float)[:, None]
+
+    def moments(self, c, upto, count: int):
+        """For agents c (P,) up to x = upto (P,): (int_0^upto (sigma - sigma_frozen) g^2 dx,
+        [int_0^upto (upto - x)^k / k! P0(x) g(x) dx for k < count]), shapes (P,), (P, count,
+        m), with P0(x) = int_0^x (sigma - sigma_frozen) g^2."""
+        c = np.asarray(c, dtype=np.int64)
+        upto = np.asarray(upto, float)
+        clipped = np.minimum(self.roots[c], upto[:, None])  # no crossing: a piece of width 0
+        edges = np.concatenate([np.zeros((c.size, 1)), clipped, upto[:, None]], axis=1)
+        a, b = edges[:, :-1], edges[:, 1:]  # (P, R + 1)
+        width, jump = b - a, self.jump[c]
+        xs = a[..., None] + width[..., None] * self.gl_x  # (P, R + 1, n)
+        top = self.antider.shape[0] - 1
+        V = chebyshev.chebvander(2 * np.concatenate([xs, a[..., None], b[..., None]], axis=2)
+                                 - 1, top)  # (P, R + 1, n + 2, top + 1)
+        G = np.einsum("pqnt,tp->pqn", V, self.antider[:, c])
+        inc = jump * (G[..., -1] - G[..., -2])  # each piece's share of P0
+        before = np.zeros_like(inc)  # P0 at each piece's start
+        for q in range(1, inc.shape[1]):
+            before[:, q] = before[:, q - 1] + inc[:, q - 1]
+        P0 = before[..., None] + jump[..., None] * (G[..., :-2] - G[..., -2:-1])
+        gx = np.einsum("pqnt,ptm->pqnm", V[..., :-2, :top], self.coef_g[c])
+        weights = width[..., None] * self.gl_w * P0  # (P, R + 1, n)
+        lever = upto[:, None, None] - xs
+        I = np.empty((c.size, count, gx.shape[-1]))
+        factorial = 1.0
+        for k in range(count):
+            I[:, k] = np.einsum("pqn,pqnm->pm", weights * lever ** k / factorial, gx)
+            factorial *= k + 1
+        return before[:, -1] + inc[:, -1], I
+
+
 class _Corrected:
     """A corrected step's dense output: the frozen step's plus, at each time, every switching
     agent's own correction up to that time (delta0 and delta1 of ``_Integrator._corrected``,
@@ -626,8 +754,11 @@ class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
     def __init__(self, field, method, t0, y0, horizon, rtol, atol, locate=True,
-                 locator="polynomial", correct=False, switch_rtol=SWITCH_RTOL):
+                 locator="polynomial", correct=False, switch_rtol=SWITCH_RTOL, split=True):
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
+        self.split = split  # stop at the known jumps of w (``NetworkField.next_jump``)
+        self.jumps = 0  # restarts at a jump of w
+        self._h_free = None  # the last step size that no jump cut short
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
         self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
@@ -693,11 +824,21 @@ class _Integrator:
                 self._jacobian = SparseJacobian(self.field)
             self._reuse = reuse_jacobian
             options["jac"] = self._jac
+        bound = self.horizon
+        last = getattr(self, "bound", None)
+        if self.split and last is not None and last < self.horizon and t0 >= last:
+            # a restart at the jump the last step ended at (from here, a switch handled
+            # there, or a change of method): every jump reached counts once
+            self.jumps += 1
+        if self.split:  # w jumps there: the step ends at the jump, the next starts after it
+            bound = min(self.horizon, self.field.next_jump(t0))
+            self.field.hold_branch(t0, bound)
+        self.bound = bound
         if first_step is not None:
-            first_step = min(first_step, self.horizon - t0, self.h_cap)
+            first_step = min(first_step, bound - t0, self.h_cap)
         old = getattr(self, "solver", None)
         self.solver = _SOLVERS[self.method](
-            self.fun, t0, y0, self.horizon, rtol=self.rtol, atol=self.atol,
+            self.fun, t0, y0, bound, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
         self.solver.max_step = self.h_cap
@@ -779,6 +920,14 @@ class _Integrator:
 
     def step(self):
         """One accepted step; returns (t_end, y_end, dense or None, message or None)."""
+        if self.solver.status == "finished" and self.solver.t < self.horizon:
+            # the last step ended at a jump of w: go on from its other side, at the step size
+            # the error control had before the jump cut its step short
+            if (self.auto and not self.correct and self.method != "Radau"
+                    and len(self.cuts) == SWITCH_WINDOW):
+                # jumps (and switches), not accuracy, set the step: RK45's cheaper stages
+                self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
+            self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
         self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None
@@ -789,6 +938,8 @@ class _Integrator:
         self.steps += 1
         self.method_steps[self.method] = self.method_steps.get(self.method, 0) + 1
         t_old, t_new, y_new = solver.t_old, solver.t, solver.y
+        if t_new < self.bound:
+            self._h_free = solver.h_abs
         if not self.locate:
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, _Lazy(solver), None
@@ -802,11 +953,28 @@ class _Integrator:
             for i in np.flatnonzero((seen[law] != self.modes[law])
                                     & (natural[law] == self.modes[law]))]
         dense = None
-        if returns:
+        candidates = returns
+        if returns and not self.correct:  # corrected: _corrected searches them anyway
             dense = solver.dense_output()
-            times, found = self._crossings(dense, t_old, t_new, returns, found=True)
-            returns = [r for r, hit in zip(returns, found, strict=True) if hit]
-        self.cuts = (self.cuts + [bool(changed or returns)])[-SWITCH_WINDOW:]
+            returns = self._returns(dense, t_old, t_new, returns)
+        at_jump = self.bound < self.horizon and t_new >= self.bound
+        self.cuts = (self.cuts + [bool(changed or returns or at_jump)])[-SWITCH_WINDOW:]
+        if self.correct and (changed or returns):
+            dense = solver.dense_output()
+            steps = [(law, i, int(self.modes[law][i]), int(natural[law][i]))
+                     for law, i in changed] + returns
+            done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
+            if done is _NOTHING and changed:
+                # a change at the step's end only: nothing to correct inside the step, and no
+                # cut; the next step starts in the modes of its start
+                return self._at_end(t_new, y_new, dense, natural, len(changed))
+            if done is not None and done is not _NOTHING:
+                return done
+            if done is None:
+                self.fallbacks += 1
+                returns = self._returns(dense, t_old, t_new, candidates)
+            else:  # no crossing inside: the stages only came near the threshold
+                returns = []
         if not changed and not returns:
             if self.h_cap < np.inf:
                 self._relax_cap()
@@ -823,11 +991,6 @@ class _Integrator:
             dense = solver.dense_output()
         steps = [(law, i, int(self.modes[law][i]), int(natural[law][i])) for law, i in changed]
         steps += returns
-        if self.correct:
-            done = self._corrected(dense, t_old, t_new, y_new, steps, natural)
-            if done is not None:
-                return done
-            self.fallbacks += 1
         self.cut_steps += 1
         if self.locator == "brentq":
             times = np.array([self._crossing(dense, t_old, t_new, i, law, old, new)
@@ -849,6 +1012,27 @@ class _Integrator:
         if t_cross < self.horizon:
             self._start(t_cross, y_cross, t_new - t_old, reuse_jacobian=True)
         return t_cross, y_cross, dense, None
+
+    def _at_end(self, t_new, y_new, dense, natural, changes):
+        """corrected: the step as taken, where the only switches are at its end (a zero
+        correction): the modes become the natural ones there and the integrator restarts."""
+        self.modes = {"rho": natural["rho"].copy()}
+        self.switches += changes
+        self.corrected += changes
+        if self.cuts:
+            self.cuts[-1] = False
+        self._relax_cap()
+        if t_new < self.horizon:
+            self._start(t_new, y_new, self.solver.h_abs, reuse_jacobian=True)
+        return t_new, y_new, dense, None
+
+    def _returns(self, dense, t_old, t_new, returns):
+        """The crossings and returns within the step among the candidates (agents that a
+        stage saw on the other side) that the switching polynomial shows."""
+        if not returns:
+            return []
+        _, found = self._crossings(dense, t_old, t_new, returns, found=True)
+        return [r for r, hit in zip(returns, found, strict=True) if hit]
 
     def _corrected(self, dense, t_old, t_new, y_new, steps, natural):
         """The step as taken, with every switch inside it accounted for by a local correction
@@ -884,8 +1068,9 @@ class _Integrator:
         the step, a return, or an in-neighbour's: the switching value reads x_j of both) is a
         crossing of X, which Y's switching value misplaces by O(|delta1| / |value'|): it is
         moved by -(value(Y + delta1) - value(Y)) / value' at the crossing (Newton), with delta1
-        of those agents at that time. More than two crossings of one agent in a step, or a
-        moved crossing that leaves the step or passes another, is not corrected.
+        of those agents at that time. An agent may cross any number of times in the step (each
+        piece between two crossings is one quadrature). A moved crossing that leaves the step
+        or passes another is not corrected (and the next step is halved).
         """
         field, solver = self.field, self.solver
         dim, N = field.shape
@@ -905,102 +1090,90 @@ class _Integrator:
         coef_g = np.einsum("ab,mkb->kam", inverse, batch["g"])  # (k, M, m)
         coef_g2 = inverse @ np.sum(batch["g"] ** 2, axis=0).T  # (M, k)
         on_grid = grid_vander @ coef_gap  # (G, k)
-        xtol = 1e-14 * max(1.0, abs(t_new)) / h
         K = CORRECTION_TERMS
-        gl_x, gl_w = _gauss_legendre((3 * degree + K + 2) // 2 + 1)
-        factorials = [float(math.factorial(k)) for k in range(K)]
         kernel = field.kernel
         B = field.fused.B if field.fused is not None else _dense(kernel.AB)[
             :, kernel.n : kernel.n + kernel.m]
         n, rho_row = kernel.n, kernel.rho_row
-        frozen = self.modes["rho"]
-        delta = np.zeros((dim, N))
-        w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
-        crossings, starts = 0, []
-        sides, roots = {}, {}
-        for c, i in enumerate(agents):
-            side = on_grid[:, c] >= 0
-            found = []
-            for j in np.flatnonzero(side[1:] != side[:-1]):
-                sign = 1.0 if side[j + 1] else -1.0  # the root where sign * gap turns >= 0
-                found.append(float(_illinois(sign * coef_gap[:, c : c + 1], grid[j : j + 1],
-                                             grid[j + 1 : j + 2],
-                                             sign * on_grid[j : j + 1, c],
-                                             sign * on_grid[j + 1 : j + 2, c], xtol)[0]))
-            if len(found) > 2:
-                self.uncorrectable += 1
-                return None
-            if found or bool(side[0]) != bool(frozen[i]):  # else: a change at the end only
-                sides[c], roots[c] = bool(side[0]), found
-        antider = _antiderivative(coef_g2.shape[0]) @ coef_g2  # int_0^x g^2 dx, (M + 1, k)
-        top = antider.shape[0] - 1
-
-        def moments(c, i, upto, count):
-            """(int_0^upto (sigma - sigma_frozen) g^2, [int_0^upto (upto - x)^k / k! P0 g])."""
-            edges = [0.0] + [r for r in roots[c] if r < upto] + [upto]
-            acc, I = 0.0, np.zeros((count, B.shape[1]))
-            for piece, (a, b) in enumerate(zip(edges[:-1], edges[1:], strict=True)):
-                on = sides[c] != bool(piece % 2)  # the sides alternate at each root
-                jump = float(on) - float(frozen[i] > 0)
-                if b <= a:
-                    continue
-                xs = a + (b - a) * gl_x
-                V = chebyshev.chebvander(2 * np.append(xs, (a, b)) - 1, top)
-                G = V @ antider[:, c]
-                P0 = acc + jump * (G[:-2] - G[-2])
-                gx = V[:-2, :top] @ coef_g[c]  # (n_gl, m)
-                for k in range(count):
-                    I[k] += ((b - a) * gl_w * (upto - xs) ** k / factorials[k] * P0) @ gx
-                acc += jump * (G[-1] - G[-2])
-            return acc, I
-
+        frozen = self.modes["rho"][agents] > 0
+        # every crossing of every agent at once: one root per sign change on the grid
+        side = on_grid >= 0
+        changes = side[1:] != side[:-1]  # (G - 1, k)
+        count = changes.sum(axis=0)
+        c_of, j_of = np.nonzero(changes.T)  # by agent, then in time
+        sign = np.where(side[j_of + 1, c_of], 1.0, -1.0)  # the root where sign * gap turns >= 0
+        found = _roots(sign * coef_gap[:, c_of], grid[j_of], grid[j_of + 1],
+                          sign * on_grid[j_of, c_of], sign * on_grid[j_of + 1, c_of],
+                          1e-14 * max(1.0, abs(t_new)) / h)
+        rank = np.arange(c_of.size) - np.searchsorted(c_of, c_of)  # 0: first root, 1: second..
+        roots = np.full((agents.size, max(1, int(count.max(initial=0)))), np.inf)
+        roots[c_of, rank] = found
+        side0 = side[0]
+        # the agents with a crossing, or on the other side from the step's start (else: a
+        # change at the end only, which the next step's modes take up)
+        keep = np.flatnonzero((count > 0) | (side0 != frozen))
+        if keep.size == 0:  # no crossing inside the step: the caller goes on as without one
+            return _NOTHING
+        sw = _Switchers(coef_g[keep], _antiderivative(coef_g2.shape[0]) @ coef_g2[:, keep],
+                        roots[keep], side0[keep], frozen[keep], (3 * degree + K + 2) // 2 + 1)
         # A crossing after another switch that it reads (agent i's own earlier crossing, or
         # an in-neighbour's) is one of X = Y + delta: shift it by -delta gap / gap', with
         # delta1 (x_j of those agents) at the crossing. Switching values read x_j directly.
-        position = {int(i): c for c, i in enumerate(agents) if c in roots}
-        for c in list(roots):
-            i = int(agents[c])
-            sources = [position[int(j)] for j in wiring.index[i][wiring.mask[i]]
-                       if int(j) in position and int(j) != i]
-            shifted = []
-            for r_index, r in enumerate(roots[c]):
-                readers = [s for s in sources if roots[s] and roots[s][0] < r]
-                if r_index > 0 or not sides[c] == bool(frozen[i]):
-                    readers.append(c)
-                if not readers:
-                    shifted.append(r)
-                    continue
-                Zr = np.zeros((dim, N))
-                Zr[:, cols] = restricted(t_old + r * h).reshape(dim, cols.size)
-                moved = Zr.copy()
-                for s_c in readers:
-                    j = int(agents[s_c])
-                    moved[:n, j] += -B @ (h * h * moments(s_c, j, r, 1)[1][0])
-                change = float(field.switching_of(moved, [i])["rho"][0]
-                               - field.switching_of(Zr, [i])["rho"][0])
-                slope = 2.0 * float(chebyshev.chebval(2 * r - 1,
-                                                      chebyshev.chebder(coef_gap[:, c])))
-                r_new = r - change / slope if slope != 0 else r
-                self.shifts += 1
-                shifted.append(r_new)
-            if any(not 0.0 < r < 1.0 for r in shifted) or shifted != sorted(shifted):
+        # All such crossings at once, each from the unshifted crossings of the step.
+        ids = agents[keep]
+        # where each one's correction begins: its first switch, or x = 0 for one that starts
+        # the step on the other side from its frozen mode (sigma - sigma_frozen != 0 from 0)
+        first = np.where(sw.side0 == sw.frozen, roots[keep, 0], 0.0)
+        at = np.flatnonzero(np.isfinite(sw.roots.ravel()))
+        s_c, s_rank = np.divmod(at, sw.roots.shape[1])  # (S,) the crossing's agent, rank
+        s_r = sw.roots[s_c, s_rank]
+        index, mask = wiring.index[ids[s_c]], wiring.mask[ids[s_c]]  # (S, slots)
+        where = np.clip(np.searchsorted(ids, index), 0, ids.size - 1)
+        reads = (mask & (ids[where] == index) & (index != ids[s_c][:, None])
+                 & (first[where] < s_r[:, None]))
+        own = (s_rank > 0) | (sw.side0[s_c] != sw.frozen[s_c])
+        pair_s = np.concatenate([np.nonzero(reads)[0], np.flatnonzero(own)])
+        pair_c = np.concatenate([where[reads], s_c[own]])
+        moving = np.unique(pair_s)
+        if moving.size:
+            local = np.searchsorted(moving, pair_s)
+            _, I = sw.moments(pair_c, s_r[pair_s], 1)
+            d1 = -(B @ (h * h * I[:, 0]).T).T  # (P, n): delta1 in x_j at the crossing
+            Yr = restricted(t_old + s_r[moving] * h).reshape(dim, cols.size, moving.size)
+            moved = Yr.copy()
+            view = moved[:n].transpose(1, 2, 0)  # (cols, S', n)
+            np.add.at(view, (np.searchsorted(cols, ids[pair_c]), local), d1)
+            who = ids[s_c[moving]]
+            both = field.switching_pairs(np.concatenate([moved, Yr], axis=2), cols,
+                                         np.concatenate([who, who]))["rho"]
+            change = both[: moving.size] - both[moving.size :]
+            slope_coef = chebyshev.chebder(coef_gap[:, keep[s_c[moving]]], axis=0)
+            slope = 2.0 * np.einsum("st,ts->s", chebyshev.chebvander(
+                2 * s_r[moving] - 1, slope_coef.shape[0] - 1), slope_coef)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                shifted = np.where(slope != 0, s_r[moving] - change / slope, s_r[moving])
+            self.shifts += moving.size
+            sw.roots[s_c[moving], s_rank[moving]] = shifted
+            r = sw.roots
+            with np.errstate(invalid="ignore"):  # inf - inf: no crossing there
+                disorder = np.any(np.diff(r, axis=1) < 0)
+            if np.any(~((r > 0.0) & (r < 1.0)) & np.isfinite(r)) or disorder:
                 self.uncorrectable += 1
+                self.h_cap = min(self.h_cap, 0.5 * h)  # fewer crossings in the next step
                 return None
-            roots[c] = shifted
-        for c, i in enumerate(agents):
-            if c not in roots:
-                continue
-            crossings += len(roots[c])
-            starts.append(roots[c][0] if roots[c] else 0.0)
-            acc, I = moments(c, i, 1.0, K)
-            delta[rho_row, i] += h * acc
-            for k in range(1, K + 1):
-                w[k, :n, i] = -B @ (h ** (k + 1) * I[k - 1])
+        delta = np.zeros((dim, N))
+        w = np.zeros((K + 1, dim, N))  # w[k], k = 1..K
+        crossings = int(np.isfinite(sw.roots).sum())
+        starts = np.where(np.isfinite(sw.roots[:, 0]), sw.roots[:, 0], 0.0)
+        acc, I = sw.moments(np.arange(ids.size), np.ones(ids.size), K)
+        delta[rho_row, ids] += h * acc
+        for k in range(1, K + 1):
+            w[k, :n, ids] = -(B @ (h ** (k + 1) * I[:, k - 1]).T).T  # (P, n): ids first
         delta[:n] += w[1, :n]
         modes = {"rho": natural["rho"].copy()}
         shape = field.shape
         x_star = 1.0
-        if starts:
+        if starts.size:
             x_star = float(np.mean(starts)) + 0.75 * (1.0 - float(np.mean(starts)))
         t_star = t_old + x_star * h
         y_star = (y_new if x_star >= 1.0 else dense(t_star)).reshape(shape)
@@ -1015,6 +1188,15 @@ class _Integrator:
                                                       keepdims=True)
         last, before = (float(np.max(np.abs(t) / scale)) for t in terms[-1:-3:-1])
         remainder = last * last / before if before > 0 else last
+        if VARIATION_CHECK and remainder <= 1.0 and K >= 2:
+            # J's variation over the step: delta2 with J at a second point, nearer the
+            # crossings; their difference bounds what freezing J at Y(t*) costs delta2
+            x_b = float(np.mean(starts)) + 0.25 * (1.0 - float(np.mean(starts)))
+            t_b = t_old + x_b * h
+            y_b = dense(t_b).reshape(shape)
+            f_b = field.rates(t_b, y_b, modes)
+            moved = field.rates(t_b, y_b + w[2], modes) - f_b
+            remainder = max(remainder, float(np.max(np.abs(moved - terms[1]) / scale)))
         if remainder > 1.0:
             # the terms converge like (h |J|)^k: a shorter step next (delta_3^2 / delta_2 goes
             # like h^5), relaxed again by each accepted step
@@ -1031,16 +1213,16 @@ class _Integrator:
         if t_new < self.horizon:
             self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
             self._maybe_go_stiff(t_new, y_corr)
-        t_first = t_old + h * min(starts, default=0.0)
-        corrected_agents = [(c, int(i)) for c, i in enumerate(agents) if c in roots]
+        begins = np.where(sw.side0 == sw.frozen, starts, 0.0)  # as ``first``, moved roots
+        t_first = t_old + h * (float(np.min(begins)) if begins.size else 0.0)
+        everyone = np.arange(ids.size)
 
         def local(x):
             """delta0 + delta1 of every switching agent at x in the step (raveled)."""
             out = np.zeros((dim, N))
-            for c, i in corrected_agents:
-                acc_x, I_x = moments(c, i, x, 1)
-                out[rho_row, i] = h * acc_x
-                out[:n, i] = -B @ (h * h * I_x[0])
+            acc_x, I_x = sw.moments(everyone, np.full(ids.size, x), 1)
+            out[rho_row, ids] = h * acc_x
+            out[:n, ids] = -(B @ (h * h * I_x[:, 0]).T)
             return out.ravel()
 
         coupled = sum(terms[1:]).ravel()
@@ -1083,6 +1265,7 @@ def run_continuous(
     switch_rtol: float = SWITCH_RTOL,
     p_alpha: str = "table",
     blas: bool = True,
+    split_jumps: bool = True,
     keep_trajectory=True,
     progress=None,
     on_time=None,
@@ -1119,8 +1302,14 @@ def run_continuous(
     blas : bool
         True (default): the kernel's linear maps as BLAS products and the neighbour sums as a
         sparse product (``blas_kernel``): the same field up to rounding, ~3x cheaper.
-        ``method="DOP853", switching="stepped", p_alpha="exact", blas=False`` is the
-        engine's first version, which ``scripts/bench_continuous`` compares against.
+        ``method="DOP853", switching="stepped", p_alpha="exact", blas=False,
+        split_jumps=False`` is the engine's first version, which ``scripts/bench_continuous``
+        compares against.
+    split_jumps : bool
+        True (default): every step ends at the next jump of w (the sawtooth's, whose times
+        are known from its definition, ``NetworkField.next_jump``) and the next starts on its
+        other side, w evaluated on its smooth branch in between; False: the integrator steps
+        across the jumps (its error control then crosses each with rejected steps).
     on_time : callable, optional
         ``on_time(t, horizon, wall_seconds)`` after every integrator step (the sim time
         reached), for progress displays.
@@ -1174,39 +1363,43 @@ def run_continuous(
         last = AgentState(Z, state0.extra)
         return True
 
-    y0 = state0.Z.ravel().copy()
-    next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
-    integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
-                             locate=switching in ("located", "corrected"), locator=locator,
-                             correct=switching == "corrected", switch_rtol=switch_rtol)
-    t = 0.0
-    while failure is None and next_k <= steps:
-        t_end, y_end, dense, message = integrator.step()
-        if message is not None:
-            failure = DivergenceError(0, float(t_end), f"the integrator failed ({message})",
-                                      "try the lockstep engine")
-            break
-        while next_k <= steps and (grid[next_k] <= t_end or next_k == steps and
-                                   t_end >= horizon):
-            Z = y_end if grid[next_k] >= t_end else dense(grid[next_k])
-            if not sample(next_k, np.asarray(Z).reshape(shape).copy()):
+    try:
+        y0 = state0.Z.ravel().copy()
+        next_k = 1 if sample(0, state0.Z.copy()) else steps + 1
+        integrator = _Integrator(field, method, 0.0, y0, horizon, rtol, atol,
+                                 locate=switching in ("located", "corrected"), locator=locator,
+                                 correct=switching == "corrected", switch_rtol=switch_rtol,
+                                 split=split_jumps)
+        t = 0.0
+        while failure is None and next_k <= steps:
+            t_end, y_end, dense, message = integrator.step()
+            if message is not None:
+                failure = DivergenceError(0, float(t_end), f"the integrator failed ({message})",
+                                          "try the lockstep engine")
                 break
-            next_k += 1
-            if progress is not None:
-                progress(next_k - 1, steps, time.perf_counter() - start)
-        if not np.all(np.isfinite(y_end)) or np.max(np.abs(y_end)) > sim.divergence_bound:
-            if failure is None:
-                state = field.state(y_end.reshape(shape))
-                bad = kernel.divergence(state, sim.divergence_bound) or (0, "state")
-                failure = DivergenceError(bad[0] + 1, float(t_end), bad[1],
-                                          "the continuous engine diverged too")
-            break
-        t = t_end
-        if on_time is not None:
-            on_time(t, horizon, time.perf_counter() - start)
-        if interrupt is not None and interrupt.is_set() and next_k <= steps:
-            failure = RunInterrupted(f"at t = {t:.6g} s reached (of {horizon:g} s)")
-            break
+            while next_k <= steps and (grid[next_k] <= t_end or next_k == steps and
+                                       t_end >= horizon):
+                Z = y_end if grid[next_k] >= t_end else dense(grid[next_k])
+                if not sample(next_k, np.asarray(Z).reshape(shape).copy()):
+                    break
+                next_k += 1
+                if progress is not None:
+                    progress(next_k - 1, steps, time.perf_counter() - start)
+            if not np.all(np.isfinite(y_end)) or np.max(np.abs(y_end)) > sim.divergence_bound:
+                if failure is None:
+                    state = field.state(y_end.reshape(shape))
+                    bad = kernel.divergence(state, sim.divergence_bound) or (0, "state")
+                    failure = DivergenceError(bad[0] + 1, float(t_end), bad[1],
+                                              "the continuous engine diverged too")
+                break
+            t = t_end
+            if on_time is not None:
+                on_time(t, horizon, time.perf_counter() - start)
+            if interrupt is not None and interrupt.is_set() and next_k <= steps:
+                failure = RunInterrupted(f"at t = {t:.6g} s reached (of {horizon:g} s)")
+                break
+    finally:  # the field's w as defined again, for any later use of it
+        field.hold_branch(0.0, None)
     wall = time.perf_counter() - start
     summary = acc.summary(rho_final=kernel.rho(last),
                           alpha_final=kernel.alpha(last), t_final=horizon, wall_s=wall)
@@ -1225,6 +1418,7 @@ def run_continuous(
     summary["worst_remainder"] = float(integrator.worst_remainder)
     summary["crossings_shifted"] = int(integrator.shifts)
     summary["jacobians"] = int(integrator.jacobians)
+    summary["jumps_split"] = int(integrator.jumps)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
     return RunResult(summary, trajectory, last, failure)

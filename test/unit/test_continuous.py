@@ -306,19 +306,20 @@ def test_corrected_switches_agree_with_exact_location_and_do_not_end_the_step():
     for n in (30, 60):
         exact, corrected = runs[n, "located"], runs[n, "corrected"]
         assert corrected["switching"] == "corrected" and exact["switching"] == "located"
-        # measured 1.6e-8 (N = 30) and 4.8e-9 (N = 60)
+        # measured 3.2e-9 (N = 30) and 4.8e-9 (N = 60)
         assert _rel(corrected["rho_final"], exact["rho_final"]) < 1e-7
         assert exact["cut_steps"] == exact["mode_switches"] > 30
         assert corrected["switches_corrected"] > 0.7 * corrected["mode_switches"]
         assert corrected["cut_steps"] == corrected["correction_fallbacks"]
         assert corrected["integrator_steps"] < exact["integrator_steps"]
-    # twice the agents, about twice the switches: the located run's steps grow with them,
-    # the corrected run's do not (85 and 85 measured; the chirp's top frequency doubles too)
+    # twice the agents, about twice the switches: the located run takes one more step per
+    # switch (39 -> 72 switches, 113 -> 145 steps measured), the corrected run's steps do not
+    # grow (98 -> 97; the chirp's top frequency doubles too)
+    grown = {s: runs[60, s]["integrator_steps"] - runs[30, s]["integrator_steps"]
+             for s in ("located", "corrected")}
     assert runs[60, "located"]["mode_switches"] > 1.6 * runs[30, "located"]["mode_switches"]
-    assert (runs[60, "located"]["integrator_steps"]
-            > runs[30, "located"]["integrator_steps"] + 20)
-    assert (runs[60, "corrected"]["integrator_steps"]
-            <= 1.1 * runs[30, "corrected"]["integrator_steps"])
+    assert grown["located"] > 20
+    assert grown["corrected"] <= 0.5 * grown["located"]
 
 
 def test_a_corrected_step_ends_where_exact_location_ends_it():
@@ -387,3 +388,71 @@ def test_samples_inside_corrected_steps_are_those_of_exact_location():
     assert result.summary["switches_corrected"] > 20
     for name in ("rho", "zeta_norm", "y"):
         assert _rel(corrected[name], exact[name]) < 1e-7, name
+
+
+SAWTOOTH = "config/paper/noncollab_vicsek_n25_sawtooth.yaml"
+
+
+def test_next_jump_is_the_sawtooths_first_jump_after_t():
+    """(w_i2) jumps where i t = k + 1/2: between t and next_jump(t) no agent's round(i t)
+    changes, and just after it some agent's does; on the held branch w is smooth there."""
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape)
+    ids = np.arange(1, scenario.n_agents + 1, dtype=float)
+    rng = np.random.default_rng(3)
+    for t in np.concatenate([rng.uniform(0, 5, 40), [0.0, 0.5, 1.5 / 3]]):
+        nxt = field.next_jump(float(t))
+        assert t < nxt <= t + 1.0 / ids[-1] + 1e-12  # agent N jumps every 1/N s
+        inside = np.linspace(t, nxt, 7)[1:-1]
+        rounds = np.round(np.outer(inside, ids))
+        assert np.all(rounds == rounds[0])
+        assert np.any(np.round((nxt + 1e-9) * ids) != rounds[0])
+        field.hold_branch(float(t), nxt)
+        for x in (nxt, nxt - 1e-12):  # the left limit at the jump itself
+            np.testing.assert_allclose(field._w(x)[0], ids * x - rounds[0], atol=1e-9)
+        field.hold_branch(float(t), None)
+
+
+def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
+    """Split at the sawtooth's jumps, the default run agrees with rtol 1e-12 to 1e-9
+    (measured 7.7e-14 over 1 s); stepping across them costs many rejected steps and is
+    further off (measured 1.8e-8 over 1 s, 30x the right-hand sides). The tight reference
+    splits too, on the same branches: the run that steps across the jumps, w as defined at
+    every t, is the independent check of the branch held between two jumps (measured 5.8e-9
+    over these 0.2 s; w on a wrong branch up to a jump is off by 1 there)."""
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    runs = {name: run_continuous(scenario, design, t_final=0.2, keep_trajectory=False,
+                                 **kw).summary
+            for name, kw in (("split", {}), ("tight", {"rtol": 1e-12, "atol": 1e-14}),
+                             ("stepped", {"split_jumps": False}))}
+    ids = np.arange(1, scenario.n_agents + 1)
+    jumps = {round((k + 0.5) / i, 9) for i in ids for k in range(int(0.2 * i) + 1)
+             if (k + 0.5) / i < 0.2}
+    assert runs["split"]["jumps_split"] == len(jumps)
+    assert runs["stepped"]["jumps_split"] == 0
+    assert _rel(runs["split"]["rho_final"], runs["tight"]["rho_final"]) < 1e-9
+    assert _rel(runs["split"]["rho_final"], runs["stepped"]["rho_final"]) < 1e-7
+    assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
+
+
+def test_a_split_run_leaves_w_as_defined(monkeypatch):
+    """The branch a split run holds w on between two jumps ends with the run: afterwards the
+    field's w is the sawtooth as defined again (i t - round(i t)) at every t."""
+    from deltasync_ros.run import continuous
+
+    fields = []
+
+    class Recorded(continuous.NetworkField):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            fields.append(self)
+
+    monkeypatch.setattr(continuous, "NetworkField", Recorded)
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    result = run_continuous(scenario, design, t_final=0.05, keep_trajectory=False)
+    assert result.summary["jumps_split"] > 0
+    (field,) = fields
+    ids = np.arange(1, scenario.n_agents + 1, dtype=float)
+    for t in (0.3, 0.71, 2.0):  # none on the branch of the run's last step
+        np.testing.assert_array_equal(field._w(t)[0], ids * t - np.round(ids * t))
