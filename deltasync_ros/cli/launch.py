@@ -66,6 +66,10 @@ def add_parser(verbs) -> None:
     parser.add_argument("--startup-timeout", type=float, default=None, metavar="S",
                         help="fail when the agents are not all matched after S seconds "
                              "(default 30 + N/4)")
+    parser.add_argument("--startup-stall-timeout", type=float, default=30.0, metavar="S",
+                        help="fail sooner when the start-up stops moving: no agent became "
+                             "ready for S seconds while every missing agent's host is up "
+                             "(default 30)")
     parser.add_argument("--hosts", default=None, metavar="HOSTS.yaml",
                         help="run across hosts: the hosts file (each host's name, address, "
                              "agents or share, optional ssh target); the supervisor runs here")
@@ -158,6 +162,7 @@ def run(args) -> int:
                         discovery=args.discovery, window=args.window,
                         progress_timeout=args.progress_timeout,
                         startup_timeout=args.startup_timeout,
+                        startup_stall_timeout=args.startup_stall_timeout,
                         faults=_faults(args.inject_fault), keep_logs=args.keep_logs,
                         transport=args.transport, run_id=args.run_id,
                         foxglove_port=args.foxglove, foxglove_rate=args.foxglove_rate,

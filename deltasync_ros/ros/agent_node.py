@@ -37,7 +37,7 @@ from deltasync_ros.kernel import (
     weighted_sum,
 )
 from deltasync_ros.ros.checks import SampleError, check_step_sample
-from deltasync_ros.ros.faults import copies_to_publish, parse_fault
+from deltasync_ros.ros.faults import copies_to_publish, parse_fault, stay_mute
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
 from deltasync_ros.ros.params import (
     ParameterError,
@@ -57,6 +57,19 @@ STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
 # the start handshake: a hello on a writer as soon as its matched readers change, and on every
 # writer every HELLO_ROUND_S (the supervisor's rule)
 HELLO_ROUND_S = 1.0
+HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits for, and again
+
+
+def describe_waiting(missing: list, discovery: dict) -> str:
+    """One line: the inputs without a hello, each with the writers DDS has matched to it, and
+    the readers matched by our writers (0 writers: not discovered yet; 1 writer and no hello:
+    the writer's side has not matched this reader)."""
+    writers = discovery.get("writers", {})
+    readers = discovery.get("readers", {})
+    inputs = ", ".join(f"{label} ({writers[label]} writer{'s' if writers[label] != 1 else ''}"
+                       f" matched)" if label in writers else label for label in missing)
+    ours = ", ".join(f"{topic} {count}" for topic, count in readers.items())
+    return f"no hello on {inputs}; readers matched by our writers: {ours}"
 
 
 @dataclass(frozen=True)
@@ -255,7 +268,7 @@ class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
     __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "gid", "early",
-                 "intruders", "stamps")
+                 "intruders", "stamps", "sub")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
         self.listeners, self.label, self.wire = list(listeners), label, wire
@@ -270,6 +283,7 @@ class _Input:
         # adaptive step: the stamps of queued samples that came before their t_k was known
         # (checked when used), None for the checked ones; empty with a fixed step
         self.stamps = deque()
+        self.sub = None  # its rclpy subscription (matched writers: the handshake's diagnostics)
 
 
 ANY_WRITER = b""
@@ -503,16 +517,18 @@ class AgentHost:
                 entry = _Input([c.agent_id for c in self.configs
                                 if any(self.group_of[j] == group for j in c.neighbours)],
                                topic_of[name](group), wire)
-                sub = node.create_subscription(JointState, entry.label, unused, exchange,
-                                               raw=True)
-                self.inbox.add(sub, self._sample_handler(entry), raw=True, with_info=True)
+                entry.sub = node.create_subscription(JointState, entry.label, unused,
+                                                     exchange, raw=True)
+                self.inbox.add(entry.sub, self._sample_handler(entry), raw=True, with_info=True)
                 self.inputs[(name, group)] = entry
         self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
-        sub = node.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
-                                       raw=True)
-        self.inbox.add(sub, self._sample_handler(self.w_input), raw=True, with_info=True)
-        control = node.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
-        self.inbox.add(control, self._on_control, raw=False)
+        self.w_input.sub = node.create_subscription(JointState, self.w_input.label, unused,
+                                                    EXCHANGE, raw=True)
+        self.inbox.add(self.w_input.sub, self._sample_handler(self.w_input), raw=True,
+                       with_info=True)
+        self.control_sub = node.create_subscription(String, topics.CONTROL_TOPIC, unused,
+                                                    LATCHED_READER)
+        self.inbox.add(self.control_sub, self._on_control, raw=False)
 
     def step_time(self, k: int) -> float:
         """t_k: k dt, or (adaptive) from the ticks of the dt_k received so far."""
@@ -664,6 +680,20 @@ class AgentHost:
             missing.append(topics.CONTROL_TOPIC)
         return missing
 
+    def _discovery(self) -> dict:
+        """What DDS discovery has matched so far, for the handshake's diagnostics: the writers
+        matched by each input that has not said hello (``topic=n``), and the readers matched by
+        each of our writers."""
+        inputs = [(e.label, e.sub) for e in list(self.inputs.values()) + [self.w_input]
+                  if not e.hello and e.sub is not None]
+        if not self.control_hello:
+            inputs.append((topics.CONTROL_TOPIC, self.control_sub))
+        pubs = [*self.out_pubs.values(), self.telemetry_pub, self.status_pub]
+        prefix = self.node.get_namespace().rstrip("/") + "/"
+        return {"writers": {label: sub.get_publisher_count() for label, sub in inputs},
+                "readers": {pub.topic_name.removeprefix(prefix): pub.get_subscription_count()
+                            for pub in pubs}}
+
     def _say_hello(self, everyone: bool = True) -> None:
         """A hello on every writer (``everyone``), else on those whose matched readers
         changed since their last hello."""
@@ -681,8 +711,12 @@ class AgentHost:
         """Hello on every writer until "start"; "ready" once every input said hello."""
         next_hello = next_waiting = next_round = 0.0
         self._matched = {}
-        last_heard = time.monotonic()
+        began = last_heard = time.monotonic()
+        next_log = began + HANDSHAKE_LOG_S
         ready = False
+        if any(fault[0] == "mute" for fault in self.faults.values()):  # testing only
+            stay_mute(lambda: self.interrupted)
+            raise KeyboardInterrupt
         while not self.started:
             self._check_signals()
             if self.stopped is not None:
@@ -703,8 +737,14 @@ class AgentHost:
                     self._status("ready", writers=self.writers, startup=CLOCK.marks)
                     ready = True
                 elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
-                    self._status("waiting", missing=missing)
+                    discovery = self._discovery()
+                    self._status("waiting", missing=missing, matched=discovery)
                     next_waiting = now + 1.0
+                    if now >= next_log:  # and in its own log, which outlives a lost status
+                        next_log = now + HANDSHAKE_LOG_S
+                        print(f"agent_node: agents {self._id_text()}: start-up "
+                              f"{now - began:.0f} s: {describe_waiting(missing, discovery)}",
+                              file=sys.stderr, flush=True)
             if now - last_heard > self.idle_timeout:
                 raise AgentFault(self.ids[0], "timeout", f"agents {self._id_text()}: nothing "
                                  f"heard for {self.idle_timeout:g} s before the start")

@@ -11,7 +11,7 @@ import time
 
 from deltasync_ros.ros.params import ParameterError
 
-FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart")
+FAULT_KINDS = ("crash", "hang", "drop", "duplicate", "nostart", "mute")
 
 
 def parse_fault(text: str, where: str = "fault"):
@@ -23,6 +23,14 @@ def parse_fault(text: str, where: str = "fault"):
         raise ParameterError(f"{where}: fault: expected KIND@STEP with KIND in "
                              f"{', '.join(FAULT_KINDS)}, found {text!r}")
     return kind, int(step)
+
+
+def stay_mute(interrupted) -> None:
+    """"mute@0": the process is up with its endpoints open but never says hello nor reports
+    (a process stuck in its start-up), until ``interrupted()``; the supervisor's start-up
+    stall rule catches it."""
+    while not interrupted():
+        time.sleep(0.1)
 
 
 def copies_to_publish(fault, k: int) -> int:

@@ -336,7 +336,8 @@ class Launch:
     def __init__(self, scenario, *, t_final: float | None = None, out: str | None = None,
                  agents_per_process: int | None = None, domain_id: int | None = None,
                  discovery: str = "localhost", window: int = 8, progress_timeout: float = 10.0,
-                 startup_timeout: float | None = None, progress=None, faults=None,
+                 startup_timeout: float | None = None, startup_stall_timeout: float = 30.0,
+                 progress=None, faults=None,
                  keep_logs: bool = False, python: str | None = None, transport: str = "udp",
                  run_id: str | None = None, foxglove_port: int | None = None,
                  foxglove_rate: float = 20.0, design=None, hosts=None,
@@ -357,6 +358,10 @@ class Launch:
                                                 and math.isfinite(startup_timeout)):
             raise InputError(f"--startup-timeout: expected a number > 0, found "
                              f"{startup_timeout}")
+        if not (startup_stall_timeout > 0 and math.isfinite(startup_stall_timeout)):
+            raise InputError(f"--startup-stall-timeout: expected a number > 0, found "
+                             f"{startup_stall_timeout}")
+        self.startup_stall_timeout = float(startup_stall_timeout)
         if scenario.source is None or not os.path.isfile(scenario.source):
             raise InputError("launch: the scenario must come from a file (agents load it)")
         self.scenario = scenario
@@ -528,6 +533,7 @@ class Launch:
             "groups": groups,
             "window": self.window,
             "progress_timeout": self.progress_timeout, "startup_timeout": self.startup_timeout,
+            "startup_stall_timeout": self.startup_stall_timeout,
             "out": self.out or "", "run_id": self.run_id, "report": True, "watch_stdin": True,
             "foxglove_port": -1 if self.foxglove_port is None else int(self.foxglove_port),
             "foxglove_rate": self.foxglove_rate,
@@ -647,7 +653,8 @@ class Launch:
             everyone = ([supervisor] if supervisor else []) + hosts
             self._reap(everyone)
             if self.emulation is not None:
-                self.emulation.destroy([h["name"] for h in self.plan["hosts"]])
+                self.emulation.destroy([] if self.keep_logs else
+                                       [h["name"] for h in self.plan["hosts"]])
             for signum, handler in previous.items():
                 signal.signal(signum, handler)
             # before the domain is free again: its port files cannot be a newer run's yet
@@ -715,9 +722,8 @@ class Launch:
                               f"heard after {event.get('s')} s"
                               + (f" (waiting for agents {_ids_text(waiting)})" if waiting
                                  else ""), file=sys.stderr, flush=True)
-                    for first, inputs in (event.get("waiting") or {}).items():
-                        print(f"deltasync launch:   agent {first} waits for a hello on "
-                              f"{', '.join(inputs)}", file=sys.stderr, flush=True)
+                    for line in event.get("states") or []:
+                        print(f"deltasync launch:   {line}", file=sys.stderr, flush=True)
                 elif kind == "result":
                     result = event
                 elif kind == "foxglove":  # the live view is up (its port, if 0 was asked)
@@ -904,7 +910,7 @@ class Launch:
         for index, entry in enumerate(self.plan["hosts"]):
             agents = [i for p in entry["processes"] for i in p["agents"]]
             local = [self.python, "-m", "deltasync_ros.cli.main", "host", "-", "--host",
-                     entry["name"]]
+                     entry["name"], *(["--keep-logs"] if self.keep_logs else [])]
             if entry.get("ssh"):  # emulated too: ssh is then what enters the namespace
                 cmd = H.ssh_argv(entry)
             elif self.emulation is not None:

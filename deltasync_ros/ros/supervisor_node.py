@@ -50,12 +50,18 @@ from deltasync_ros.wire.telemetry import telemetry_fields, unpack_telemetry
 DIVERGENCE_GRACE_S = 0.5  # for reports of other agents diverging at the same step
 PROGRESS_INTERVAL_S = 0.2
 SUPERVISOR_PARAMETERS = ("scenario", "steps", "groups", "window", "progress_timeout",
-                         "startup_timeout", "hello_period", "out", "run_id", "report",
+                         "startup_timeout", "startup_stall_timeout", "hello_period", "out",
+                         "run_id", "report",
                          "watch_stdin", "foxglove_port", "foxglove_rate", "hosts", "realtime",
                          "rtf")
 HOST_CHECK_AFTER_S = 1.0  # a run across hosts: stalled this long, ask the graph who is gone
 HOST_CHECK_EVERY_S = 0.5
 STARTUP_REPORT_S = 5.0  # a start-up this long reports how many agents are ready
+# a start-up in which no agent became ready (and no telemetry said hello) for this long, while
+# every missing agent's host is up, has stalled: it fails then, naming the agents, rather than
+# at the start-up timeout (minutes at the sizes that need a long one); the default of the
+# ``startup_stall_timeout`` parameter (launch --startup-stall-timeout)
+STARTUP_STALL_S = 30.0
 # the start handshake: a hello on a writer as soon as its matched readers change, and on every
 # writer every HELLO_ROUND_S (with hundreds of processes, a hello on every writer every
 # hello_period was most of the start-up's CPU)
@@ -152,6 +158,8 @@ class SupervisorNode(Node):
             self.window = declare(self, "window", I, 8)
             self.progress_timeout = declare(self, "progress_timeout", D, 10.0)
             self.startup_timeout = declare(self, "startup_timeout", D, 60.0)
+            self.startup_stall_timeout = declare(self, "startup_stall_timeout", D,
+                                                 STARTUP_STALL_S)
             self.hello_period = declare(self, "hello_period", D, 0.2)
             self.out = declare(self, "out", S, "")
             self.run_id = declare(self, "run_id", S, "")
@@ -174,8 +182,8 @@ class SupervisorNode(Node):
         if not -1 <= self.foxglove_port <= 65535:
             raise ParameterError(f"supervisor: foxglove_port: expected -1 (off) or 0..65535, "
                                  f"found {self.foxglove_port}")
-        for key in ("progress_timeout", "startup_timeout", "hello_period", "foxglove_rate",
-                    "rtf"):
+        for key in ("progress_timeout", "startup_timeout", "startup_stall_timeout",
+                    "hello_period", "foxglove_rate", "rtf"):
             value = getattr(self, key)
             if not (math.isfinite(value) and value > 0):
                 raise ParameterError(f"supervisor: {key}: expected a number > 0, found {value}")
@@ -205,10 +213,12 @@ class SupervisorNode(Node):
         self.tel_gids = [None] * len(self.groups)  # bytes once started (b"": not filtered)
         self.intrusions = []  # the intrusion reports (dicts), in arrival order
         self.bag = None
+        self.tel_subs = []
         for h, group in enumerate(self.groups):
             sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
                                            unused, EXCHANGE, raw=True)
             self.inbox.add(sub, self._telemetry_handler(h), raw=True, with_info=True)
+            self.tel_subs.append(sub)
         self.timing = None
         if self.realtime:  # the agents' timing: ages, lateness, overruns (ros/realtime.py)
             from deltasync_ros.ros.realtime import TimingRecord, timing_topic
@@ -224,6 +234,7 @@ class SupervisorNode(Node):
         self.ready = [False] * self.N
         self.startups = {}  # first agent of a process -> its StartupClock marks at "ready"
         self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
+        self.matched = {}  # and what its DDS discovery has matched (diagnostics)
         self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
         self.errors = []  # (agent, status dict), in arrival order
         self.divergences = []  # (step, agent, status dict)
@@ -339,6 +350,8 @@ class SupervisorNode(Node):
             self._record_intrusion({**data, "agents": agents})
         elif kind == "waiting":
             self.waiting[agents[0]] = list(data.get("missing", []))
+            if isinstance(data.get("matched"), dict):
+                self.matched[agents[0]] = data["matched"]
             if "k" in data:
                 self.stalled[agents[0]] = (int(data["k"]), list(data.get("missing", [])))
         elif kind == "error":
@@ -416,6 +429,70 @@ class SupervisorNode(Node):
                                                                         "their processes"),
                            host, k)
 
+    def _startup_failure(self, when: str, heard) -> None:
+        """Fail the start-up: the agents not ready (or whose telemetry is not heard), what the
+        first few wait for, and their hosts."""
+        missing = [i + 1 for i in range(self.N) if not self.ready[i]]
+        silent = [g[0] for h, g in enumerate(self.groups) if not heard(h)]
+        what = (f"no 'ready' from agents {_ids(missing)}" if missing else
+                f"no telemetry hello from agents {_ids(silent)}")
+        if missing:
+            nodes = self._graph_nodes()
+            what += f" ({'; '.join(self._startup_state(h, nodes) for h in self._not_ready()[:3])})"
+        if missing and missing[0] in self.host_of:
+            late = sorted({self.host_of[i] for i in missing})
+            what += f"; host{'s' if len(late) > 1 else ''} {', '.join(late)}"
+        raise RunFailure(f"startup: {what} {when}", kind="startup", agents=missing or silent)
+
+    def _missing_hosts_up(self) -> bool:
+        """True when every agent not ready yet is on a host that is up (one of its agents is
+        ready; one host: always): only then is a start-up that stopped moving stalled, not
+        waiting for a host that someone has yet to start."""
+        if not self.host_of:
+            return True
+        up = {self.host_of.get(i + 1) for i in range(self.N) if self.ready[i]}
+        return all(self.host_of.get(i + 1) in up for i in range(self.N) if not self.ready[i])
+
+    def _not_ready(self) -> list:
+        """The processes (indices into groups) with an agent that has not said ready."""
+        return [h for h, group in enumerate(self.groups)
+                if not all(self.ready[i - 1] for i in group)]
+
+    def _startup_state(self, h: int, nodes: set | None = None) -> str:
+        """What the start-up of process h waits for: the inputs its last "waiting" report named
+        (each with the writers its DDS has matched), or that it never reported; then how far
+        our side of DDS discovery got (its node in our graph, our w writer matched to its
+        reader, our telemetry reader to its writer)."""
+        group = self.groups[h]
+        first = group[0]
+        name = "agent" if len(group) == 1 else "agents"
+        who = f"{name} {_ids(group)}" + (f" (host {self.host_of[first]})"
+                                         if first in self.host_of else "")
+        waiting = self.waiting.get(first)
+        if waiting is not None:
+            matched = self.matched.get(first, {}).get("writers", {})
+            inputs = ", ".join(f"{label} ({matched[label]} matched)" if label in matched
+                               else label for label in waiting[:4])
+            more = f" and {len(waiting) - 4} more" if len(waiting) > 4 else ""
+            state = f"{who} waits for a hello on {inputs}{more}"
+        else:
+            state = f"{who} never reported"
+        if nodes is None:
+            nodes = self._graph_nodes()
+        node = topics.agent_prefix(first) if len(group) == 1 else topics.group_prefix(group)
+        w_readers = self.w_pubs[h].get_subscription_count()
+        tel_writers = self.tel_subs[h].get_publisher_count()
+        return (f"{state}; here: its node {'in' if node in nodes else 'not in'} the graph, "
+                f"our w writer matched to {w_readers} reader{'s' if w_readers != 1 else ''}, "
+                f"our telemetry reader to {tel_writers} writer{'s' if tel_writers != 1 else ''}")
+
+    def _graph_nodes(self) -> set:
+        try:
+            return {name for name, ns in self.get_node_names_and_namespaces()
+                    if ns == self.get_namespace()}
+        except Exception:  # the graph is diagnostics only
+            return set()
+
     # -- output ------------------------------------------------------------------------------
     def emit(self, event: str, **fields) -> None:
         if self.report:
@@ -458,34 +535,31 @@ class SupervisorNode(Node):
         def heard(h: int) -> bool:  # telemetry (and, real time, timing) said hello
             return self.tel_hello[h] and (self.timing is None or self.timing.hello[h])
 
+        progress, last_progress, next_progress = 0, None, start
         while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))):
             self._check_notes(0)
             now = time.monotonic()
             if now - start > self.startup_timeout:
-                missing = [i + 1 for i in range(self.N) if not self.ready[i]]
-                silent = [g[0] for h, g in enumerate(self.groups) if not heard(h)]
-                what = (f"no 'ready' from agents {_ids(missing)}" if missing else
-                        f"no telemetry hello from agents {_ids(silent)}")
-                host = next((g for g in self.groups if missing and missing[0] in g), None)
-                if host is not None and self.waiting.get(host[0]):
-                    what += (f" (agent {missing[0]} has no hello on "
-                             f"{', '.join(self.waiting[host[0]][:5])})")
-                elif missing:
-                    what += f" (agent {missing[0]} never reported)"
-                if missing and missing[0] in self.host_of:
-                    late = sorted({self.host_of[i] for i in missing})
-                    what += f"; host{'s' if len(late) > 1 else ''} {', '.join(late)}"
-                raise RunFailure(f"startup: {what} after {self.startup_timeout:g} s",
-                                 kind="startup", agents=missing or silent)
+                self._startup_failure(f"after {self.startup_timeout:g} s", heard)
+            if now >= next_progress:  # a start-up that stopped moving fails now, not at the end
+                next_progress = now + 0.5
+                count = sum(self.ready) + sum(heard(h) for h in range(len(self.groups)))
+                if count > progress:
+                    progress, last_progress = count, now
+                elif (last_progress is not None
+                      and now - last_progress > self.startup_stall_timeout
+                      and self._missing_hosts_up()):
+                    self._startup_failure(f"after {now - start:.0f} s (stalled: nothing new "
+                                          f"for {self.startup_stall_timeout:g} s)", heard)
             if now >= next_report:  # a long start-up says how far it got
                 next_report = now + STARTUP_REPORT_S
+                nodes = self._graph_nodes()
                 self.emit("handshake", ready=sum(self.ready), agents=self.N,
                           telemetry=sum(heard(h) for h in range(len(self.groups))),
                           processes=len(self.groups), s=round(now - start, 1),
                           missing=[i + 1 for i in range(self.N) if not self.ready[i]][:10],
-                          waiting=dict([(str(first), inputs[:3]) for first, inputs
-                                        in self.waiting.items()
-                                        if not self.ready[first - 1]][:3]))
+                          states=[self._startup_state(h, nodes)
+                                  for h in self._not_ready()[:3]])
             if now >= next_hello:
                 # a hello on a writer whose readers changed, every writer once in a while
                 everyone = now >= next_round

@@ -183,6 +183,29 @@ def _agent_niceness(spaces: list, proc, count: int, timeout: float = 120.0) -> l
     return sorted(found.values())
 
 
+# --- a start-up that stops moving ----------------------------------------------------------
+def test_a_stalled_startup_fails_fast_naming_the_agent(ros_runner, paper, tmp_path):
+    """An agent process that is up but never says hello nor reports ("mute", test-only): once
+    nothing new has happened for the stall timeout (4 s here) the run fails, long before its
+    start-up timeout (300 s), in one line naming the agent and what the supervisor's side of
+    discovery saw of it; exit 1, and a bag with the failure."""
+    bag_path = tmp_path / "run.mcap"
+    t0 = time.monotonic()
+    result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--inject-fault", "3:mute@0",
+                               "--startup-timeout", 300, "--startup-stall-timeout", 4,
+                               "--t-final", 0.5, "--out", bag_path, timeout=240)
+    wall = time.monotonic() - t0
+    assert result.returncode == 1, result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert "run failed: startup: no 'ready' from agents " in last, last
+    assert "agent 3 never reported; here: its node " in last, last
+    assert "(stalled: nothing new for 4 s)" in last, last
+    assert wall < 120.0, wall  # not the 300 s start-up timeout
+    bag = read_bag(bag_path)
+    assert bag.finished and bag.status == "failed" and "startup" in bag.reason
+    print(f"\nstalled start-up (agent 3 mute): failed after {wall:.1f} s wall: {last[:200]}")
+
+
 # --- the ssh path ----------------------------------------------------------------------------
 SSH_SHIM = """#!/bin/sh
 # ssh for the test: records its argv (NUL-separated), then runs the remote command the way sshd
