@@ -13,6 +13,7 @@ and the launcher publishes every process's pid and agents in the run registry.
 from __future__ import annotations
 
 import ctypes
+import faulthandler
 import gc
 import os
 import signal
@@ -82,6 +83,82 @@ class Forked:
             os.kill(self.pid, signum)
 
 
+class _TracerFork:
+    """LTTng-UST's fork protocol, for a process that forks without exec.
+
+    ``import rclpy`` loads ros2_tracing's liblttng-ust (and with it Fast DDS), whose
+    constructor starts two listener threads (they wait for an LTTng session daemon) and whose
+    tracepoints (rcl, rmw) run under its userspace RCU. A plain fork copies its locks and RCU
+    registry in whatever state those threads left them, with the threads gone; LTTng supports a
+    fork without exec only through liblttng-ust-fork.so, an LD_PRELOAD that wraps fork() in
+    ``ust_before_fork`` / ``ust_after_fork_parent`` / ``ust_after_fork_child`` (quiesce the
+    listeners and RCU, then rebuild them in the child). The ROS wheels do not ship it, so we
+    make the same calls around ``os.fork``. No-op where liblttng-ust is not loaded."""
+
+    def __init__(self):
+        self.lib = None
+        for name in _loaded_libraries("liblttng-ust"):
+            try:
+                lib = ctypes.CDLL(name)
+            except OSError:
+                continue
+            names = ("ust_before_fork", "ust_after_fork_parent", "ust_after_fork_child")
+            if not all(hasattr(lib, n) for n in names):
+                names = tuple(f"lttng_{n}" for n in names)  # lttng-ust >= 2.13
+            if all(hasattr(lib, n) for n in names):
+                self.lib = lib
+                self.before, self.parent, self.child = (getattr(lib, n) for n in names)
+                break
+
+    def fork(self) -> tuple:
+        """(pid, finish): ``os.fork()``'s pid, and in the child the call that completes the
+        protocol (rebuilds the tracer's threads; until then every signal is blocked), to make
+        once the child has closed the descriptors it does not keep."""
+        if self.lib is None:
+            return os.fork(), _nothing
+        saved = ctypes.create_string_buffer(128)  # a sigset_t: the signal mask to restore
+        self.before(saved)
+        try:
+            pid = os.fork()
+        except BaseException:
+            self.parent(saved)
+            raise
+        if pid:
+            self.parent(saved)
+            return pid, _nothing
+        return 0, lambda: self.child(saved)
+
+
+def _nothing() -> None:
+    pass
+
+
+def _loaded_libraries(stem: str) -> list:
+    """The paths of this process's mapped shared libraries whose file name starts with stem."""
+    found = []
+    try:
+        with open("/proc/self/maps", encoding="utf-8") as handle:
+            for line in handle:
+                path = line.rstrip("\n").split(maxsplit=5)[-1]
+                name = os.path.basename(path)
+                if name.startswith(stem + "-") or name.startswith(stem + ".so"):
+                    if path not in found:
+                        found.append(path)
+    except OSError:
+        pass
+    return found
+
+
+_TRACER = None
+
+
+def _fork() -> tuple:
+    global _TRACER
+    if _TRACER is None:
+        _TRACER = _TracerFork()
+    return _TRACER.fork()
+
+
 def preload(scenario: str) -> str | None:
     """Load what every agent process of the scenario file needs, here, once (imports, the
     design, the message type supports); None when done, else why not (each agent process is
@@ -106,7 +183,7 @@ def fork_agent(argv: list, env: dict, log: str, nice: int = 0) -> Forked:
     parent = os.getpid()
     sys.stdout.flush()
     sys.stderr.flush()
-    pid = os.fork()
+    pid, finish = _fork()
     if pid:
         os.close(out)
         return Forked(pid)
@@ -124,11 +201,14 @@ def fork_agent(argv: list, env: dict, log: str, nice: int = 0) -> Forked:
         os.dup2(out, 1)
         os.dup2(out, 2)
         os.closerange(3, 65536)  # the parent's pipes, locks (domain, run claim) and sockets
+        finish()  # the tracer's threads, after the close: they open descriptors of their own
         sys.stdin = open(0, encoding="utf-8", closefd=False)
         sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)
         sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)
         os.environ.clear()
         os.environ.update(env)
+        faulthandler.enable()  # a crash leaves its Python stack in the log
+        faulthandler.register(signal.SIGUSR1)  # and SIGUSR1 a hung one's, from the start on
         from deltasync_ros.ros import agent_node
 
         code = agent_node.main(argv)
