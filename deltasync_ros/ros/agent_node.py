@@ -58,6 +58,20 @@ STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
 # writer every HELLO_ROUND_S (the supervisor's rule)
 HELLO_ROUND_S = 1.0
 HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits for, and again
+# Rejoining. Under CPU starvation (150 processes at nice 19 on 2 cores) a participant can miss
+# a peer's announcements for longer than the lease (4 s) and drop it; it rediscovers the peer
+# at its next announcement, but Fast DDS then does not always resend the peer's endpoints (a
+# heartbeat that beats the new proxy's first ACKNACK leaves the writer believing everything
+# acknowledged, and it sends neither data nor GAP), so the pair stays half-matched for good
+# and the start-up waits forever (README, "Running across machines"). Only a participant with
+# a new GUID starts that discovery afresh on both sides. So a process not ready yet rejoins
+# (its node and participant destroyed and made again, its endpoints reopened) when an input
+# has had a writer matched for REJOIN_SILENT_S without a hello (every writer says hello to
+# every reader it matches within ~1 s: the writer's side lost us), or no writer at all for
+# REJOIN_UNSEEN_S (we may have lost it); at most REJOIN_MAX times.
+REJOIN_SILENT_S = 20.0
+REJOIN_UNSEEN_S = 40.0
+REJOIN_MAX = 3
 
 
 def describe_waiting(missing: list, discovery: dict) -> str:
@@ -340,6 +354,10 @@ class _Stopped(Exception):
     """The supervisor said stop (the run ended or failed elsewhere)."""
 
 
+class _Rejoin(Exception):
+    """The start-up is stuck on a discovery that DDS will not repair: a new participant."""
+
+
 class AgentHost:
     """Drives the agents of one process: handshake, then the lock-step loop.
 
@@ -431,6 +449,8 @@ class AgentHost:
         self.control_hello = False
         self._next_stall_report = 0.0
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
+        self.new_node = None  # makes this process's node again (a new participant): rejoin
+        self.rejoins = 0
         self.realtime, self.rtf = first.realtime, first.rtf
         self.epoch = None  # real time: the wall time of t = 0, from "start"
         CLOCK.mark("designed")
@@ -717,6 +737,7 @@ class AgentHost:
         if any(fault[0] == "mute" for fault in self.faults.values()):  # testing only
             stay_mute(lambda: self.interrupted)
             raise KeyboardInterrupt
+        stuck = {}  # input label -> (matched writers > 0, since when), while without a hello
         while not self.started:
             self._check_signals()
             if self.stopped is not None:
@@ -740,6 +761,7 @@ class AgentHost:
                     discovery = self._discovery()
                     self._status("waiting", missing=missing, matched=discovery)
                     next_waiting = now + 1.0
+                    self._check_stuck(stuck, missing, discovery, now)
                     if now >= next_log:  # and in its own log, which outlives a lost status
                         next_log = now + HANDSHAKE_LOG_S
                         print(f"agent_node: agents {self._id_text()}: start-up "
@@ -748,6 +770,36 @@ class AgentHost:
             if now - last_heard > self.idle_timeout:
                 raise AgentFault(self.ids[0], "timeout", f"agents {self._id_text()}: nothing "
                                  f"heard for {self.idle_timeout:g} s before the start")
+
+    def _check_stuck(self, stuck: dict, missing: list, discovery: dict, now: float) -> None:
+        """Raise _Rejoin when an input has waited too long in one discovery state: a writer
+        matched without a hello (REJOIN_SILENT_S), or no writer at all (REJOIN_UNSEEN_S)."""
+        writers = discovery.get("writers", {})
+        for label in list(stuck):
+            if label not in missing:
+                del stuck[label]
+        for label in missing:
+            matched = writers.get(label, 0) > 0
+            if stuck.get(label, (None,))[0] != matched:
+                stuck[label] = (matched, now)
+        if self.rejoins >= REJOIN_MAX or self.new_node is None:
+            return
+        for label, (matched, since) in stuck.items():
+            limit = REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S
+            if now - since > limit:
+                raise _Rejoin(f"no hello on {label} for {now - since:.0f} s with "
+                              f"{writers.get(label, 0)} writer(s) matched")
+
+    def _rejoin(self, why: str) -> None:
+        """A new node, hence a new DDS participant (rmw_fastrtps destroys the old one with its
+        last node; the profile's participant id, so its ports, stay), every endpoint reopened."""
+        self.rejoins += 1
+        print(f"agent_node: agents {self._id_text()}: {why}: rejoining with a new DDS "
+              f"participant ({self.rejoins}/{REJOIN_MAX})", file=sys.stderr, flush=True)
+        self.node.destroy_node()
+        self.node = self.new_node()
+        self.control_hello = False
+        self._open_endpoints()
 
     # -- lock-step loop ----------------------------------------------------------------------
     def _publish_outputs(self, k: int, outputs: dict) -> None:
@@ -912,7 +964,12 @@ class AgentHost:
     def run(self) -> int:
         """Handshake, steps, then wait for stop; the process exit code."""
         try:
-            self.handshake()
+            while True:
+                try:
+                    self.handshake()
+                    break
+                except _Rejoin as why:
+                    self._rejoin(str(why))
             if self.stopped is None:
                 if self.realtime:
                     from deltasync_ros.ros.realtime import AgentLoop
@@ -962,7 +1019,16 @@ def _build(argv, nodes):
         print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
               file=sys.stderr)
         return EXIT_FAILED
-    return AgentHost(node, node.configs, context, node.groups_text)
+    host = AgentHost(node, node.configs, context, node.groups_text)
+
+    def new_node():
+        again = AgentNode(ids[0], context=context) if len(ids) == 1 else \
+            HostNode(ids, argv, context=context)
+        nodes.append(again)
+        return again
+
+    host.new_node = new_node
+    return host
 
 
 def main(args=None) -> int:

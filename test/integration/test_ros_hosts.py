@@ -128,25 +128,23 @@ def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path
 
 
 @needs_netns
-@pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
-                    reason="150 agent processes on 2 cores: start-up 37 s alone, but once "
-                           "149/150 ready at the 600 s start-up timeout (README, 'Running across "
-                           "machines'): set DELTASYNC_HEAVY_TESTS=1")
 def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
     (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each: bit-identical
     to the reference, every agent process niced (the emulated hosts' agents share the cores
-    with the supervisor, README "Running across machines")."""
+    with the supervisor, README "Running across machines"). 150 processes forked from each
+    host's runner: the test that caught forks without LTTng's fork protocol (a child killed by
+    SIGSEGV, or one that never reported; ros/forking.py)."""
     path = tmp_path / "n150.yaml"
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
     path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
                                                             "name: noncollab_circulant_n150"))
     bag_path = tmp_path / "run.mcap"
     proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 3, "--agents-per-process",
-                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 600)
+                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 300)
     try:
         niceness = _agent_niceness(_wait_for_netns(f"{emu}_0", 3, proc), proc, 150)
-        out, err = proc.communicate(timeout=900)
+        out, err = proc.communicate(timeout=420)
     finally:
         if proc.poll() is None:
             proc.kill()
