@@ -94,3 +94,41 @@ def test_a_forked_agent_process_reports_like_a_popen_child(tmp_path):
     assert child.wait(timeout=60) == 2 and child.poll() == 2
     lines = [line for line in log.read_text().splitlines() if line.strip()]
     assert lines == ["agent_node: error: --agents: expected ids >= 1, found '0'"], lines
+
+
+def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_three_times():
+    """An input matched to a writer but without a hello (the writer's side lost us) rejoins
+    after REJOIN_SILENT_S, one with no writer after REJOIN_UNSEEN_S; the clock restarts when
+    the state changes, and after REJOIN_MAX rejoins the process waits (the stall rule)."""
+    from types import SimpleNamespace
+
+    from deltasync_ros.ros import agent_node as A
+
+    host = SimpleNamespace(rejoins=0, new_node=object())
+    check = A.AgentHost._check_stuck
+
+    def state(writers):
+        return {"writers": writers, "readers": {}}
+
+    stuck = {}
+    check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}), 0.0)
+    check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}),
+          A.REJOIN_SILENT_S - 0.5)  # not yet
+    with pytest.raises(A._Rejoin, match="no hello on agent_1/y for 2.* with 1 writer"):
+        check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}),
+              A.REJOIN_SILENT_S + 0.5)
+    stuck = {}  # a writer matched late: its clock starts then, not at the first report
+    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 0}), 0.0)
+    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 1}), 30.0)
+    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 1}), 30.0 + A.REJOIN_SILENT_S - 1)
+    stuck = {}  # never matched at all: the longer bound
+    check(host, stuck, ["control"], state({"control": 0}), 0.0)
+    check(host, stuck, ["control"], state({"control": 0}), A.REJOIN_UNSEEN_S - 0.5)
+    with pytest.raises(A._Rejoin, match="no hello on control for 4.* with 0 writer"):
+        check(host, stuck, ["control"], state({"control": 0}), A.REJOIN_UNSEEN_S + 0.5)
+    host.rejoins = A.REJOIN_MAX  # spent: no more rejoins
+    check(host, {"agent_1/y": (True, 0.0)}, ["agent_1/y"], state({"agent_1/y": 1}), 1e6)
+    assert A.REJOIN_SILENT_S < A.REJOIN_UNSEEN_S
+    from deltasync_ros.ros.supervisor_node import STARTUP_STALL_S
+
+    assert STARTUP_STALL_S > A.REJOIN_UNSEEN_S + 10  # a rejoin gets its chance before the stall
