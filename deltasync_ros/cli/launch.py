@@ -66,10 +66,10 @@ def add_parser(verbs) -> None:
     parser.add_argument("--startup-timeout", type=float, default=None, metavar="S",
                         help="fail when the agents are not all matched after S seconds "
                              "(default 30 + N/4)")
-    parser.add_argument("--startup-stall-timeout", type=float, default=75.0, metavar="S",
+    parser.add_argument("--startup-stall-timeout", type=float, default=100.0, metavar="S",
                         help="fail sooner when the start-up stops moving: no agent became "
                              "ready for S seconds while every missing agent's host is up "
-                             "(default 75)")
+                             "(default 100)")
     parser.add_argument("--hosts", default=None, metavar="HOSTS.yaml",
                         help="run across hosts: the hosts file (each host's name, address, "
                              "agents or share, optional ssh target); the supervisor runs here")

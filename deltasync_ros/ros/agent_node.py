@@ -66,11 +66,15 @@ HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits
 # and the start-up waits forever (README, "Running across machines"). Only a participant with
 # a new GUID starts that discovery afresh on both sides. So a process not ready yet rejoins
 # (its node and participant destroyed and made again, its endpoints reopened) when an input
-# has had a writer matched for REJOIN_SILENT_S without a hello (every writer says hello to
-# every reader it matches within ~1 s: the writer's side lost us), or no writer at all for
-# REJOIN_UNSEEN_S (we may have lost it); at most REJOIN_MAX times.
-REJOIN_SILENT_S = 20.0
-REJOIN_UNSEEN_S = 40.0
+# from another agent process has had a writer matched for REJOIN_SILENT_S without a hello
+# (every writer says hello to every reader it matches within ~1 s: the writer's side lost
+# us), or no writer at all for REJOIN_UNSEEN_S (we may have lost it), or an input from the
+# supervisor (w, control) has waited for REJOIN_SUPERVISOR_S in either state (its discovery
+# of 150 processes lags by tens of seconds on 2 loaded cores: at 20 s, 81 of 150 processes
+# rejoined in a run that needed none); at most REJOIN_MAX times.
+REJOIN_SILENT_S = 30.0
+REJOIN_UNSEEN_S = 45.0
+REJOIN_SUPERVISOR_S = 60.0
 REJOIN_MAX = 3
 
 
@@ -773,7 +777,8 @@ class AgentHost:
 
     def _check_stuck(self, stuck: dict, missing: list, discovery: dict, now: float) -> None:
         """Raise _Rejoin when an input has waited too long in one discovery state: a writer
-        matched without a hello (REJOIN_SILENT_S), or no writer at all (REJOIN_UNSEEN_S)."""
+        matched without a hello (REJOIN_SILENT_S), or no writer at all (REJOIN_UNSEEN_S); the
+        supervisor's inputs (w, control) REJOIN_SUPERVISOR_S in either."""
         writers = discovery.get("writers", {})
         for label in list(stuck):
             if label not in missing:
@@ -784,8 +789,10 @@ class AgentHost:
                 stuck[label] = (matched, now)
         if self.rejoins >= REJOIN_MAX or self.new_node is None:
             return
+        supervisor = {self.w_input.label, topics.CONTROL_TOPIC}
         for label, (matched, since) in stuck.items():
-            limit = REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S
+            limit = (REJOIN_SUPERVISOR_S if label in supervisor else
+                     REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S)
             if now - since > limit:
                 raise _Rejoin(f"no hello on {label} for {now - since:.0f} s with "
                               f"{writers.get(label, 0)} writer(s) matched")

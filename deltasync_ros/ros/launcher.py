@@ -336,7 +336,7 @@ class Launch:
     def __init__(self, scenario, *, t_final: float | None = None, out: str | None = None,
                  agents_per_process: int | None = None, domain_id: int | None = None,
                  discovery: str = "localhost", window: int = 8, progress_timeout: float = 10.0,
-                 startup_timeout: float | None = None, startup_stall_timeout: float = 75.0,
+                 startup_timeout: float | None = None, startup_stall_timeout: float = 100.0,
                  progress=None, faults=None,
                  keep_logs: bool = False, python: str | None = None, transport: str = "udp",
                  run_id: str | None = None, foxglove_port: int | None = None,

@@ -61,8 +61,8 @@ STARTUP_REPORT_S = 5.0  # a start-up this long reports how many agents are ready
 # every missing agent's host is up, has stalled: it fails then, naming the agents, rather than
 # at the start-up timeout (minutes at the sizes that need a long one); the default of the
 # ``startup_stall_timeout`` parameter (launch --startup-stall-timeout). Longer than an agent
-# process takes to notice a discovery DDS will not repair and rejoin (agent_node, 40 s).
-STARTUP_STALL_S = 75.0
+# process takes to notice a discovery DDS will not repair and rejoin (agent_node: 60 s at most).
+STARTUP_STALL_S = 100.0
 # the start handshake: a hello on a writer as soon as its matched readers change, and on every
 # writer every HELLO_ROUND_S (with hundreds of processes, a hello on every writer every
 # hello_period was most of the start-up's CPU)

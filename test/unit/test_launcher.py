@@ -97,38 +97,46 @@ def test_a_forked_agent_process_reports_like_a_popen_child(tmp_path):
 
 
 def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_three_times():
-    """An input matched to a writer but without a hello (the writer's side lost us) rejoins
-    after REJOIN_SILENT_S, one with no writer after REJOIN_UNSEEN_S; the clock restarts when
-    the state changes, and after REJOIN_MAX rejoins the process waits (the stall rule)."""
+    """An input from another agent process matched to a writer but without a hello (the
+    writer's side lost us) rejoins after REJOIN_SILENT_S, one with no writer after
+    REJOIN_UNSEEN_S, the supervisor's inputs (w, control) after REJOIN_SUPERVISOR_S; the clock
+    restarts when the state changes, and after REJOIN_MAX rejoins the process waits (the
+    supervisor's stall rule)."""
     from types import SimpleNamespace
 
     from deltasync_ros.ros import agent_node as A
 
-    host = SimpleNamespace(rejoins=0, new_node=object())
+    host = SimpleNamespace(rejoins=0, new_node=object(),
+                           w_input=SimpleNamespace(label="agent_3/w"))
     check = A.AgentHost._check_stuck
 
     def state(writers):
         return {"writers": writers, "readers": {}}
 
-    stuck = {}
-    check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}), 0.0)
-    check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}),
-          A.REJOIN_SILENT_S - 0.5)  # not yet
-    with pytest.raises(A._Rejoin, match="no hello on agent_1/y for 2.* with 1 writer"):
-        check(host, stuck, ["agent_1/y", "control"], state({"agent_1/y": 1, "control": 0}),
-              A.REJOIN_SILENT_S + 0.5)
-    stuck = {}  # a writer matched late: its clock starts then, not at the first report
-    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 0}), 0.0)
-    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 1}), 30.0)
-    check(host, stuck, ["agent_1/y"], state({"agent_1/y": 1}), 30.0 + A.REJOIN_SILENT_S - 1)
-    stuck = {}  # never matched at all: the longer bound
-    check(host, stuck, ["control"], state({"control": 0}), 0.0)
-    check(host, stuck, ["control"], state({"control": 0}), A.REJOIN_UNSEEN_S - 0.5)
-    with pytest.raises(A._Rejoin, match="no hello on control for 4.* with 0 writer"):
-        check(host, stuck, ["control"], state({"control": 0}), A.REJOIN_UNSEEN_S + 0.5)
+    def run(label, counts):  # (count, time) reports; the time of the rejoin, or None
+        stuck = {}
+        for count, now in counts:
+            try:
+                check(host, stuck, [label], state({label: count}), now)
+            except A._Rejoin:
+                return now
+        return None
+
+    silent, unseen, sup = A.REJOIN_SILENT_S, A.REJOIN_UNSEEN_S, A.REJOIN_SUPERVISOR_S
+    assert run("agent_1/y", [(1, 0.0), (1, silent - 0.5), (1, silent + 0.5)]) == silent + 0.5
+    # a writer matched late: its clock starts then, not at the first report
+    assert run("agent_1/y", [(0, 0.0), (1, 30.0), (1, 30.0 + silent - 1)]) is None
+    assert run("agent_1/y", [(0, 0.0), (0, unseen - 0.5), (0, unseen + 0.5)]) == unseen + 0.5
+    for label in ("agent_3/w", "control"):  # the supervisor lags: its own, longer bound
+        assert run(label, [(1, 0.0), (1, silent + 1), (1, sup - 0.5), (1, sup + 0.5)]) == \
+            sup + 0.5
+        assert run(label, [(0, 0.0), (0, unseen + 1), (0, sup + 0.5)]) == sup + 0.5
+    with pytest.raises(A._Rejoin, match="no hello on agent_1/y for 3.* with 1 writer"):
+        check(host, {"agent_1/y": (True, 0.0)}, ["agent_1/y"], state({"agent_1/y": 1}),
+              silent + 0.5)
     host.rejoins = A.REJOIN_MAX  # spent: no more rejoins
-    check(host, {"agent_1/y": (True, 0.0)}, ["agent_1/y"], state({"agent_1/y": 1}), 1e6)
-    assert A.REJOIN_SILENT_S < A.REJOIN_UNSEEN_S
+    assert run("agent_1/y", [(1, 0.0), (1, 1e6)]) is None
+    assert silent < unseen < sup
     from deltasync_ros.ros.supervisor_node import STARTUP_STALL_S
 
-    assert STARTUP_STALL_S > A.REJOIN_UNSEEN_S + 10  # a rejoin gets its chance before the stall
+    assert STARTUP_STALL_S > sup + 30  # a rejoin gets its chance before the stall
