@@ -455,6 +455,7 @@ class AgentHost:
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
         self.new_node = None  # makes this process's node again (a new participant): rejoin
         self.rejoins = 0
+        self.rejoin_orders = set()  # the supervisor's rejoin orders carried out
         self.realtime, self.rtf = first.realtime, first.rtf
         self.epoch = None  # real time: the wall time of t = 0, from "start"
         CLOCK.mark("designed")
@@ -690,6 +691,13 @@ class AgentHost:
             self.started = True
         elif kind == "stop":
             self.stopped = data
+        elif kind == "rejoin" and not self.started:  # the supervisor lacks our writers
+            order = data.get("order")
+            agents = data.get("agents") or []
+            if self.ids[0] in agents and order not in self.rejoin_orders:
+                self.rejoin_orders.add(order)  # the latched sample comes again after it
+                raise _Rejoin("the supervisor has matched our readers but none of our "
+                              "writers: told to rejoin")
 
     def _status(self, kind: str, agents=None, **fields) -> None:
         msg = String()

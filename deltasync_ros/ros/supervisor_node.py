@@ -63,6 +63,10 @@ STARTUP_REPORT_S = 5.0  # a start-up this long reports how many agents are ready
 # ``startup_stall_timeout`` parameter (launch --startup-stall-timeout). Longer than an agent
 # process takes to notice a discovery DDS will not repair and rejoin (agent_node: 60 s at most).
 STARTUP_STALL_S = 100.0
+# a process whose readers we matched this long ago while none of its writers is matched here
+# is told to rejoin (``_order_rejoins``), at most REJOIN_ORDERS_MAX times
+REJOIN_ORDER_S = 20.0
+REJOIN_ORDERS_MAX = 3
 # the start handshake: a hello on a writer as soon as its matched readers change, and on every
 # writer every HELLO_ROUND_S (with hundreds of processes, a hello on every writer every
 # hello_period was most of the start-up's CPU)
@@ -236,6 +240,7 @@ class SupervisorNode(Node):
         self.startups = {}  # first agent of a process -> its StartupClock marks at "ready"
         self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
         self.matched = {}  # and what its DDS discovery has matched (diagnostics)
+        self.rejoin_orders = {}  # process -> how many times it was told to rejoin
         self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
         self.errors = []  # (agent, status dict), in arrival order
         self.divergences = []  # (step, agent, status dict)
@@ -445,6 +450,27 @@ class SupervisorNode(Node):
             what += f"; host{'s' if len(late) > 1 else ''} {', '.join(late)}"
         raise RunFailure(f"startup: {what} {when}", kind="startup", agents=missing or silent)
 
+    def _order_rejoins(self, reader_since: dict, now: float, heard) -> None:
+        """A process whose w reader we have matched (its participant and its readers are known
+        here) but none of whose writers (telemetry, status) for REJOIN_ORDER_S: our discovery
+        of its writers is half-done and DDS will not repair it (agent_node, rejoining), while
+        it may think itself ready. It is told on control (its readers match ours) to rejoin
+        with a new participant; at most REJOIN_ORDERS_MAX times."""
+        for h, since in reader_since.items():
+            first = self.groups[h][0]
+            if (heard(h) or first in self.waiting or self.ready[first - 1]
+                    or now - since < REJOIN_ORDER_S
+                    or self.rejoin_orders.get(h, 0) >= REJOIN_ORDERS_MAX
+                    or self.tel_subs[h].get_publisher_count() > 0):
+                continue
+            self.rejoin_orders[h] = self.rejoin_orders.get(h, 0) + 1
+            reader_since[h] = now  # its next chance after as long again
+            self._control("rejoin", agents=list(self.groups[h]),
+                          order=sum(self.rejoin_orders.values()))
+            print(f"supervisor_node: agents {_ids(self.groups[h])}: their readers are "
+                  f"matched here but none of their writers after {REJOIN_ORDER_S:g} s: told "
+                  f"to rejoin with a new DDS participant", file=sys.stderr, flush=True)
+
     def _missing_hosts_up(self) -> bool:
         """True when every agent not ready yet is on a host that is up (one of its agents is
         ready; one host: always): only then is a start-up that stopped moving stalled, not
@@ -537,6 +563,7 @@ class SupervisorNode(Node):
             return self.tel_hello[h] and (self.timing is None or self.timing.hello[h])
 
         progress, last_progress, next_progress = 0, None, start
+        reader_since = {}  # process -> when our w writer first matched its reader
         while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))):
             self._check_notes(0)
             now = time.monotonic()
@@ -569,6 +596,10 @@ class SupervisorNode(Node):
                     if everyone or count != matched[h]:
                         matched[h] = count
                         pub.publish(wire.hello())
+                    if count and h not in reader_since:
+                        reader_since[h] = now
+                if everyone:
+                    self._order_rejoins(reader_since, now, heard)
                 count = self.control_pub.get_subscription_count()
                 if everyone or count != matched[-1]:
                     matched[-1] = count
