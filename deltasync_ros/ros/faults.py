@@ -22,6 +22,9 @@ def parse_fault(text: str, where: str = "fault"):
     if kind not in FAULT_KINDS or not step.isdigit():
         raise ParameterError(f"{where}: fault: expected KIND@STEP with KIND in "
                              f"{', '.join(FAULT_KINDS)}, found {text!r}")
+    if kind in ("nostart", "mute") and int(step) != 0:  # both act before the start
+        raise ParameterError(f"{where}: fault: {kind} acts before the start: expected "
+                             f"{kind}@0, found {text!r}")
     return kind, int(step)
 
 

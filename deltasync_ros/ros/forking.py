@@ -201,12 +201,12 @@ def fork_agent(argv: list, env: dict, log: str, nice: int = 0) -> Forked:
         os.dup2(out, 1)
         os.dup2(out, 2)
         os.closerange(3, 65536)  # the parent's pipes, locks (domain, run claim) and sockets
-        finish()  # the tracer's threads, after the close: they open descriptors of their own
+        os.environ.clear()
+        os.environ.update(env)
+        finish()  # the tracer's threads: after the close (they open descriptors), in our env
         sys.stdin = open(0, encoding="utf-8", closefd=False)
         sys.stdout = open(1, "w", encoding="utf-8", buffering=1, closefd=False)
         sys.stderr = open(2, "w", encoding="utf-8", buffering=1, closefd=False)
-        os.environ.clear()
-        os.environ.update(env)
         faulthandler.enable()  # a crash leaves its Python stack in the log
         faulthandler.register(signal.SIGUSR1)  # and SIGUSR1 a hung one's, from the start on
         from deltasync_ros.ros import agent_node

@@ -132,9 +132,9 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
     (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each: bit-identical
     to the reference, every agent process niced (the emulated hosts' agents share the cores
-    with the supervisor, README "Running across machines"). 150 processes forked from each
-    host's runner: the test that caught forks without LTTng's fork protocol (a child killed by
-    SIGSEGV, or one that never reported; ros/forking.py)."""
+    with the supervisor, README "Running across machines"). The test that caught discovery
+    DDS does not repair (agents that rejoin, README) and, twice in ~15 runs, a forked agent
+    process killed by SIGSEGV at start-up (cause not established)."""
     path = tmp_path / "n150.yaml"
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
     path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
