@@ -37,7 +37,7 @@ from deltasync_ros.kernel import (
     weighted_sum,
 )
 from deltasync_ros.ros.checks import SampleError, check_step_sample
-from deltasync_ros.ros.faults import copies_to_publish, parse_fault
+from deltasync_ros.ros.faults import copies_to_publish, parse_fault, stay_mute
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
 from deltasync_ros.ros.params import (
     ParameterError,
@@ -57,6 +57,37 @@ STOP_LINGER_S = 5.0  # after a fault: how long to wait for the supervisor's stop
 # the start handshake: a hello on a writer as soon as its matched readers change, and on every
 # writer every HELLO_ROUND_S (the supervisor's rule)
 HELLO_ROUND_S = 1.0
+HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits for, and again
+# Rejoining. Under CPU starvation (150 processes at nice 19 on 2 cores) a participant can miss
+# a peer's announcements for longer than the lease (4 s) and drop it; it rediscovers the peer
+# at its next announcement, but Fast DDS then does not always resend the peer's endpoints (a
+# heartbeat that beats the new proxy's first ACKNACK leaves the writer believing everything
+# acknowledged, and it sends neither data nor GAP), so the pair stays half-matched for good
+# and the start-up waits forever (README, "Running across machines"). Only a participant with
+# a new GUID starts that discovery afresh on both sides. So a process not ready yet rejoins
+# (its node and participant destroyed and made again, its endpoints reopened) when an input
+# from another agent process has had a writer matched for REJOIN_SILENT_S without a hello
+# (every writer says hello to every reader it matches within ~1 s: the writer's side lost
+# us), or no writer at all for REJOIN_UNSEEN_S (we may have lost it), or an input from the
+# supervisor (w, control) has waited for REJOIN_SUPERVISOR_S in either state (its discovery
+# of 150 processes lags by tens of seconds on 2 loaded cores: at 20 s, 81 of 150 processes
+# rejoined in a run that needed none); at most REJOIN_MAX times.
+REJOIN_SILENT_S = 30.0
+REJOIN_UNSEEN_S = 45.0
+REJOIN_SUPERVISOR_S = 60.0
+REJOIN_MAX = 3
+
+
+def describe_waiting(missing: list, discovery: dict) -> str:
+    """One line: the inputs without a hello, each with the writers DDS has matched to it, and
+    the readers matched by our writers (0 writers: not discovered yet; 1 writer and no hello:
+    the writer's side has not matched this reader)."""
+    writers = discovery.get("writers", {})
+    readers = discovery.get("readers", {})
+    inputs = ", ".join(f"{label} ({writers[label]} writer{'s' if writers[label] != 1 else ''}"
+                       f" matched)" if label in writers else label for label in missing)
+    ours = ", ".join(f"{topic} {count}" for topic, count in readers.items())
+    return f"no hello on {inputs}; readers matched by our writers: {ours}"
 
 
 @dataclass(frozen=True)
@@ -255,7 +286,7 @@ class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
     __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "gid", "early",
-                 "intruders", "stamps")
+                 "intruders", "stamps", "sub")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
         self.listeners, self.label, self.wire = list(listeners), label, wire
@@ -270,6 +301,7 @@ class _Input:
         # adaptive step: the stamps of queued samples that came before their t_k was known
         # (checked when used), None for the checked ones; empty with a fixed step
         self.stamps = deque()
+        self.sub = None  # its rclpy subscription (matched writers: the handshake's diagnostics)
 
 
 ANY_WRITER = b""
@@ -324,6 +356,10 @@ def preload(path: str) -> None:
 
 class _Stopped(Exception):
     """The supervisor said stop (the run ended or failed elsewhere)."""
+
+
+class _Rejoin(Exception):
+    """The start-up is stuck on a discovery that DDS will not repair: a new participant."""
 
 
 class AgentHost:
@@ -417,6 +453,9 @@ class AgentHost:
         self.control_hello = False
         self._next_stall_report = 0.0
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
+        self.new_node = None  # makes this process's node again (a new participant): rejoin
+        self.rejoins = 0
+        self.rejoin_orders = set()  # the supervisor's rejoin orders carried out
         self.realtime, self.rtf = first.realtime, first.rtf
         self.epoch = None  # real time: the wall time of t = 0, from "start"
         CLOCK.mark("designed")
@@ -503,16 +542,18 @@ class AgentHost:
                 entry = _Input([c.agent_id for c in self.configs
                                 if any(self.group_of[j] == group for j in c.neighbours)],
                                topic_of[name](group), wire)
-                sub = node.create_subscription(JointState, entry.label, unused, exchange,
-                                               raw=True)
-                self.inbox.add(sub, self._sample_handler(entry), raw=True, with_info=True)
+                entry.sub = node.create_subscription(JointState, entry.label, unused,
+                                                     exchange, raw=True)
+                self.inbox.add(entry.sub, self._sample_handler(entry), raw=True, with_info=True)
                 self.inputs[(name, group)] = entry
         self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
-        sub = node.create_subscription(JointState, self.w_input.label, unused, EXCHANGE,
-                                       raw=True)
-        self.inbox.add(sub, self._sample_handler(self.w_input), raw=True, with_info=True)
-        control = node.create_subscription(String, topics.CONTROL_TOPIC, unused, LATCHED_READER)
-        self.inbox.add(control, self._on_control, raw=False)
+        self.w_input.sub = node.create_subscription(JointState, self.w_input.label, unused,
+                                                    EXCHANGE, raw=True)
+        self.inbox.add(self.w_input.sub, self._sample_handler(self.w_input), raw=True,
+                       with_info=True)
+        self.control_sub = node.create_subscription(String, topics.CONTROL_TOPIC, unused,
+                                                    LATCHED_READER)
+        self.inbox.add(self.control_sub, self._on_control, raw=False)
 
     def step_time(self, k: int) -> float:
         """t_k: k dt, or (adaptive) from the ticks of the dt_k received so far."""
@@ -650,6 +691,13 @@ class AgentHost:
             self.started = True
         elif kind == "stop":
             self.stopped = data
+        elif kind == "rejoin" and not self.started:  # the supervisor lacks our writers
+            order = data.get("order")
+            agents = data.get("agents") or []
+            if self.ids[0] in agents and order not in self.rejoin_orders:
+                self.rejoin_orders.add(order)  # the latched sample comes again after it
+                raise _Rejoin("the supervisor has matched our readers but none of our "
+                              "writers: told to rejoin")
 
     def _status(self, kind: str, agents=None, **fields) -> None:
         msg = String()
@@ -663,6 +711,20 @@ class AgentHost:
         if not self.control_hello:
             missing.append(topics.CONTROL_TOPIC)
         return missing
+
+    def _discovery(self) -> dict:
+        """What DDS discovery has matched so far, for the handshake's diagnostics: the writers
+        matched by each input that has not said hello (``topic=n``), and the readers matched by
+        each of our writers."""
+        inputs = [(e.label, e.sub) for e in list(self.inputs.values()) + [self.w_input]
+                  if not e.hello and e.sub is not None]
+        if not self.control_hello:
+            inputs.append((topics.CONTROL_TOPIC, self.control_sub))
+        pubs = [*self.out_pubs.values(), self.telemetry_pub, self.status_pub]
+        prefix = self.node.get_namespace().rstrip("/") + "/"
+        return {"writers": {label: sub.get_publisher_count() for label, sub in inputs},
+                "readers": {pub.topic_name.removeprefix(prefix): pub.get_subscription_count()
+                            for pub in pubs}}
 
     def _say_hello(self, everyone: bool = True) -> None:
         """A hello on every writer (``everyone``), else on those whose matched readers
@@ -681,8 +743,13 @@ class AgentHost:
         """Hello on every writer until "start"; "ready" once every input said hello."""
         next_hello = next_waiting = next_round = 0.0
         self._matched = {}
-        last_heard = time.monotonic()
+        began = last_heard = time.monotonic()
+        next_log = began + HANDSHAKE_LOG_S
         ready = False
+        if any(fault[0] == "mute" for fault in self.faults.values()):  # testing only
+            stay_mute(lambda: self.interrupted)
+            raise KeyboardInterrupt
+        stuck = {}  # input label -> (matched writers > 0, since when), while without a hello
         while not self.started:
             self._check_signals()
             if self.stopped is not None:
@@ -703,11 +770,51 @@ class AgentHost:
                     self._status("ready", writers=self.writers, startup=CLOCK.marks)
                     ready = True
                 elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
-                    self._status("waiting", missing=missing)
+                    discovery = self._discovery()
+                    self._status("waiting", missing=missing, matched=discovery)
                     next_waiting = now + 1.0
+                    self._check_stuck(stuck, missing, discovery, now)
+                    if now >= next_log:  # and in its own log, which outlives a lost status
+                        next_log = now + HANDSHAKE_LOG_S
+                        print(f"agent_node: agents {self._id_text()}: start-up "
+                              f"{now - began:.0f} s: {describe_waiting(missing, discovery)}",
+                              file=sys.stderr, flush=True)
             if now - last_heard > self.idle_timeout:
                 raise AgentFault(self.ids[0], "timeout", f"agents {self._id_text()}: nothing "
                                  f"heard for {self.idle_timeout:g} s before the start")
+
+    def _check_stuck(self, stuck: dict, missing: list, discovery: dict, now: float) -> None:
+        """Raise _Rejoin when an input has waited too long in one discovery state: a writer
+        matched without a hello (REJOIN_SILENT_S), or no writer at all (REJOIN_UNSEEN_S); the
+        supervisor's inputs (w, control) REJOIN_SUPERVISOR_S in either."""
+        writers = discovery.get("writers", {})
+        for label in list(stuck):
+            if label not in missing:
+                del stuck[label]
+        for label in missing:
+            matched = writers.get(label, 0) > 0
+            if stuck.get(label, (None,))[0] != matched:
+                stuck[label] = (matched, now)
+        if self.rejoins >= REJOIN_MAX or self.new_node is None:
+            return
+        supervisor = {self.w_input.label, topics.CONTROL_TOPIC}
+        for label, (matched, since) in stuck.items():
+            limit = (REJOIN_SUPERVISOR_S if label in supervisor else
+                     REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S)
+            if now - since > limit:
+                raise _Rejoin(f"no hello on {label} for {now - since:.0f} s with "
+                              f"{writers.get(label, 0)} writer(s) matched")
+
+    def _rejoin(self, why: str) -> None:
+        """A new node, hence a new DDS participant (rmw_fastrtps destroys the old one with its
+        last node; the profile's participant id, so its ports, stay), every endpoint reopened."""
+        self.rejoins += 1
+        print(f"agent_node: agents {self._id_text()}: {why}: rejoining with a new DDS "
+              f"participant ({self.rejoins}/{REJOIN_MAX})", file=sys.stderr, flush=True)
+        self.node.destroy_node()
+        self.node = self.new_node()
+        self.control_hello = False
+        self._open_endpoints()
 
     # -- lock-step loop ----------------------------------------------------------------------
     def _publish_outputs(self, k: int, outputs: dict) -> None:
@@ -872,7 +979,12 @@ class AgentHost:
     def run(self) -> int:
         """Handshake, steps, then wait for stop; the process exit code."""
         try:
-            self.handshake()
+            while True:
+                try:
+                    self.handshake()
+                    break
+                except _Rejoin as why:
+                    self._rejoin(str(why))
             if self.stopped is None:
                 if self.realtime:
                     from deltasync_ros.ros.realtime import AgentLoop
@@ -922,7 +1034,16 @@ def _build(argv, nodes):
         print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
               file=sys.stderr)
         return EXIT_FAILED
-    return AgentHost(node, node.configs, context, node.groups_text)
+    host = AgentHost(node, node.configs, context, node.groups_text)
+
+    def new_node():
+        again = AgentNode(ids[0], context=context) if len(ids) == 1 else \
+            HostNode(ids, argv, context=context)
+        nodes.append(again)
+        return again
+
+    host.new_node = new_node
+    return host
 
 
 def main(args=None) -> int:

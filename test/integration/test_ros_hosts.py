@@ -128,25 +128,23 @@ def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path
 
 
 @needs_netns
-@pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
-                    reason="150 agent processes on 2 cores: start-up 37 s alone, but once "
-                           "149/150 ready at the 600 s start-up timeout (README, 'Running across "
-                           "machines'): set DELTASYNC_HEAVY_TESTS=1")
 def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
     (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each: bit-identical
     to the reference, every agent process niced (the emulated hosts' agents share the cores
-    with the supervisor, README "Running across machines")."""
+    with the supervisor, README "Running across machines"). The test that caught discovery
+    DDS does not repair (agents that rejoin, README) and, twice in ~15 runs, a forked agent
+    process killed by SIGSEGV at start-up (cause not established)."""
     path = tmp_path / "n150.yaml"
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
     path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
                                                             "name: noncollab_circulant_n150"))
     bag_path = tmp_path / "run.mcap"
     proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 3, "--agents-per-process",
-                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 600)
+                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 300)
     try:
         niceness = _agent_niceness(_wait_for_netns(f"{emu}_0", 3, proc), proc, 150)
-        out, err = proc.communicate(timeout=900)
+        out, err = proc.communicate(timeout=420)
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -181,6 +179,29 @@ def _agent_niceness(spaces: list, proc, count: int, timeout: float = 120.0) -> l
         time.sleep(0.2)
     assert len(found) == count, f"{len(found)} agent processes found"
     return sorted(found.values())
+
+
+# --- a start-up that stops moving ----------------------------------------------------------
+def test_a_stalled_startup_fails_fast_naming_the_agent(ros_runner, paper, tmp_path):
+    """An agent process that is up but never says hello nor reports ("mute", test-only): once
+    nothing new has happened for the stall timeout (4 s here) the run fails, long before its
+    start-up timeout (300 s), in one line naming the agent and what the supervisor's side of
+    discovery saw of it; exit 1, and a bag with the failure."""
+    bag_path = tmp_path / "run.mcap"
+    t0 = time.monotonic()
+    result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--inject-fault", "3:mute@0",
+                               "--startup-timeout", 300, "--startup-stall-timeout", 4,
+                               "--t-final", 0.5, "--out", bag_path, timeout=240)
+    wall = time.monotonic() - t0
+    assert result.returncode == 1, result.stderr[-2000:]
+    last = result.stderr.strip().splitlines()[-1]
+    assert "run failed: startup: no 'ready' from agents " in last, last
+    assert "agent 3 never reported; here: its node " in last, last
+    assert "(stalled: nothing new for 4 s)" in last, last
+    assert wall < 120.0, wall  # not the 300 s start-up timeout
+    bag = read_bag(bag_path)
+    assert bag.finished and bag.status == "failed" and "startup" in bag.reason
+    print(f"\nstalled start-up (agent 3 mute): failed after {wall:.1f} s wall: {last[:200]}")
 
 
 # --- the ssh path ----------------------------------------------------------------------------
