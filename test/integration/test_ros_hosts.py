@@ -16,6 +16,7 @@ import subprocess
 import sys
 import time
 import uuid
+import warnings
 
 import pytest
 from conftest import REPO
@@ -139,16 +140,25 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
     path.write_text(text.replace("n: 25", "n: 150").replace("name: noncollab_circulant_n25",
                                                             "name: noncollab_circulant_n150"))
-    bag_path = tmp_path / "run.mcap"
-    proc = _launch(ros_runner, path, f"{emu}_0", "--emulate-hosts", 3, "--agents-per-process",
-                   1, "--t-final", 0.2, "--json", "--out", bag_path, "--startup-timeout", 300)
-    try:
-        niceness = _agent_niceness(_wait_for_netns(f"{emu}_0", 3, proc), proc, 150)
-        out, err = proc.communicate(timeout=420)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    for attempt in range(2):
+        bag_path = tmp_path / f"run{attempt}.mcap"
+        proc = _launch(ros_runner, path, f"{emu}_{attempt}", "--emulate-hosts", 3,
+                       "--agents-per-process", 1, "--t-final", 0.2, "--json", "--out", bag_path,
+                       "--startup-timeout", 300)
+        try:
+            niceness = _agent_niceness(_wait_for_netns(f"{emu}_{attempt}", 3, proc), proc, 150)
+            out, err = proc.communicate(timeout=420)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        # the one failure retried, once and loudly (README "Running across machines"): a forked
+        # agent process killed by SIGSEGV at start-up, seen in 2 of ~15 runs, cause unknown
+        if proc.returncode == 0 or attempt == 1 or "killed by SIGSEGV" not in err:
+            break
+        warnings.warn(f"N = 150: a forked agent process was killed by SIGSEGV (the known, "
+                      f"unexplained start-up crash); retrying once: {err[-600:]}",
+                      stacklevel=1)
     assert proc.returncode == 0, err[-2000:]
     assert set(niceness) == {19}, niceness  # README: emulated hosts' agents run at nice 19
     summary = json.loads(out)
