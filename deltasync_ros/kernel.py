@@ -49,10 +49,20 @@ def weighted_sum(weights: np.ndarray, samples: np.ndarray, mask: np.ndarray | No
     ndarray, shape (k, dim)
     """
     k, slots = weights.shape
-    acc = np.zeros((k, samples.shape[2]))
-    for s in range(slots):
-        term = acc + weights[:, s : s + 1] * samples[:, s, :]
-        acc = term if mask is None else np.where(mask[:, s : s + 1], term, acc)
+    return accumulate_slots((k, samples.shape[2]), (
+        (weights[:, s : s + 1] * samples[:, s, :], None if mask is None else mask[:, s : s + 1])
+        for s in range(slots)))
+
+
+def accumulate_slots(shape: tuple, terms) -> np.ndarray:
+    """The one slot loop of every neighbour sum (``weighted_sum``, the reference engine's
+    ``Wiring.sums``): acc = 0, then for each slot in order acc + a_is v_j(i,s), kept where the
+    slot is real. ``terms`` yields (a_is v_j as a fresh (k, dim) array, which is overwritten,
+    and the slot's (k, 1) mask or None when every agent has the slot)."""
+    acc = np.zeros(shape)
+    for term, mask in terms:
+        term += acc  # acc + a_is v_j (addition commutes bit for bit)
+        acc = term if mask is None else np.where(mask, term, acc)
     return acc
 
 

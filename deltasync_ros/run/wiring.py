@@ -13,7 +13,7 @@ from functools import cached_property
 import numpy as np
 
 from deltasync_ros.graphs import in_neighbour_rows
-from deltasync_ros.kernel import in_degree, neighbour_slots
+from deltasync_ros.kernel import accumulate_slots, in_degree, neighbour_slots
 
 
 @dataclass(frozen=True, eq=False)
@@ -45,22 +45,17 @@ class Wiring:
     def sums(self, values: dict) -> dict:
         """sum_j a_ij v_j for every exchanged signal (y, and x_hat when collaborative).
 
-        The same operations as ``weighted_sum(weights, v[index], mask)`` (what every agent
-        node does with its own row), in the same order, so the same bits: slot by slot,
-        acc + a_is v_j(i,s), kept where the slot is real. A slot that is real for every agent
-        needs no selection, and each slot gathers only its own column of neighbours.
+        The slot loop of ``weighted_sum`` (what every agent node does with its own row),
+        ``accumulate_slots``, so the same bits; here each slot gathers only its own column of
+        neighbours, and a slot that is real for every agent needs no selection.
         """
-        slots = self._slots
-        out = {}
-        for name, v in values.items():
-            acc = np.zeros((v.shape[0], v.shape[1]))
-            for index, weight, mask in slots:
-                term = v[index]
-                term *= weight  # a_is v_j, then acc + a_is v_j (both operations commute)
-                term += acc
-                acc = term if mask is None else np.where(mask, term, acc)
-            out[name] = acc
-        return out
+        def terms(v):
+            for index, weight, mask in self._slots:
+                term = v[index]  # a fresh gather
+                term *= weight  # a_is v_j
+                yield term, mask
+
+        return {name: accumulate_slots(v.shape[:2], terms(v)) for name, v in values.items()}
 
     @cached_property
     def _slots(self) -> list:
