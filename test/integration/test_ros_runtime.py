@@ -19,6 +19,7 @@ import time
 import numpy as np
 import pytest
 from conftest import REPO
+from example_agents import EXAMPLE1_AGENT
 
 from deltasync_ros.bag import read_bag
 from deltasync_ros.cli.common import load_and_design
@@ -26,19 +27,7 @@ from deltasync_ros.run.lockstep import run_lockstep
 
 TIMING_KEYS = {"wall_s", "steps_per_s"}
 
-TWO_ROOTS = """\
-name: edges_two_roots
-model:
-  A: [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]]
-  B: [[0], [1], [0], [1]]
-  C: [[1, 0, 0, 0], [0, 1, 0, 0]]
-  E: [[0], [1], [0], [1]]
-protocol:
-  kind: noncollaborative
-  d: 0.5
-  S: [[1, 0, 0, 0], [0, 1, 0, -1], [0, 0, 1, 0], [0, 1, 0, 0]]
-  T: [[1, 0], [0, 1]]
-  H1: [[-1], [0], [-1]]
+TWO_ROOTS = "name: edges_two_roots\n" + EXAMPLE1_AGENT + """\
 graph:                     # agents 1 and 2 are roots (no in-neighbours), weights != 1
   kind: edges
   n: 4

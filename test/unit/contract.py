@@ -17,6 +17,8 @@ import struct
 import time
 from dataclasses import dataclass
 
+from example_agents import EXAMPLE1_AGENT
+
 from deltasync_ros.cli.main import main
 
 TIME_LIMIT_S = 60.0  # one CLI call, in-process, on a loaded 2-core machine
@@ -33,19 +35,7 @@ EXAMPLE2_MODEL = {"A": [[-1, 1, 0], [0, -2, 1], [0, 0, -3]], "B": [[1], [1], [1]
                   "C": [[1, 0, 1]], "E": [[1], [0], [1]]}
 # the example-1 agent with its given (S, T, H1) on the 2-agent chain 1 -> 2 (the network tests'
 # hand-computed cases); append a simulation line (and a network section) to use it
-CHAIN2_HEAD = """\
-name: chain2
-model:
-  A: [[0, 1, 1, 0], [-1, 0, 1, 0], [0, 0, 0, 1], [0, 0, 0, -2]]
-  B: [[0], [1], [0], [1]]
-  C: [[1, 0, 0, 0], [0, 1, 0, 0]]
-  E: [[0], [1], [0], [1]]
-protocol:
-  kind: noncollaborative
-  d: 0.5
-  S: [[1, 0, 0, 0], [0, 1, 0, -1], [0, 0, 1, 0], [0, 1, 0, 0]]
-  T: [[1, 0], [0, 1]]
-  H1: [[-1], [0], [-1]]
+CHAIN2_HEAD = "name: chain2\n" + EXAMPLE1_AGENT + """\
 graph: {kind: edges, n: 2, edges: [[1, 2]]}
 disturbance: {kind: chirp}
 """
