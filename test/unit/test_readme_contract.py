@@ -1,0 +1,114 @@
+"""The README documents the contracts: every flag of every verb, every key of ``design --json``
+and of the run summary (``simulate --json``: the lock-step engine, with a fixed and an adaptive
+step, ``--check-dt`` and a network section, and the continuous engine; ``inspect --json``).
+A key or a flag added without its documentation fails here.
+
+A key counts as documented when it stands in the README's text in backticks, alone (`key`) or
+as the first word of a span (`key: ...`); a flag when it stands anywhere in the README.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+
+import pytest
+from conftest import PAPER, REPO
+from contract import CHAIN2_HEAD, run_cli
+
+EXAMPLES = os.path.join(REPO, "config", "examples")
+# objects keyed by values, not by names: alpha, topic name, integrator method
+VALUE_KEYED = ("P_alpha_samples", "topics", "method_steps")
+
+
+@pytest.fixture(scope="module")
+def readme_names() -> set:
+    with open(os.path.join(REPO, "README.md"), encoding="utf-8") as handle:
+        text = handle.read()
+    names = set(re.findall(r"--[a-z][a-z0-9-]*", text))  # a flag anywhere (code blocks too)
+    text = re.sub(r"^```.*?^```", "", text, flags=re.M | re.S)  # inline spans only, below
+    for span in re.findall(r"`([^`]+)`", text):  # a span may wrap over a line break
+        span = " ".join(span.split())
+        names.add(span.strip())
+        first = span.split()[0] if span.split() else ""
+        names.add(first.rstrip(":,"))
+    return names
+
+
+def _flags(parser: argparse.ArgumentParser) -> dict:
+    """Every non-hidden long option of every verb: {verb: [flags]}."""
+    out = {}
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for verb, sub in action.choices.items():
+                out[verb] = [flag for a in sub._actions if a.help != argparse.SUPPRESS
+                             for flag in a.option_strings
+                             if flag.startswith("--") and flag != "--help"]
+    return out
+
+
+def test_every_flag_of_every_verb_is_in_the_readme(readme_names):
+    from deltasync_ros.cli.main import build_parser
+
+    flags = _flags(build_parser())
+    assert set(flags) >= {"design", "simulate", "launch", "inspect", "sweep", "watch", "host",
+                          "cleanup"}
+    missing = sorted(f"{verb} {flag}" for verb, names in flags.items() for flag in names
+                     if flag not in readme_names)
+    assert not missing, f"flags not documented in the README: {missing}"
+
+
+def _keys(obj, prefix="") -> set:
+    """The keys of a JSON object and of the objects under it (not under lists)."""
+    keys = set()
+    for key, value in obj.items():
+        keys.add(key)
+        if isinstance(value, dict) and key not in VALUE_KEYED:
+            keys |= _keys(value)
+    return keys
+
+
+def _json_of(argv) -> dict:
+    outcome = run_cli(argv)
+    assert outcome.code == 0, outcome.stderr[-500:]
+    return json.loads(outcome.stdout)
+
+
+@pytest.mark.parametrize("scenario", [
+    os.path.join(PAPER, "noncollab_vicsek_n5.yaml"),
+    os.path.join(PAPER, "collab_vicsek_n5.yaml"),
+    os.path.join(EXAMPLES, "collab_mixed_degrees_n4.yaml"),  # with Theorem 2a's precompensator
+])
+def test_every_design_json_key_is_in_the_readme(readme_names, scenario):
+    out = _json_of(["design", scenario, "--json"])
+    keys = _keys(out)
+    # the assumptions' names and the precompensator's keys are part of the contract too
+    assert "assumptions" in keys and keys >= set(out["assumptions"])
+    missing = sorted(keys - readme_names)
+    assert not missing, f"design --json keys not documented in the README: {missing}"
+
+
+def test_every_summary_key_is_in_the_readme(readme_names, tmp_path):
+    bag = tmp_path / "run.mcap"
+    scenario = os.path.join(PAPER, "noncollab_vicsek_n5.yaml")
+    keys = set()
+    keys |= _keys(_json_of(["simulate", scenario, "--t-final", "0.5", "--json", "--quiet",
+                            "--out", bag]))
+    keys |= _keys(_json_of(["simulate", scenario, "--t-final", "0.2", "--engine",
+                            "continuous", "--json", "--quiet"]))
+    keys |= _keys(_json_of(["inspect", bag, "--json"]))
+    # the keys of an adaptive step (and its dt check) and of a network section
+    adaptive = tmp_path / "adaptive.yaml"
+    adaptive.write_text(CHAIN2_HEAD + "simulation: {t_final: 0.2, dt: 0.01, seed: 4, "
+                        "step: adaptive}\n")
+    keys |= _keys(_json_of(["simulate", adaptive, "--json", "--quiet", "--check-dt"]))
+    network = tmp_path / "network.yaml"
+    network.write_text(CHAIN2_HEAD + "simulation: {t_final: 0.2, dt: 0.01, seed: 4}\n"
+                       "network: {delay: 0.02, loss: 0.2}\n")
+    keys |= _keys(_json_of(["simulate", network, "--json", "--quiet"]))
+    assert {"dt_limited_by", "dt_check", "tolerance_half", "network"} <= keys
+    assert {"rho_final", "graph", "bag", "topics"} <= keys
+    missing = sorted(keys - readme_names)
+    assert not missing, f"summary keys not documented in the README: {missing}"
