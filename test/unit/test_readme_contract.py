@@ -112,3 +112,20 @@ def test_every_summary_key_is_in_the_readme(readme_names, tmp_path):
     assert {"rho_final", "graph", "bag", "topics"} <= keys
     missing = sorted(keys - readme_names)
     assert not missing, f"summary keys not documented in the README: {missing}"
+
+
+def test_every_scenario_key_is_in_the_readme_scenario_section():
+    from deltasync_ros import network, scenario
+
+    with open(os.path.join(REPO, "README.md"), encoding="utf-8") as handle:
+        text = handle.read()
+    section = text[text.index("## Scenario files"):text.index("## Protocol synthesis")]
+    tables = [scenario.TOP_LEVEL_KEYS, scenario.MODEL_KEYS, scenario.SIMULATION_KEYS,
+              network.NETWORK_KEYS, network.EDGE_KEYS,
+              *scenario.PROTOCOL_KEYS.values(), *scenario.GRAPH_KEYS.values(),
+              *scenario.DISTURBANCE_KEYS.values()]
+    kinds = [*scenario.PROTOCOL_KINDS, *scenario.GRAPH_KEYS, *scenario.DISTURBANCE_KEYS,
+             *scenario.STEP_KINDS, *scenario.HOLDS]
+    missing = sorted({name for names in [*tables, kinds] for name in names
+                      if not re.search(rf"(?<![\w-]){re.escape(name)}(?![\w-])", section)})
+    assert not missing, f"scenario keys or kinds not in the README's scenario section: {missing}"
