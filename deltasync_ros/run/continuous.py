@@ -115,6 +115,21 @@ class PAlphaTable:
             D[:0] = [n[2] for n in nodes]
         self.u, self.P, self.D = np.array(u), np.array(P), np.array(D)
 
+    def gain_coefficients(self, Bt: np.ndarray):
+        """The nodes u and, per interval, the coefficients (intervals, 4, m, n) of B^T times
+        the Hermite cubic in s = (u - u_k) / (u_k+1 - u_k), lowest power first: B^T P_alpha
+        in a few products per evaluation (``_FusedCollaborative``), rebuilt when the table
+        grew."""
+        if getattr(self, "_coef_nodes", None) is not self.u:
+            width = np.diff(self.u)[:, None, None]
+            P0, P1 = self.P[:-1], self.P[1:]
+            D0, D1 = width * self.D[:-1], width * self.D[1:]
+            coef = np.stack([P0, D0, -3 * P0 - 2 * D0 + 3 * P1 - D1,
+                             2 * P0 + D0 - 2 * P1 + D1], axis=1)
+            self._coef = np.einsum("mn,kcnj->kcmj", Bt, coef)
+            self._coef_nodes = self.u
+        return self.u, self._coef
+
     def __call__(self, alpha: np.ndarray) -> np.ndarray:
         """P_alpha for every alpha (k,) > 0, shape (k, n, n)."""
         u = np.log(np.asarray(alpha, float))
@@ -191,21 +206,22 @@ class _FusedNoncollaborative:
         self._U = np.empty((n + m + q, degree.size))
 
     def signals(self, Z):
+        # np.dot, ndarray.take and ufunc.reduce: the cheapest calls for these small operands
+        # (numpy's per-call overhead is most of a right-hand side up to N ~ 100)
         n, n1, V = self.n, self.n1, self._V
-        y = self.C @ Z[:n]
+        y = np.dot(self.C, Z[:n])
         index, weights = self.slots[0]
         s = V[n + n1 :]  # sum_j a_ij y_j, slot by slot
-        np.take(y, index, axis=1, out=s)
-        s *= weights
+        np.multiply(y.take(index, axis=1), weights, out=s)
         for index, weights in self.slots[1:]:
-            term = np.take(y, index, axis=1)
+            term = y.take(index, axis=1)
             term *= weights
             s += term
         np.multiply(Z[:n], self.degree, out=V[:n])
         V[n : n + n1] = Z[n : n + n1]
-        L = self.W_all @ V
+        L = np.dot(self.W_all, V)
         r = self.rows
-        return L, np.einsum("ij,ij->j", L[r["xi_hat"]], L[r["Pxi"]])
+        return L, np.add.reduce(L[r["xi_hat"]] * L[r["Pxi"]], axis=0)
 
     def rates(self, Z, w, signals, modes=None):
         L, level = signals
@@ -217,9 +233,119 @@ class _FusedNoncollaborative:
         np.multiply(Z[n + n1], g, out=U[n : n + m])  # rho_i g_i: u_i = -rho_i g_i
         U[n + m :] = w
         out = np.empty_like(Z)
-        np.matmul(self.ABE, U, out=out[:n])
+        np.dot(self.ABE, U, out=out[:n])
         out[n : n + n1] = L[self.rows["xi1_dot"]]
-        out[n + n1] = np.where(on, np.einsum("ij,ij->j", g, g), 0.0)
+        np.multiply(on, np.add.reduce(g * g, axis=0), out=out[n + n1])
+        return out
+
+
+class _FusedCollaborative:
+    """The collaborative network field of (protocol2.1)-(protocol2.4) in a few dozen numpy
+    calls, as ``_FusedNoncollaborative`` is the noncollaborative one: the neighbour terms as
+    the Laplacian of [x; x_hat] slot by slot, everything linear in the state as one product,
+    and K_i = alpha_i B^T P_alpha_i from ``PAlphaTable.gain_coefficients`` (the table's
+    Hermite cubic, B^T applied to its coefficients). The same field as the kernel's with that
+    table, up to rounding.
+
+    With X~ = d_i x_i - sum_j a_ij x_j and H~ = d_i x_hat_i - sum_j a_ij x_hat_j: zeta = C X~,
+    C zeta~ = C H~, e~ = C H~ - C X~ and x_hat_i + zeta~_i = x_hat_i + H~_i; one product
+    [zeta; C zeta~; e~; A x; A x_hat; Q C^T e~] of [x; x_hat; X~; H~] gives the signals and
+    the linear part of the rates.
+    """
+
+    def __init__(self, kernel, wiring, degree, table):
+        model, design = kernel.model, kernel.design
+        n, m, p = kernel.n, kernel.m, kernel.p
+        A, B, C, E = (np.asarray(M, float) for M in (model.A, model.B, model.C, model.E))
+        QCtC = np.asarray(design.QCt, float) @ C
+        self.n, self.m, self.p, self.d = n, m, p, kernel.d
+        self.B, self.E, self.table = B, E, table
+        self.Bt = B.T.copy()
+        self.degree = degree
+        self.slots = [(np.ascontiguousarray(wiring.index[:, k]),
+                       np.ascontiguousarray(np.where(wiring.mask[:, k], wiring.weights[:, k],
+                                                     0.0)))
+                      for k in range(wiring.index.shape[1])]
+        zero = np.zeros
+        # columns: x, x_hat, X~, H~
+        self.W = np.block([
+            [zero((p, 2 * n)), C, zero((p, n))],
+            [zero((p, 3 * n)), C],
+            [zero((p, 2 * n)), -C, C],
+            [A, zero((n, 3 * n))],
+            [zero((n, n)), A, zero((n, 2 * n))],
+            [zero((n, 2 * n)), -QCtC, QCtC],
+        ])
+        self.rows = {"x": slice(3 * p, 3 * p + n), "xhat": slice(3 * p + n, 3 * p + 2 * n),
+                     "QCte": slice(3 * p + 2 * n, 3 * p + 3 * n)}
+        self._gains = None  # (alpha, K) of the last call
+
+    def gains(self, alpha):
+        """K_i = alpha_i B^T P_alpha_i, (N, m, n); 0 where alpha_i <= 0. The last result is
+        kept: once no alpha_i moves (alpha_i' = 0 on every agent's branch), K is a constant."""
+        last = self._gains
+        if last is not None and not (alpha != last[0]).any():
+            return last[1]
+        K = self._gains_of(alpha)
+        self._gains = (alpha.copy(), K)
+        return K
+
+    def _gains_of(self, alpha):
+        if not np.all(alpha > 0):
+            K = np.zeros((alpha.size, self.m, self.n))
+            positive = alpha > 0
+            if np.any(positive):
+                K[positive] = self._gains_of(alpha[positive])
+            return K
+        table = self.table
+        u = np.log(alpha)
+        lo, hi = float(u.min()), float(u.max())
+        if lo < table.u[0] or hi > table.u[-1]:
+            table._extend(lo, hi)
+        if table.u.size == 1:
+            return alpha[:, None, None] * (self.Bt @ table.P[0])
+        nodes, coef = table.gain_coefficients(self.Bt)
+        k = np.clip(np.searchsorted(nodes, u) - 1, 0, nodes.size - 2)
+        s = ((u - nodes[k]) / (nodes[k + 1] - nodes[k]))[:, None, None]
+        c = coef[k]  # (N, 4, m, n): the cubic in s on each agent's interval
+        return alpha[:, None, None] * (((c[:, 3] * s + c[:, 2]) * s + c[:, 1]) * s + c[:, 0])
+
+    def signals(self, Z):
+        n = self.n
+        V = np.empty((4 * n, Z.shape[1]))
+        Y = Z[: 2 * n]  # [x; x_hat]
+        V[: 2 * n] = Y
+        lap = V[2 * n :]  # [X~; H~]
+        np.multiply(Y, self.degree, out=lap)
+        for index, weights in self.slots:
+            term = Y.take(index, axis=1)
+            term *= weights
+            lap -= term
+        G = self.W @ V
+        return G[: 3 * self.p], G, V[3 * n :]
+
+    def rates(self, Z, w, signals, modes=None):
+        n, p, rows = self.n, self.p, self.rows
+        L, G, H = signals
+        c_zeta_tilde, e_tilde = L[p : 2 * p], L[2 * p :]
+        K = self.gains(Z[2 * n + 1])
+        # (protocol2.4): u_i = -K_i (x_hat_i + zeta~_i)
+        Bu = self.B @ -np.einsum("kmn,nk->mk", K, Z[n : 2 * n] + H)
+        out = np.empty_like(Z)
+        np.add(G[rows["x"]], Bu, out=out[:n])
+        out[:n] += self.E @ w
+        xhat_dot = out[n : 2 * n]
+        np.add(G[rows["xhat"]], Bu, out=xhat_dot)
+        xhat_dot -= Z[2 * n] * G[rows["QCte"]]  # (protocol2.1)
+        ee = np.add.reduce(e_tilde * e_tilde, axis=0)
+        cc = np.add.reduce(c_zeta_tilde * c_zeta_tilde, axis=0)
+        if modes is None:  # (protocol2.2), (protocol2.3) as the state implies
+            out[2 * n] = np.where(ee >= self.d, ee, 0.0)
+            out[2 * n + 1] = np.where(cc >= 1.0, 1.0, np.where(cc >= self.d, cc, 0.0))
+        else:
+            a = modes["alpha"]
+            out[2 * n] = np.where(modes["rho"] > 0, ee, 0.0)
+            out[2 * n + 1] = np.where(a == 2, 1.0, np.where(a == 1, cc, 0.0))
         return out
 
 
@@ -262,6 +388,9 @@ class NetworkField:
         self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
         self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
         self._branch = None  # split jumps: round(i t) of the sawtooth between two of its jumps
+        self._schedule = (math.inf, -math.inf, None)  # next_jump's window of jump times
+        self._E = np.asarray(kernel.model.E, float)
+        self._x_rows = kernel.layout["x"]
         self._w_shape = (getattr(disturbance, "q", 1), shape[1])
         self.shape = shape
         self.n_agents = shape[1]
@@ -273,6 +402,9 @@ class NetworkField:
         self.table = None
         if self.collaborative and p_alpha == "table":
             self.table = PAlphaTable(kernel.solver, kernel.design.alpha0)
+            if blas:
+                self.fused = _FusedCollaborative(self.exact_kernel, wiring, self.degree,
+                                                 self.table)
         self._last = state0  # p_alpha "exact": the last state, whose P_alpha warm-starts
         self.evaluations = 0
 
@@ -388,10 +520,14 @@ class NetworkField:
         return self.modes_of(self.switching(Z))
 
     def modes_of(self, values: dict) -> dict:
-        return {
-            law: sum((values[law] >= th).astype(np.int64) for th in ths)
-            for law, ths in self.thresholds.items()
-        }
+        modes = {}
+        for law, thresholds in self.thresholds.items():
+            value = values[law]
+            mode = (value >= thresholds[0]).astype(np.int64)
+            for threshold in thresholds[1:]:
+                mode += value >= threshold
+            modes[law] = mode
+        return modes
 
     def rates(self, t: float, Z: np.ndarray, modes: dict | None) -> np.ndarray:
         """dZ/dt with the given modes (None: the modes the state implies, the kernel's field)."""
@@ -441,15 +577,30 @@ class NetworkField:
 
     def next_jump(self, t: float) -> float:
         """The first time after t at which w jumps, or inf (w continuous). The sawtooth (w_i2)
-        jumps where i t = k + 1/2; jumps of several agents within 1e-12 s count as one."""
+        jumps where i t = k + 1/2; jumps of several agents within 1e-12 s count as one. The
+        times (k + 1/2) / i of all agents come sorted from a schedule that covers a window
+        ahead of t (one search per call: a jump-split run asks at every jump)."""
         if self._sawtooth is None:
             return math.inf
+        lo, hi, times = self._schedule
+        if not lo <= t <= hi:
+            lo, hi, times = self._schedule = self._jump_schedule(t)
+        first = float(times[np.searchsorted(times, t, side="right")])
+        return float(times[np.searchsorted(times, first + 1e-12 * max(1.0, first),
+                                           side="right") - 1])
+
+    def _jump_schedule(self, t: float):
+        """(lo, hi, times): every (k + 1/2) / i from t to beyond end, sorted, for queries at
+        lo <= t' <= hi: the first jump after t' (within 1 / N) and those within 1e-12 s of it
+        are in the list."""
         i = self._sawtooth
-        k = np.floor(i * t - 0.5) + 1.0
-        times = (k + 0.5) / i
-        times = np.where(times <= t, (k + 1.5) / i, times)
-        first = float(np.min(times))
-        return float(np.max(times[times <= first + 1e-12 * max(1.0, first)]))
+        rate = float(np.sum(i))  # jumps per second
+        reach = 1.0 / float(np.max(i)) + 1e-6  # agent N jumps within 1 / N of any t'
+        end = t + max(4.0 * reach, 2e5 / rate)
+        k = [np.arange(math.floor(a * t - 0.5), math.ceil(a * end - 0.5) + 1, dtype=float)
+             for a in i]
+        times = np.sort(np.concatenate([(kk + 0.5) / a for kk, a in zip(k, i, strict=True)]))
+        return t, end - reach, times[times > t - 1e-9]
 
     def hold_branch(self, t0: float, t1: float | None) -> None:
         """Between two jumps w is smooth: from now on evaluate it on its branch over (t0, t1),
@@ -458,6 +609,19 @@ class NetworkField:
         if self._sawtooth is not None:
             self._branch = (None if t1 is None or not math.isfinite(t1)
                             else np.round(self._sawtooth * (0.5 * (t0 + t1))))
+
+    def across_jump(self, t0: float, t1: float, f: np.ndarray) -> np.ndarray:
+        """``hold_branch(t0, t1)`` after a step that ended at the jump t0 on the branch before
+        it, and the rates there on the new branch from those on the old one, f (raveled): w
+        enters the field only as E w_i in x_i' (agent-g-noise), so they differ by E times
+        the jump of w (up to rounding, the rates at t0 on the new branch)."""
+        before = self._branch
+        self.hold_branch(t0, t1)
+        if before is None or self._branch is None:  # not on a held branch: evaluate w
+            raise ValueError("across_jump: w is not held on a branch")
+        out = f.reshape(self.shape).copy()
+        out[self._x_rows] += self._E @ self._components(before - self._branch)
+        return out.ravel()
 
     def sparsity(self) -> sparse.csc_matrix:
         """Jacobian pattern of the raveled component-major state (index c N + i): agent i's
@@ -852,6 +1016,24 @@ class _Integrator:
             new.h_abs_old, new.error_norm_old = old.h_abs_old, old.error_norm_old
             self.lu_reused += 1
 
+    def _across_jump(self):
+        """``_start`` at the jump of w the last step ended at, without a new solver: the
+        explicit method's state there is the step's end (y, and the rates that its last stage
+        evaluated there, on the branch before the jump), so the same solver goes on with the
+        rates on the new branch (``NetworkField.across_jump``: the last ones plus E times the
+        jump of w, no right-hand side) up to the next jump, from the step size ``_start``
+        would give it. (The solver's documented t_bound and status, and its f and h_abs,
+        the attributes its constructor sets: a restart without the constructor's validation
+        and first right-hand side, one of the ~7 per step between two jumps.)"""
+        solver = self.solver
+        t0 = solver.t
+        self.jumps += 1
+        self.bound = min(self.horizon, self.field.next_jump(t0))
+        solver.f = self.field.across_jump(t0, self.bound, solver.f)
+        solver.t_bound = self.bound
+        solver.status = "running"
+        solver.h_abs = min(self._h_free, self.bound - t0, self.h_cap)
+
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of
         the full dense output, a root in (t_old, t_new] at which agent's law leaves ``old``."""
@@ -923,11 +1105,15 @@ class _Integrator:
         if self.solver.status == "finished" and self.solver.t < self.horizon:
             # the last step ended at a jump of w: go on from its other side, at the step size
             # the error control had before the jump cut its step short
+            method = self.method
             if (self.auto and not self.correct and self.method != "Radau"
                     and len(self.cuts) == SWITCH_WINDOW):
                 # jumps (and switches), not accuracy, set the step: RK45's cheaper stages
                 self.method = "RK45" if 2 * sum(self.cuts) > SWITCH_WINDOW else "DOP853"
-            self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
+            if self.method == method and self.method != "Radau" and self._h_free is not None:
+                self._across_jump()
+            else:
+                self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
         self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None

@@ -87,6 +87,38 @@ def test_the_fused_noncollaborative_field_is_the_kernels_up_to_rounding():
                                rtol=1e-13)
 
 
+def test_the_fused_collaborative_field_is_the_kernels_up_to_rounding():
+    """blas=True builds the collaborative network field from the Laplacian of [x; x_hat],
+    one product and K_i from the P_alpha table's cubic coefficients: the same rates and
+    switching values as the kernel's field with that table, to rounding, for any modes, with
+    alpha_i = 0 (K_i = 0) and alpha_i spread over many table intervals, and again after the
+    alpha_i moved (K is kept between calls while no alpha_i moves)."""
+    scenario, design = load_and_design(COLLAB, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    rng = np.random.default_rng(5)
+    Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
+    Z[:, :2] *= 1e-3
+    Z[run.kernel.rho_row] = 5 * np.abs(Z[run.kernel.rho_row])
+    exact = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape)
+    fused = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape, blas=True)
+    assert fused.fused is not None
+    for alpha in ([0.0, 0.9, 1.0, 1.25, 1.6], [0.0, 0.91, 1.1, 1.25, 1.7]):
+        Z[run.kernel.alpha_row] = alpha
+        modes = exact.natural_modes(Z)
+        for law in ("rho", "alpha"):
+            assert np.array_equal(fused.natural_modes(Z)[law], modes[law])
+        assert len(set(modes["alpha"])) > 1 and 0 < modes["rho"].sum() < Z.shape[1]
+        flipped = {"rho": 1 - modes["rho"], "alpha": 2 - modes["alpha"]}
+        for m in (None, modes, flipped):
+            want = exact.rates(0.7, Z, m)
+            np.testing.assert_allclose(fused.rates(0.7, Z, m), want, rtol=0,
+                                       atol=1e-13 * np.max(np.abs(want)))
+        for law in ("rho", "alpha"):
+            np.testing.assert_allclose(fused.switching(Z)[law], exact.switching(Z)[law],
+                                       rtol=1e-13)
+    assert fused.table.u.size > 10  # the alpha_i above span many table intervals
+
+
 @pytest.mark.parametrize("path", [NONCOLLAB, COLLAB])
 def test_located_switches_and_the_table_agree_with_the_first_version(path):
     """New engine (switches located, P_alpha table) vs DOP853 on the kernel's field."""
@@ -412,6 +444,35 @@ def test_next_jump_is_the_sawtooths_first_jump_after_t():
         for x in (nxt, nxt - 1e-12):  # the left limit at the jump itself
             np.testing.assert_allclose(field._w(x)[0], ids * x - rounds[0], atol=1e-9)
         field.hold_branch(float(t), None)
+    # the schedule against the closed form: each agent's first (k + 1/2) / i after t
+    for t in np.concatenate([rng.uniform(0, 200, 200), [1000.25, 0.1]]):
+        k = np.floor(ids * t - 0.5) + 1.0
+        times = (k + 0.5) / ids
+        times = np.where(times <= t, (k + 1.5) / ids, times)
+        first = float(np.min(times))
+        assert field.next_jump(float(t)) == float(np.max(times[times <= first + 1e-12 * first]))
+
+
+def test_the_rates_across_a_jump_are_those_on_the_new_branch():
+    """After a step that ended at a jump of w, the rates there on the new branch come from
+    those on the old one (E times the jump of w, no right-hand side): the field's own rates
+    at that time on the new branch, to rounding."""
+    scenario, design = load_and_design(SAWTOOTH, "test")
+    run = RunSetup.build(scenario, design, 1.0)
+    field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
+                         blas=True)
+    rng = np.random.default_rng(6)
+    Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
+    modes = field.natural_modes(Z)
+    t0 = field.next_jump(0.37)
+    field.hold_branch(0.37, t0)
+    before = field.rates(t0, Z, modes).ravel()  # the left limit
+    t1 = field.next_jump(t0)
+    after = field.across_jump(t0, t1, before)
+    want = field.rates(t0, Z, modes).ravel()  # now on the branch over (t0, t1)
+    assert not np.allclose(before, want)
+    np.testing.assert_allclose(after, want, rtol=0, atol=1e-14 * np.max(np.abs(want)))
+    field.hold_branch(0.0, None)
 
 
 def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
