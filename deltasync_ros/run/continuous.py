@@ -236,6 +236,7 @@ class _FusedNoncollaborative:
         np.dot(self.ABE, U, out=out[:n])
         out[n : n + n1] = L[self.rows["xi1_dot"]]
         np.multiply(on, np.add.reduce(g * g, axis=0), out=out[n + n1])
+        self.values = {"rho": level}  # the switching value (NetworkField._switching)
         return out
 
 
@@ -278,7 +279,8 @@ class _FusedCollaborative:
         ])
         self.rows = {"x": slice(3 * p, 3 * p + n), "xhat": slice(3 * p + n, 3 * p + 2 * n),
                      "QCte": slice(3 * p + 2 * n, 3 * p + 3 * n)}
-        self._gains = None  # (alpha, K) of the last call
+        self._gains = None  # (alpha, K, -K^T as (m, n, N)) of the last call
+        self._modes = None  # (modes, _branches(modes)) of the last call
 
     def gains(self, alpha):
         """K_i = alpha_i B^T P_alpha_i, (N, m, n); 0 where alpha_i <= 0. The last result is
@@ -287,7 +289,7 @@ class _FusedCollaborative:
         if last is not None and not (alpha != last[0]).any():
             return last[1]
         K = self._gains_of(alpha)
-        self._gains = (alpha.copy(), K)
+        self._gains = (alpha.copy(), K, np.ascontiguousarray(np.transpose(-K, (1, 2, 0))))
         return K
 
     def _gains_of(self, alpha):
@@ -328,25 +330,38 @@ class _FusedCollaborative:
         n, p, rows = self.n, self.p, self.rows
         L, G, H = signals
         c_zeta_tilde, e_tilde = L[p : 2 * p], L[2 * p :]
-        K = self.gains(Z[2 * n + 1])
-        # (protocol2.4): u_i = -K_i (x_hat_i + zeta~_i)
-        Bu = self.B @ -np.einsum("kmn,nk->mk", K, Z[n : 2 * n] + H)
+        self.gains(Z[2 * n + 1])
+        # (protocol2.4): u_i = -K_i (x_hat_i + zeta~_i), K_i^T as (m, n, N)
+        u = np.add.reduce(self._gains[2] * (Z[n : 2 * n] + H), axis=1)
+        Bu = self.B * u if self.m == 1 else np.dot(self.B, u)
         out = np.empty_like(Z)
         np.add(G[rows["x"]], Bu, out=out[:n])
-        out[:n] += self.E @ w
+        out[:n] += self.E * w if self.E.shape[1] == 1 else np.dot(self.E, w)
         xhat_dot = out[n : 2 * n]
         np.add(G[rows["xhat"]], Bu, out=xhat_dot)
         xhat_dot -= Z[2 * n] * G[rows["QCte"]]  # (protocol2.1)
         ee = np.add.reduce(e_tilde * e_tilde, axis=0)
         cc = np.add.reduce(c_zeta_tilde * c_zeta_tilde, axis=0)
+        self.values = {"rho": ee, "alpha": cc}  # the switching values (NetworkField._switching)
         if modes is None:  # (protocol2.2), (protocol2.3) as the state implies
             out[2 * n] = np.where(ee >= self.d, ee, 0.0)
             out[2 * n + 1] = np.where(cc >= 1.0, 1.0, np.where(cc >= self.d, cc, 0.0))
         else:
-            a = modes["alpha"]
-            out[2 * n] = np.where(modes["rho"] > 0, ee, 0.0)
-            out[2 * n + 1] = np.where(a == 2, 1.0, np.where(a == 1, cc, 0.0))
+            rho_on, alpha_rate, alpha_one = self._branches(modes)
+            np.multiply(rho_on, ee, out=out[2 * n])
+            np.multiply(alpha_rate, cc, out=out[2 * n + 1])
+            out[2 * n + 1] += alpha_one
         return out
+
+    def _branches(self, modes):
+        """Per agent, as floats: rho_i' on; alpha_i' = ||C zeta~_i||^2; alpha_i' = 1. Kept for
+        the modes dict last seen (the integrator replaces its modes, never writes into them
+        once they are in use)."""
+        if self._modes is None or self._modes[0] is not modes:
+            a = modes["alpha"]
+            self._modes = (modes, ((modes["rho"] > 0).astype(float), (a == 1).astype(float),
+                                   (a == 2).astype(float)))
+        return self._modes[1]
 
 
 def _dense(linear_map) -> np.ndarray:
@@ -406,6 +421,7 @@ class NetworkField:
                 self.fused = _FusedCollaborative(self.exact_kernel, wiring, self.degree,
                                                  self.table)
         self._last = state0  # p_alpha "exact": the last state, whose P_alpha warm-starts
+        self._last_values = None  # last_switching's, once computed
         self.evaluations = 0
 
     def state(self, Z: np.ndarray) -> AgentState:
@@ -536,7 +552,10 @@ class NetworkField:
         self.last_signals = signals
         w = self._w(t)
         if self.fused is not None:
-            return field.rates(Z, w, signals, modes)
+            rates = field.rates(Z, w, signals, modes)
+            self._last_values = field.values
+            return rates
+        self._last_values = None
         rates = field.rates(Z, w, signals)
         kernel = self.kernel
         if modes is None:
@@ -550,6 +569,12 @@ class NetworkField:
         a = modes["alpha"]
         rates[kernel.alpha_row] = np.where(a == 2, 1.0, np.where(a == 1, values["alpha"], 0.0))
         return rates
+
+    def last_switching(self) -> dict:
+        """``_switching`` of the last ``rates`` call's signals (the fused fields computed it)."""
+        if self._last_values is None:
+            self._last_values = self._switching(self.last_signals)
+        return self._last_values
 
     def _components(self, values: np.ndarray) -> np.ndarray:
         """The same value on each of the q components, (q, N)."""
@@ -948,27 +973,32 @@ class _Integrator:
         self._reuse = False
         self.jacobians = 0
         self._since_check = 0
-        self._last = None
+        self._last = None  # (y, signals, switching values or None) of the last right-hand side
         self._seen = None
+        self._seen_any = False  # a stage of this step saw some law on another branch
         self.returns = 0  # switches found between stages (a crossing and return in one step)
         self._start(t0, y0, None)
 
     def fun(self, t, y):
-        out = self.field.rates(t, y.reshape(self.field.shape), self.modes).ravel()
-        self._last = (y, self.field.last_signals)
+        field = self.field
+        out = field.rates(t, y.reshape(field.shape), self.modes).ravel()
         if self._seen is not None:  # which agents' laws a stage of this step saw switched
-            stage = self.field.modes_of(self.field._switching(self.field.last_signals))
+            stage = field.modes_of(field.last_switching())
             for law, mode in stage.items():
                 differs = mode != self.modes[law]
                 if differs.any():
                     self._seen[law] = np.where(differs, mode, self._seen[law])
+                    self._seen_any = True
+        self._last = (y, field.last_signals, field._last_values)
         return out
 
     def _natural(self, y):
         """The modes y implies; from the signals of the last right-hand side when it was at y
         (an explicit step's last stage is at its end point)."""
         if self._last is not None and self._last[0] is y:
-            return self.field.modes_of(self.field._switching(self._last[1]))
+            y, signals, values = self._last
+            return self.field.modes_of(self.field._switching(signals) if values is None
+                                       else values)
         return self.field.natural_modes(y.reshape(self.field.shape))
 
     def _jac(self, t, y):
@@ -1116,7 +1146,9 @@ class _Integrator:
                 self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
-        self._seen = {law: m.copy() for law, m in self.modes.items()} if watch else None
+        # (fun replaces, never writes into, the arrays of _seen: no copies needed)
+        self._seen = dict(self.modes) if watch else None
+        self._seen_any = False
         message = solver.step()
         seen, self._seen = self._seen, None
         if solver.status == "failed":
@@ -1130,11 +1162,14 @@ class _Integrator:
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, _Lazy(solver), None
         natural = self._natural(y_new)
-        changed = [(law, int(i)) for law in natural
-                   for i in np.flatnonzero(natural[law] != self.modes[law])]
+        changed = []
+        for law, mode in natural.items():
+            differs = mode != self.modes[law]
+            if differs.any():
+                changed += [(law, int(i)) for i in np.flatnonzero(differs)]
         # a stage saw the other side but the end did not: a crossing and return within the
         # step, if the switching polynomial shows one (otherwise the stage was only near it)
-        returns = [] if seen is None else [
+        returns = [] if seen is None or not self._seen_any else [
             (law, int(i), int(self.modes[law][i]), int(seen[law][i])) for law in seen
             for i in np.flatnonzero((seen[law] != self.modes[law])
                                     & (natural[law] == self.modes[law]))]
@@ -1535,17 +1570,22 @@ def run_continuous(
 
     def sample(k, Z) -> bool:
         nonlocal failure, last
-        state = field.state(Z)
+        # the logged signals do not involve the gains: from the fused field's signals where
+        # there is one (the same up to rounding), else the kernel's at the state with its K
+        state = AgentState(Z) if field.fused is not None else field.state(Z)
         bad = kernel.divergence(state, sim.divergence_bound)
         if bad is not None:
             failure = DivergenceError(bad[0] + 1, float(grid[k]), bad[1],
                                       "the continuous engine diverged too")
             return False
-        outputs = kernel.outputs(state)
-        telemetry = kernel.telemetry(state, run.wiring.degree, run.wiring.sums(outputs))
+        if field.fused is not None:
+            telemetry = kernel._telemetry(state, field.fused.signals(Z))
+        else:
+            telemetry = kernel.telemetry(state, run.wiring.degree,
+                                         run.wiring.sums(kernel.outputs(state)))
         acc.update(k, telemetry)
         if trajectory is not None:
-            trajectory.add(float(grid[k]), outputs, telemetry)
+            trajectory.add(float(grid[k]), kernel.outputs(state), telemetry)
         last = AgentState(Z, state0.extra)
         return True
 
