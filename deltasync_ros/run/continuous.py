@@ -939,6 +939,22 @@ class _Corrected:
         return self.dense(t) + self.local(x) + share ** 3 * self.coupled
 
 
+def _continue_explicit(solver, f, t_bound, h_abs, max_step) -> None:
+    """Make a scipy explicit Runge-Kutta solver (RK45, DOP853) that stands at (t, y) the one
+    its constructor would give for (t, y, t_bound, first_step=h_abs, max_step) with the rates
+    f at (t, y), without the constructor's right-hand side. Its ``_step_impl`` reads, of what
+    the constructor sets, only t, y, f, h_abs, max_step, rtol, atol, direction and K (whose
+    rows it rewrites, K[0] = f); ``step`` reads t_bound and status. Checked against scipy
+    1.17.1 (the pin in requirements.lock) by
+    test_continue_explicit_is_a_fresh_solver_bit_for_bit, which fails when the constructor
+    sets other state."""
+    solver.f = f
+    solver.t_bound = t_bound
+    solver.status = "running"
+    solver.h_abs = h_abs
+    solver.max_step = max_step
+
+
 class _Integrator:
     """Steps the frozen-mode field with a scipy one-step method, locating every mode switch."""
 
@@ -947,6 +963,7 @@ class _Integrator:
         self.field, self.horizon, self.rtol, self.atol = field, horizon, rtol, atol
         self.split = split  # stop at the known jumps of w (``NetworkField.next_jump``)
         self.jumps = 0  # restarts at a jump of w
+        self.across = 0  # of those, crossed without a new solver (``_across_jump``)
         self._h_free = None  # the last step size that no jump cut short
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
@@ -1052,17 +1069,17 @@ class _Integrator:
         evaluated there, on the branch before the jump), so the same solver goes on with the
         rates on the new branch (``NetworkField.across_jump``: the last ones plus E times the
         jump of w, no right-hand side) up to the next jump, from the step size ``_start``
-        would give it. (The solver's documented t_bound and status, and its f and h_abs,
-        the attributes its constructor sets: a restart without the constructor's validation
-        and first right-hand side, one of the ~7 per step between two jumps.)"""
+        would give it, and its step cap (``_continue_explicit``: a restart without the
+        constructor's validation and first right-hand side, one of the ~7 per step between two
+        jumps)."""
         solver = self.solver
         t0 = solver.t
         self.jumps += 1
+        self.across += 1
         self.bound = min(self.horizon, self.field.next_jump(t0))
-        solver.f = self.field.across_jump(t0, self.bound, solver.f)
-        solver.t_bound = self.bound
-        solver.status = "running"
-        solver.h_abs = min(self._h_free, self.bound - t0, self.h_cap)
+        _continue_explicit(solver, self.field.across_jump(t0, self.bound, solver.f),
+                           self.bound, min(self._h_free, self.bound - t0, self.h_cap),
+                           self.h_cap)
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of

@@ -423,6 +423,22 @@ def test_samples_inside_corrected_steps_are_those_of_exact_location():
 
 
 SAWTOOTH = "config/paper/noncollab_vicsek_n25_sawtooth.yaml"
+SAWTOOTHS = [SAWTOOTH, "config/paper/collab_vicsek_n25_sawtooth.yaml"]
+
+
+def _recorded_integrators(monkeypatch):
+    """The _Integrator instances the runs after this call build, in order."""
+    from deltasync_ros.run import continuous
+
+    made = []
+
+    class Recorded(continuous._Integrator):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            made.append(self)
+
+    monkeypatch.setattr(continuous, "_Integrator", Recorded)
+    return made
 
 
 def test_next_jump_is_the_sawtooths_first_jump_after_t():
@@ -453,11 +469,13 @@ def test_next_jump_is_the_sawtooths_first_jump_after_t():
         assert field.next_jump(float(t)) == float(np.max(times[times <= first + 1e-12 * first]))
 
 
-def test_the_rates_across_a_jump_are_those_on_the_new_branch():
+@pytest.mark.parametrize("path", SAWTOOTHS)
+def test_the_rates_across_a_jump_are_those_on_the_new_branch(path):
     """After a step that ended at a jump of w, the rates there on the new branch come from
     those on the old one (E times the jump of w, no right-hand side): the field's own rates
-    at that time on the new branch, to rounding."""
-    scenario, design = load_and_design(SAWTOOTH, "test")
+    at that time on the new branch, to rounding (the noncollaborative and the fused
+    collaborative field)."""
+    scenario, design = load_and_design(path, "test")
     run = RunSetup.build(scenario, design, 1.0)
     field = NetworkField(run.kernel, run.wiring, run.disturbance, run.state0.Z.shape,
                          blas=True)
@@ -475,26 +493,67 @@ def test_the_rates_across_a_jump_are_those_on_the_new_branch():
     field.hold_branch(0.0, None)
 
 
-def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference():
+@pytest.mark.parametrize("method", ["RK45", "DOP853"])
+@pytest.mark.parametrize("path", SAWTOOTHS)
+def test_steps_end_at_the_jumps_of_w_and_agree_with_a_tight_reference(monkeypatch, path, method):
     """Split at the sawtooth's jumps, the default run agrees with rtol 1e-12 to 1e-9
-    (measured 7.7e-14 over 1 s); stepping across them costs many rejected steps and is
-    further off (measured 1.8e-8 over 1 s, 30x the right-hand sides). The tight reference
-    splits too, on the same branches: the run that steps across the jumps, w as defined at
-    every t, is the independent check of the branch held between two jumps (measured 5.8e-9
-    over these 0.2 s; w on a wrong branch up to a jump is off by 1 there)."""
-    scenario, design = load_and_design(SAWTOOTH, "test")
+    (measured 7.7e-14 over 1 s, noncollaborative, DOP853); stepping across them costs many
+    rejected steps and is further off (measured 1.8e-8 over 1 s, 30x the right-hand sides).
+    The tight reference splits too, on the same branches and through the same jump patch
+    (``_across_jump``): the run that steps across the jumps, w as defined at every t, is the
+    independent check of the branch held between two jumps (measured 5.8e-9 over these
+    0.2 s; w on a wrong branch up to a jump is off by 1 there; run with DOP853 only, as it
+    has no jump patch to exercise and costs ~6 s). The jumps are crossed by the patch (all
+    but those where a switch restarts the solver), for both protocols and both methods."""
+    scenario, design = load_and_design(path, "test")
+    made = _recorded_integrators(monkeypatch)
+    variants = [("split", {}), ("tight", {"rtol": 1e-12, "atol": 1e-14})]
+    if method == "DOP853":
+        variants.append(("stepped", {"split_jumps": False}))
     runs = {name: run_continuous(scenario, design, t_final=0.2, keep_trajectory=False,
-                                 **kw).summary
-            for name, kw in (("split", {}), ("tight", {"rtol": 1e-12, "atol": 1e-14}),
-                             ("stepped", {"split_jumps": False}))}
+                                 method=method, **kw).summary
+            for name, kw in variants}
     ids = np.arange(1, scenario.n_agents + 1)
     jumps = {round((k + 0.5) / i, 9) for i in ids for k in range(int(0.2 * i) + 1)
              if (k + 0.5) / i < 0.2}
     assert runs["split"]["jumps_split"] == len(jumps)
-    assert runs["stepped"]["jumps_split"] == 0
+    split, tight = made[:2]
+    assert split.method == method and split.method_steps.keys() == {method}
+    assert 0.8 * len(jumps) <= split.across <= split.jumps  # the rest: restarts at a switch
+    assert tight.across > 0
     assert _rel(runs["split"]["rho_final"], runs["tight"]["rho_final"]) < 1e-9
-    assert _rel(runs["split"]["rho_final"], runs["stepped"]["rho_final"]) < 1e-7
-    assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
+    if method == "DOP853":
+        assert runs["stepped"]["jumps_split"] == 0 and made[2].across == 0
+        assert _rel(runs["split"]["rho_final"], runs["stepped"]["rho_final"]) < 1e-7
+        assert runs["stepped"]["rhs_evaluations"] > 5 * runs["split"]["rhs_evaluations"]
+
+
+@pytest.mark.parametrize("method", ["RK45", "DOP853"])
+@pytest.mark.parametrize("path", SAWTOOTHS)
+def test_the_jump_patch_is_a_restart_up_to_rounding(monkeypatch, path, method):
+    """The direct check of ``_across_jump``: the same run with every jump crossed by a full
+    restart (``_start``: a new solver, its rates evaluated at the jump) takes the same steps
+    and switches and ends at the same rho_i (and alpha_i), to 1e-12 relative (measured
+    <= 3.6e-15 over 1 s on both protocols and methods: the two differ only in the rounding of
+    the rates after each jump, E times the jump of w added or evaluated anew)."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = load_and_design(path, "test")
+    made = _recorded_integrators(monkeypatch)
+    patched = run_continuous(scenario, design, t_final=1.0, keep_trajectory=False,
+                             method=method).summary
+    monkeypatch.setattr(continuous._Integrator, "_across_jump", lambda self: self._start(
+        self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True))
+    restarted = run_continuous(scenario, design, t_final=1.0, keep_trajectory=False,
+                               method=method).summary
+    first, second = made
+    assert first.across > 200 and second.across == 0
+    for key in ("jumps_split", "integrator_steps", "mode_switches"):
+        assert patched[key] == restarted[key], key
+    assert _rel(patched["rho_final"], restarted["rho_final"]) < 1e-12
+    assert np.max(patched["rho_final"]) > 0.1  # the gains moved: the comparison has content
+    if patched.get("alpha_final") is not None:
+        assert _rel(patched["alpha_final"], restarted["alpha_final"]) < 1e-12
 
 
 def test_a_split_run_leaves_w_as_defined(monkeypatch):
@@ -517,3 +576,53 @@ def test_a_split_run_leaves_w_as_defined(monkeypatch):
     ids = np.arange(1, scenario.n_agents + 1, dtype=float)
     for t in (0.3, 0.71, 2.0):  # none on the branch of the run's last step
         np.testing.assert_array_equal(field._w(t)[0], ids * t - np.round(ids * t))
+
+
+# the attributes scipy 1.17.1's RK45 constructor sets (DOP853's: also K_extended, the stages
+# of its dense output, which it computes from K on demand)
+_RK_STATE = {"K", "_fun", "atol", "direction", "error_exponent", "f", "fun", "fun_single",
+             "fun_vectorized", "h_abs", "h_previous", "max_step", "n", "nfev", "njev", "nlu",
+             "rtol", "status", "t", "t_bound", "t_old", "vectorized", "y", "y_old"}
+
+
+@pytest.mark.parametrize("method", ["RK45", "DOP853"])
+def test_continue_explicit_is_a_fresh_solver_bit_for_bit(method):
+    """The jump patch writes scipy's private solver state (f, h_abs, max_step with t_bound
+    and status): continued at a jump, a solver takes the steps a freshly constructed one
+    takes from the same (t, y, f, h), bit for bit (the same floating-point operations on the
+    same numbers: any difference means scipy's step reads state the patch does not set). And
+    the constructor sets exactly the attributes it set in scipy 1.17.1, so a scipy that keeps
+    new state between steps (an error-controller memory, say) fails here."""
+    from deltasync_ros.run.continuous import _SOLVERS, _continue_explicit
+
+    rng = np.random.default_rng(11)
+    M = rng.standard_normal((6, 6)) - 2.0 * np.eye(6)
+    offset = {"w": 0.3}  # a jump of an additive input at t = 0.4, as E w_i's
+
+    def fun(t, y):
+        return M @ y + offset["w"] * np.sin(3.0 * t + np.arange(6))
+
+    Solver = _SOLVERS[method]
+    old = Solver(fun, 0.0, rng.standard_normal(6), 0.4, rtol=1e-6, atol=1e-9)
+    while old.status == "running":
+        old.step()
+    assert old.t == 0.4 and old.h_previous is not None
+    offset["w"] = -0.7
+    t0, y0, h = old.t, old.y.copy(), 0.0123
+    f = fun(t0, y0)
+    fresh = Solver(fun, t0, y0, 1.0, rtol=1e-6, atol=1e-9, first_step=h, max_step=0.02)
+    state = _RK_STATE | ({"K_extended"} if method == "DOP853" else set())
+    assert set(vars(fresh)) == state and set(vars(old)) == state
+    _continue_explicit(old, f, 1.0, h, 0.02)
+    np.testing.assert_array_equal(old.f, fresh.f)
+    steps = 0
+    while fresh.status == "running":
+        assert old.status == "running"
+        fresh.step()
+        old.step()
+        steps += 1
+        for name in ("t", "y", "f", "h_abs", "t_old"):
+            np.testing.assert_array_equal(getattr(old, name), getattr(fresh, name), name)
+        mid = 0.5 * (fresh.t_old + fresh.t)
+        np.testing.assert_array_equal(old.dense_output()(mid), fresh.dense_output()(mid))
+    assert old.status == "finished" and steps >= 30  # max_step 0.02 set: >= 30 steps over 0.6
