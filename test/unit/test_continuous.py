@@ -87,14 +87,32 @@ def test_the_fused_noncollaborative_field_is_the_kernels_up_to_rounding():
                                rtol=1e-13)
 
 
-def test_the_fused_collaborative_field_is_the_kernels_up_to_rounding():
+MIXED = "config/examples/collab_mixed_degrees_n4.yaml"  # precompensated: augmented E, QC^T
+
+
+def _assert_blocks_close(got, want, layout, what):
+    """Rates compared per row block (x, x_hat, rho, alpha), each to rtol 1e-13 and atol 1e-13
+    times the block's largest entry: the small adaptive-gain rates are not measured against
+    the large state rates."""
+    for name in ("x", "xhat", "rho", "alpha"):
+        block = want[layout[name]]
+        np.testing.assert_allclose(got[layout[name]], block, rtol=1e-13,
+                                   atol=1e-13 * max(np.max(np.abs(block)), 1e-300),
+                                   err_msg=f"{what}: {name}")
+
+
+@pytest.mark.parametrize("path", [COLLAB, MIXED])
+def test_the_fused_collaborative_field_is_the_kernels_up_to_rounding(path):
     """blas=True builds the collaborative network field from the Laplacian of [x; x_hat],
-    one product and K_i from the P_alpha table's cubic coefficients: the same rates and
-    switching values as the kernel's field with that table, to rounding, for any modes, with
-    alpha_i = 0 (K_i = 0) and alpha_i spread over many table intervals, and again after the
-    alpha_i moved (K is kept between calls while no alpha_i moves)."""
-    scenario, design = load_and_design(COLLAB, "test")
+    one product and K_i from the P_alpha table's cubic coefficients: the same rates (per row
+    block) and switching values as the kernel's field with that table, to rounding, for any
+    modes; with the table's single first node, alpha_i = 0 (K_i = 0), alpha_i over many table
+    intervals, alpha_i in two disjoint ranges (the table grows inside the K evaluation), again
+    with alpha_i back in the first range, and twice with the same alpha_i (K kept between
+    calls while no alpha_i moves). On the paper's N = 5 and on the precompensated example."""
+    scenario, design = load_and_design(path, "test")
     run = RunSetup.build(scenario, design, 1.0)
+    layout, N = run.kernel.layout, run.state0.Z.shape[1]
     rng = np.random.default_rng(5)
     Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
     Z[:, :2] *= 1e-3
@@ -102,20 +120,34 @@ def test_the_fused_collaborative_field_is_the_kernels_up_to_rounding():
     exact = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape)
     fused = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape, blas=True)
     assert fused.fused is not None
-    for alpha in ([0.0, 0.9, 1.0, 1.25, 1.6], [0.0, 0.91, 1.1, 1.25, 1.7]):
+    alpha0 = run.kernel.design.alpha0
+    cases = ([0.0] + [alpha0] * (N - 1),  # the table's one node: no interval yet
+             [0.0, 0.9, 1.0, 1.25, 1.6], [0.0, 0.91, 1.1, 1.25, 1.7],
+             [0.95, 20.0, 1.05, 45.0, 30.0],  # two disjoint ranges: the table grows to 45
+             [0.0, 0.9, 1.0, 1.25, 1.6], [0.0, 0.9, 1.0, 1.25, 1.6])  # K kept on the last
+    mixed_modes = 0
+    for case, alpha in enumerate(cases):
+        alpha = np.array(alpha[:N], float)
         Z[run.kernel.alpha_row] = alpha
+        positive = np.log(alpha[alpha > 0])
+        grows = fused.table.u[0] > positive.min() or fused.table.u[-1] < positive.max()
         modes = exact.natural_modes(Z)
         for law in ("rho", "alpha"):
             assert np.array_equal(fused.natural_modes(Z)[law], modes[law])
-        assert len(set(modes["alpha"])) > 1 and 0 < modes["rho"].sum() < Z.shape[1]
+        mixed_modes += len(set(modes["alpha"])) > 1 and 0 < modes["rho"].sum() < N
         flipped = {"rho": 1 - modes["rho"], "alpha": 2 - modes["alpha"]}
         for m in (None, modes, flipped):
             want = exact.rates(0.7, Z, m)
-            np.testing.assert_allclose(fused.rates(0.7, Z, m), want, rtol=0,
-                                       atol=1e-13 * np.max(np.abs(want)))
+            _assert_blocks_close(fused.rates(0.7, Z, m), want, layout, f"case {case}, {m}")
+        if case == 0:
+            assert fused.table.u.size == 1
+        if case == 3:  # grown inside the first rates call above, by _gains_of
+            assert grows and fused.table.u[-1] >= np.log(45.0)
+        np.testing.assert_array_equal(fused.table.u, exact.table.u)  # the same interpolant
         for law in ("rho", "alpha"):
             np.testing.assert_allclose(fused.switching(Z)[law], exact.switching(Z)[law],
                                        rtol=1e-13)
+    assert mixed_modes > 0  # the natural modes had agents on each side of a threshold
     assert fused.table.u.size > 10  # the alpha_i above span many table intervals
 
 
