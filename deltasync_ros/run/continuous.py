@@ -616,12 +616,19 @@ class NetworkField:
 
     def _jump_schedule(self, t: float):
         """(lo, hi, times): every (k + 1/2) / i from t to beyond end, sorted, for queries at
-        lo <= t' <= hi: the first jump after t' (within 1 / N) and those within 1e-12 s of it
-        are in the list."""
+        lo <= t' <= hi: the first jump after t' (within 1 / N) and those within
+        1e-12 max(1, first) s of it (``next_jump``'s merge) are in the list, at any t, twice
+        over: reach covers both, and each agent's times run one jump past end. The window
+        [t, hi] is never empty (span > 2 reach). A rebuild sorts
+        the ~2e5 jump times of the window (a few ms); at N = 1000 the window is ~0.4 s of sim
+        time, so a rebuild every ~0.4 s. (next_jump itself needs 1e-12 t < 1 / N, i.e.
+        t < 1e12 / N s: beyond, its merge would join two jumps of one agent.)"""
         i = self._sawtooth
         rate = float(np.sum(i))  # jumps per second
-        reach = 1.0 / float(np.max(i)) + 1e-6  # agent N jumps within 1 / N of any t'
-        end = t + max(4.0 * reach, 2e5 / rate)
+        first = 1.0 / float(np.max(i))  # agent N jumps within 1 / N of any t'
+        span = max(4.0 * first, 2e5 / rate, 8e-12 * max(1.0, abs(t)))
+        end = t + span
+        reach = first + 2e-12 * max(1.0, end)  # the first jump after t' <= hi, and its merge
         k = [np.arange(math.floor(a * t - 0.5), math.ceil(a * end - 0.5) + 1, dtype=float)
              for a in i]
         times = np.sort(np.concatenate([(kk + 0.5) / a for kk, a in zip(k, i, strict=True)]))

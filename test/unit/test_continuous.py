@@ -499,6 +499,20 @@ def test_next_jump_is_the_sawtooths_first_jump_after_t():
         times = np.where(times <= t, (k + 1.5) / ids, times)
         first = float(np.min(times))
         assert field.next_jump(float(t)) == float(np.max(times[times <= first + 1e-12 * first]))
+    # far out (where 1e-12 t, the merge of next_jump, is 1e-6 to 1e-3 s) and at the window's
+    # last point hi, where the first jump after t' and those merged with it are nearest its end
+    for t0 in (1e6 + 0.3, 3e7 + 0.01, 1e9 + 0.1, 0.2):
+        field.next_jump(t0)
+        lo, hi, _ = field._schedule
+        assert lo == t0 < hi
+        for t in (t0, hi, 0.5 * (t0 + hi), np.nextafter(hi, -np.inf)):
+            k = np.floor(ids * t - 0.5) + 1.0
+            times = (k + 0.5) / ids
+            times = np.where(times <= t, (k + 1.5) / ids, times)
+            first = float(np.min(times))
+            tol = 1e-12 * max(1.0, first)
+            assert field.next_jump(float(t)) == float(np.max(times[times <= first + tol])), t
+            assert field._schedule[0] == t0  # answered from the window built at t0
 
 
 @pytest.mark.parametrize("path", SAWTOOTHS)
