@@ -45,6 +45,7 @@ from deltasync_ros.ros.params import (
     declare,
     node_options,
     parse_groups,
+    parse_host_agents,
 )
 from deltasync_ros.ros.process import CLOCK, node_main
 from deltasync_ros.ros.qos import EXCHANGE, LATCHED, LATCHED_READER
@@ -107,7 +108,7 @@ class AgentConfig:
 
 
 AGENT_PARAMETERS = ("agent_id", "neighbours", "weights", "scenario", "steps", "hello_period",
-                    "idle_timeout", "fault", "groups", "realtime", "rtf")
+                    "idle_timeout", "fault", "groups", "host_agents", "realtime", "rtf")
 _DEFAULTS = {"agent_id": 0, "neighbours": None, "weights": None, "scenario": "", "steps": 0,
              "hello_period": 0.2, "idle_timeout": 60.0, "fault": "",
              "realtime": False, "rtf": 1.0}
@@ -189,6 +190,7 @@ class AgentNode(Node):
                 "rtf": declare(self, "rtf", P.PARAMETER_DOUBLE, 1.0),
             }
             self.groups_text = declare(self, "groups", P.PARAMETER_STRING, "")
+            self.host_text = declare(self, "host_agents", P.PARAMETER_STRING, "")
         except Exception as exc:  # rclpy's type errors: keep them one line
             raise ParameterError(f"{name}: {exc}") from None
         check_overrides(self, AGENT_PARAMETERS)
@@ -210,6 +212,7 @@ class HostNode(Node):
         super().__init__(topics.group_prefix(ids), context=context, **node_options())
         try:
             self.groups_text = declare(self, "groups", ParameterType.PARAMETER_STRING, "")
+            self.host_text = declare(self, "host_agents", ParameterType.PARAMETER_STRING, "")
         except Exception as exc:
             raise ParameterError(f"{self.get_name()}: {exc}") from None
         check_overrides(self, AGENT_PARAMETERS)  # "-p key:=value" and /** reach this node too
@@ -230,6 +233,7 @@ class HostNode(Node):
                 raise ParameterError(f"{name}: unknown parameter {unknown[0]!r}; expected one "
                                      f"of {', '.join(sorted(AGENT_PARAMETERS))}")
             values.pop("groups", None)
+            values.pop("host_agents", None)
             values.pop("use_sim_time", None)
             self.configs.append(agent_config(values, name, agent))
 
@@ -378,7 +382,8 @@ class AgentHost:
     every other agent in a process of its own).
     """
 
-    def __init__(self, node, configs: list, context, groups_text: str = ""):
+    def __init__(self, node, configs: list, context, groups_text: str = "",
+                 host_text: str = ""):
         configs = sorted(configs, key=lambda config: config.agent_id)
         self.node = node
         self.configs = configs
@@ -398,6 +403,12 @@ class AgentHost:
                 raise ParameterError(f"agent_{config.agent_id}: agent id {max(ids)} out of "
                                      f"range 1..{scenario.n_agents} of the scenario")
         self.group_of = self._groups(groups_text, scenario.n_agents)
+        # a run across hosts: w comes on the host's topic (every agent of the host: ours are
+        # taken out, ``w_take``) and the telemetry goes to the host's topic (topics.host_prefix)
+        self.host_agents = parse_host_agents(host_text, scenario.n_agents, node.get_name())
+        if self.host_agents and not set(self.ids) <= set(self.host_agents):
+            raise ParameterError(f"{node.get_name()}: host_agents: the agents of this process "
+                                 f"({self._id_text()}) are not all on its host")
         sim = scenario.simulation
         self.dt, self.substeps, self.bound = sim.dt, sim.substeps, sim.divergence_bound
         self.steps = first.steps or horizon_steps(sim.t_final, sim.dt)
@@ -442,10 +453,19 @@ class AgentHost:
         nodes_per_step = 2 * self.substeps + 1
         self.w_shape = (count, nodes_per_step, scenario.model.q)
         step_label = [topics.STEP_LABEL] if self.adaptive else []  # dt_k, last
+        w_agents = self.host_agents or self.ids
         self.w_wire = JointStateWire(
-            topics.group_labels(self.ids, topics.disturbance_labels(nodes_per_step,
+            topics.group_labels(w_agents, topics.disturbance_labels(nodes_per_step,
                                                                     scenario.model.q))
             + step_label)
+        self.w_take = None  # the positions of our agents' w in the host's sample (and dt_k)
+        if self.host_agents:
+            size = nodes_per_step * scenario.model.q
+            at = {i: a for a, i in enumerate(self.host_agents)}
+            take = [at[i] * size + c for i in self.ids for c in range(size)]
+            if self.adaptive:
+                take.append(len(self.host_agents) * size)
+            self.w_take = np.array(take, dtype=np.int64)
         self.k = 0
         self.started = False
         self.stopped = None  # the stop message, once received
@@ -493,14 +513,18 @@ class AgentHost:
         self.inbox = Inbox(self.context)
         self.out_pubs = {name: node.create_publisher(JointState, topic_of[name](own), exchange)
                          for name in self.kernel.exchanged}
-        self.telemetry_pub = node.create_publisher(
-            JointState, topics.group_telemetry_topic(own), EXCHANGE)
+        telemetry_topic = (topics.host_telemetry_topic(self.host_agents) if self.host_agents
+                           else topics.group_telemetry_topic(own))
+        self.telemetry_pub = node.create_publisher(JointState, telemetry_topic, EXCHANGE)
         # our writers' GIDs, announced in "ready": the supervisor hands every reader the GID of
         # its legitimate writer in "start", and samples of any other writer are dropped
         self.writers = {topic_of[name](own): own_writer_gid(node, pub)
                         for name, pub in self.out_pubs.items()}
-        self.writers[topics.group_telemetry_topic(own)] = own_writer_gid(node,
-                                                                         self.telemetry_pub)
+        self.writers[telemetry_topic] = own_writer_gid(node, self.telemetry_pub)
+        if self.host_agents and self.writers[telemetry_topic] is None:
+            # the supervisor tells the processes of a host apart by this GID alone
+            raise RuntimeError(f"agents {self._id_text()}: the GID of our writer on "
+                               f"{telemetry_topic} is not in our own graph")
         self.timing_pub = None
         if self.realtime:  # the age of every sample used, lateness and overruns
             self.timing_pub = node.create_publisher(JointState, realtime.timing_topic(own),
@@ -510,6 +534,10 @@ class AgentHost:
             self.writers[realtime.timing_topic(own)] = own_writer_gid(node, self.timing_pub)
         self.writers = {label: gid for label, gid in self.writers.items() if gid is not None}
         self.status_pub = node.create_publisher(String, topics.STATUS_TOPIC, LATCHED)
+        # our participant's GUID prefix (the first 12 bytes of every GID of ours, hex): the
+        # supervisor names a participant it has half discovered by it (a rejoin order)
+        gid = own_writer_gid(node, self.status_pub)
+        self.participant = None if gid is None else gid[:24]
         # the rows of the neighbour table of a step: this process's own outputs first, then
         # one block per remote process that hosts an in-neighbour, in order of first use
         local_row = {i: a for a, i in enumerate(self.ids)}
@@ -546,7 +574,9 @@ class AgentHost:
                                                      exchange, raw=True)
                 self.inbox.add(entry.sub, self._sample_handler(entry), raw=True, with_info=True)
                 self.inputs[(name, group)] = entry
-        self.w_input = _Input(self.ids, topics.group_disturbance_topic(self.ids), self.w_wire)
+        w_topic = (topics.host_disturbance_topic(self.host_agents) if self.host_agents
+                   else topics.group_disturbance_topic(self.ids))
+        self.w_input = _Input(self.ids, w_topic, self.w_wire)
         self.w_input.sub = node.create_subscription(JointState, self.w_input.label, unused,
                                                     EXCHANGE, raw=True)
         self.inbox.add(self.w_input.sub, self._sample_handler(self.w_input), raw=True,
@@ -587,6 +617,8 @@ class AgentHost:
                     entry.stamps.append(None)
             entry.expected = k + 1
             entry.hello = True
+            if is_w and self.w_take is not None:  # the host's sample: our agents' rows
+                values = values[self.w_take]
             entry.queue.append(values)
             if is_w and self.adaptive:
                 self._next_tick(k, float(values[-1]))
@@ -694,7 +726,10 @@ class AgentHost:
         elif kind == "rejoin" and not self.started:  # the supervisor lacks our writers
             order = data.get("order")
             agents = data.get("agents") or []
-            if self.ids[0] in agents and order not in self.rejoin_orders:
+            named = (self.ids[0] in agents
+                     or (self.participant and self.participant in (data.get("participants")
+                                                                   or [])))
+            if named and order not in self.rejoin_orders:
                 self.rejoin_orders.add(order)  # the latched sample comes again after it
                 raise _Rejoin("the supervisor has matched our readers but none of our "
                               "writers: told to rejoin")
@@ -1034,7 +1069,7 @@ def _build(argv, nodes):
         print(f"agent_node: error: agent {unstartable[0]} cannot start (injected fault)",
               file=sys.stderr)
         return EXIT_FAILED
-    host = AgentHost(node, node.configs, context, node.groups_text)
+    host = AgentHost(node, node.configs, context, node.groups_text, node.host_text)
 
     def new_node():
         again = AgentNode(ids[0], context=context) if len(ids) == 1 else \

@@ -104,17 +104,21 @@ class HostRun:
         from deltasync_ros.wire import topics
 
         groups = format_groups(H.plan_groups(self.plan))  # the run's layout, as the launcher's
+        # this host's agents: their w comes on one topic and their telemetry goes to one
+        # (topics.host_prefix), so that the supervisor's endpoints do not grow with processes
+        here = format_groups([[i for proc in self.entry["processes"] for i in proc["agents"]]])
         files = []
         for proc in self.entry["processes"]:
             sections = {}
             agents = proc["agents"]
             if len(agents) > 1:  # one node for the process: its own parameter is the layout
-                sections[f"{namespace}/{topics.group_prefix(agents)}"] = {"groups": groups}
+                sections[f"{namespace}/{topics.group_prefix(agents)}"] = {"groups": groups,
+                                                                          "host_agents": here}
             for i in agents:
                 params = {"agent_id": i, **proc["params"][str(i)], "scenario": scenario,
                           "steps": int(self.plan["steps"])}
                 if len(agents) == 1:
-                    params["groups"] = groups
+                    params.update(groups=groups, host_agents=here)
                 sections[f"{namespace}/{topics.agent_prefix(i)}"] = params
             tag = f"p{proc['participant']}"
             params_path = os.path.join(folder, f"{tag}.yaml")

@@ -68,6 +68,25 @@ def parse_groups(text: str, n_agents: int, where: str) -> list:
     return groups
 
 
+def parse_host_agents(text: str, n_agents: int, where: str) -> list:
+    """The ``host_agents`` parameter of a run across hosts: the agents of this process's host,
+    "1-50" or "1,2,5-9" -> [1, 2, 5, 6, 7, 8, 9] (sorted, distinct, in 1..N); "" -> []."""
+    if not text.strip():
+        return []
+    try:
+        ids = []
+        for item in text.split(","):
+            first, dash, last = item.strip().partition("-")
+            ids.extend(range(int(first), int(last) + 1) if dash else [int(first)])
+    except ValueError:
+        raise ParameterError(f"{where}: host_agents: expected ids like 1-50, found "
+                             f"{_shorten(text)!r}") from None
+    if len(set(ids)) != len(ids) or not all(1 <= i <= n_agents for i in ids):
+        raise ParameterError(f"{where}: host_agents: expected distinct ids in 1..{n_agents}, "
+                             f"found {_shorten(text)!r}")
+    return sorted(ids)
+
+
 def format_groups(groups) -> str:
     """The ``groups`` parameter of a layout, runs of ids as a-b: [[1, 2, 3], [4, 5]] -> "1-3;4-5".
     """

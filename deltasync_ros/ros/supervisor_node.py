@@ -126,6 +126,18 @@ class SupervisorNode(Node):
         self.fields = telemetry_fields(self.kernel, slots)
         self.output_names = tuple(self.kernel.exchanged)
         self.groups = parse_groups(self.groups_text, self.N, "supervisor")
+        self.host_agents = parse_hosts(self.hosts_text, self.N)
+        self.host_of = {i: h for h, agents in self.host_agents.items() for i in agents}
+        # a run across hosts: one w writer and one telemetry reader per host (topics.
+        # host_prefix), so that our endpoints, which discovery sends to every participant, do
+        # not grow with the processes; one host: one of each per process
+        self.shared = bool(self.host_agents)
+        self.w_blocks = list(self.host_agents.values()) if self.shared else self.groups
+        if self.shared:
+            block_of = {i: b for b, block in enumerate(self.w_blocks) for i in block}
+            self.tel_block = [block_of[g[0]] for g in self.groups]
+            if any(block_of[i] != block_of[g[0]] for g in self.groups for i in g):
+                raise ParameterError("supervisor: hosts: a process's agents on two hosts")
         labels = topics.signal_labels(self.fields)
         self.width = len(labels)
         self.telemetry_wires = [JointStateWire(topics.group_labels(g, labels))
@@ -134,10 +146,10 @@ class SupervisorNode(Node):
         w_labels = topics.disturbance_labels(nodes_per_step, self.scenario.model.q)
         step_label = [topics.STEP_LABEL] if self.adaptive else []  # dt_k, last
         self.w_wires = [JointStateWire(topics.group_labels(g, w_labels) + step_label)
-                        for g in self.groups]
+                        for g in self.w_blocks]
+        self.w_index = [np.array(g) - 1 for g in self.w_blocks]
         self.group_index = [np.array(g) - 1 for g in self.groups]
-        self.host_agents = parse_hosts(self.hosts_text, self.N)
-        self.host_of = {i: h for h, agents in self.host_agents.items() for i in agents}
+        self.process_of = {g[0]: h for h, g in enumerate(self.groups)}  # by its first agent
         self.interrupted = False
         self.w_sent_late = 0  # real time: w samples sent after their step was due
         self._notes = queue.Queue()
@@ -200,8 +212,10 @@ class SupervisorNode(Node):
             pass
 
         self.inbox = Inbox(self.context)
-        self.w_pubs = [self.create_publisher(JointState, topics.group_disturbance_topic(g),
-                                             EXCHANGE) for g in self.groups]
+        w_topic = topics.host_disturbance_topic if self.shared else \
+            topics.group_disturbance_topic
+        self.w_pubs = [self.create_publisher(JointState, w_topic(g), EXCHANGE)
+                       for g in self.w_blocks]
         self.control_pub = self.create_publisher(String, topics.CONTROL_TOPIC, LATCHED)
         # what the run is, latched for any late reader (deltasync watch, a custom tool)
         self.scenario_pub = self.create_publisher(String, topics.SCENARIO_TOPIC, LATCHED)
@@ -211,19 +225,31 @@ class SupervisorNode(Node):
         # legitimate writers' GIDs (hex) by topic: ours, and the agents' from their "ready";
         # sent in "start" (readers drop samples of any other writer: intrusions)
         self.writers = {}
-        for group, pub in zip(self.groups, self.w_pubs, strict=True):
+        for block, pub in zip(self.w_blocks, self.w_pubs, strict=True):
             gid = own_writer_gid(self, pub)
             if gid is not None:
-                self.writers[topics.group_disturbance_topic(group)] = gid
+                self.writers[w_topic(block)] = gid
         self.tel_gids = [None] * len(self.groups)  # bytes once started (b"": not filtered)
         self.intrusions = []  # the intrusion reports (dicts), in arrival order
         self.bag = None
-        self.tel_subs = []
-        for h, group in enumerate(self.groups):
-            sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
-                                           unused, EXCHANGE, raw=True)
-            self.inbox.add(sub, self._telemetry_handler(h), raw=True, with_info=True)
-            self.tel_subs.append(sub)
+        self.tel_subs = []  # one per process (one host), one per host (across hosts)
+        if self.shared:
+            self.tel_handlers = [self._telemetry_handler(h) for h in range(len(self.groups))]
+            self.tel_process = {}  # a process's telemetry writer GID (its "ready") -> process
+            self.tel_gid_of = {}  # process -> that GID
+            self.tel_early = {}  # writer GID -> its last sample before its process's "ready"
+            for b, block in enumerate(self.w_blocks):
+                sub = self.create_subscription(JointState, topics.host_telemetry_topic(block),
+                                               unused, EXCHANGE, raw=True)
+                self.inbox.add(sub, self._shared_telemetry_handler(b), raw=True,
+                               with_info=True)
+                self.tel_subs.append(sub)
+        else:
+            for h, group in enumerate(self.groups):
+                sub = self.create_subscription(JointState, topics.group_telemetry_topic(group),
+                                               unused, EXCHANGE, raw=True)
+                self.inbox.add(sub, self._telemetry_handler(h), raw=True, with_info=True)
+                self.tel_subs.append(sub)
         self.timing = None
         if self.realtime:  # the agents' timing: ages, lateness, overruns (ros/realtime.py)
             from deltasync_ros.ros.realtime import TimingRecord, timing_topic
@@ -234,13 +260,16 @@ class SupervisorNode(Node):
                 sub = self.create_subscription(JointState, timing_topic(group), unused, EXCHANGE,
                                                raw=True)
                 self.inbox.add(sub, self.timing.handler(h), raw=True, with_info=True)
-        status = self.create_subscription(String, topics.STATUS_TOPIC, unused, LATCHED_READER)
-        self.inbox.add(status, self._on_status, raw=False)
+        self.status_sub = self.create_subscription(String, topics.STATUS_TOPIC, unused,
+                                                   LATCHED_READER)
+        self.inbox.add(self.status_sub, self._on_status, raw=False)
         self.ready = [False] * self.N
         self.startups = {}  # first agent of a process -> its StartupClock marks at "ready"
         self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
         self.matched = {}  # and what its DDS discovery has matched (diagnostics)
         self.rejoin_orders = {}  # process -> how many times it was told to rejoin
+        self.reader_seen = {}  # across hosts: participant (GUID prefix) -> its w reader seen
+        self.rejoin_ordered = set()  # across hosts: the participants told to rejoin
         self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
         self.errors = []  # (agent, status dict), in arrival order
         self.divergences = []  # (step, agent, status dict)
@@ -290,6 +319,47 @@ class SupervisorNode(Node):
 
         return handle
 
+    def _shared_telemetry_handler(self, b: int):
+        """The telemetry reader of host b (across hosts): each sample goes to the handler of
+        the process whose writer sent it (its GID, from its "ready"); before that "ready" the
+        writer's last sample waits; after the start an unknown writer is an intrusion."""
+        topic = topics.host_telemetry_topic(self.w_blocks[b])
+
+        def handle(buf, info):
+            gid = publisher_gid(info)
+            h = self.tel_process.get(gid)
+            if h is not None and self.tel_block[h] == b:
+                self.tel_handlers[h](buf, info)
+            elif self.tel_gids[0] is None:  # before the start
+                if gid is not None:
+                    self.tel_early[gid] = bytes(buf)
+            else:
+                key = gid.hex() if gid else "unknown"
+                if (topic, key) not in {(r["topic"], r["gid"]) for r in self.intrusions}:
+                    self._record_intrusion({"agents": [self.w_blocks[b][0]], "topic": topic,
+                                            "gid": key, "expected": None,
+                                            "k": min(self.tel_expected), "reader": "supervisor"})
+
+        return handle
+
+    def _telemetry_writer(self, h: int, hex_gid) -> None:
+        """Across hosts: process h's telemetry writer (from its "ready"); a new one (it
+        rejoined) replaces the old, whose hello no longer counts."""
+        try:
+            gid = bytes.fromhex(str(hex_gid))
+        except ValueError:
+            return
+        old = self.tel_gid_of.get(h)
+        if old == gid:
+            return
+        if old is not None:
+            self.tel_process.pop(old, None)
+            self.tel_hello[h] = False
+        self.tel_process[gid], self.tel_gid_of[h] = h, gid
+        early = self.tel_early.pop(gid, None)
+        if early is not None:
+            self.tel_handlers[h](early, {"publisher_gid": {"data": gid}})
+
     def _check_telemetry(self, h: int, buf, label: str):
         """Values of a telemetry sample that is not the expected one byte for byte (None for a
         hello); raises RunFailure for a gap, duplicate, wrong stamp or wrong layout."""
@@ -308,12 +378,18 @@ class SupervisorNode(Node):
     def _intrusion(self, h: int, gid, expected) -> None:
         """A telemetry sample of group h from a foreign writer (or a step sample before the
         start, when only hellos are legitimate): dropped; the first of each writer is logged."""
-        topic = topics.group_telemetry_topic(self.groups[h])
+        topic = self._telemetry_topic(h)
         key = gid.hex() if gid else "unknown"
         if (topic, key) not in {(r["topic"], r["gid"]) for r in self.intrusions}:
             self._record_intrusion({"agents": [self.groups[h][0]], "topic": topic, "gid": key,
                                     "expected": expected.hex() if expected else None,
                                     "k": self.tel_expected[h], "reader": "supervisor"})
+
+    def _telemetry_topic(self, h: int) -> str:
+        """The topic of process h's telemetry: its own, or (across hosts) its host's."""
+        if self.shared:
+            return topics.host_telemetry_topic(self.w_blocks[self.tel_block[h]])
+        return topics.group_telemetry_topic(self.groups[h])
 
     def _record_intrusion(self, report: dict) -> None:
         """A foreign writer's sample was dropped (by an agent or by us): bag event, launcher."""
@@ -351,7 +427,13 @@ class SupervisorNode(Node):
                 self.startups[agents[0]] = data["startup"]
             writers = data.get("writers")
             if isinstance(writers, dict):
-                self.writers.update({str(t): str(g) for t, g in writers.items()})
+                writers = {str(t): str(g) for t, g in writers.items()}
+                h = self.process_of.get(agents[0])
+                if self.shared and h is not None:  # the host's telemetry topic: by process
+                    gid = writers.pop(self._telemetry_topic(h), None)
+                    if gid is not None:
+                        self._telemetry_writer(h, gid)
+                self.writers.update(writers)
         elif kind == "intrusion":
             self._record_intrusion({**data, "agents": agents})
         elif kind == "waiting":
@@ -471,6 +553,36 @@ class SupervisorNode(Node):
                   f"matched here but none of their writers after {REJOIN_ORDER_S:g} s: told "
                   f"to rejoin with a new DDS participant", file=sys.stderr, flush=True)
 
+    def _order_participant_rejoins(self, now: float) -> None:
+        """Across hosts, where our w writers and telemetry readers are per host: the rule of
+        ``_order_rejoins`` by DDS participant (the first 12 bytes of an endpoint's GID, its
+        GUID prefix). A participant with a reader on a w topic of ours, known here for
+        REJOIN_ORDER_S, with no writer known here (telemetry, status) is half discovered; it
+        is told to rejoin, once (a rejoin makes a new participant, with a new prefix)."""
+        try:
+            writers = {bytes(info.endpoint_gid)[:12]
+                       for sub in [*self.tel_subs, self.status_sub]
+                       for info in self.get_publishers_info_by_topic(sub.topic_name)}
+            readers = {bytes(info.endpoint_gid)[:12] for pub in self.w_pubs
+                       for info in self.get_subscriptions_info_by_topic(pub.topic_name)}
+        except Exception:  # the graph is a hint here, never a failure
+            return
+        due = []
+        for prefix in readers:
+            since = self.reader_seen.setdefault(prefix, now)
+            if (prefix not in writers and prefix not in self.rejoin_ordered
+                    and now - since >= REJOIN_ORDER_S):
+                due.append(prefix)
+        if not due:
+            return
+        self.rejoin_ordered.update(due)
+        self._control("rejoin", participants=[p.hex() for p in due],
+                      order=len(self.rejoin_ordered))
+        print(f"supervisor_node: {len(due)} participant(s) ({', '.join(p.hex() for p in due)})"
+              f": their readers are known here but none of their writers after "
+              f"{REJOIN_ORDER_S:g} s: told to rejoin with a new DDS participant",
+              file=sys.stderr, flush=True)
+
     def _missing_hosts_up(self) -> bool:
         """True when every agent not ready yet is on a host that is up (one of its agents is
         ready; one host: always): only then is a start-up that stopped moving stalled, not
@@ -507,6 +619,14 @@ class SupervisorNode(Node):
         if nodes is None:
             nodes = self._graph_nodes()
         node = topics.agent_prefix(first) if len(group) == 1 else topics.group_prefix(group)
+        if self.shared:  # our endpoints are its host's: what they have matched of the host
+            b = self.tel_block[h]
+            count = sum(1 for block in self.tel_block if block == b)
+            w_readers = self.w_pubs[b].get_subscription_count()
+            tel_writers = self.tel_subs[b].get_publisher_count()
+            return (f"{state}; here: its node {'in' if node in nodes else 'not in'} the graph, "
+                    f"its host's w writer matched to {w_readers} of {count} readers, its "
+                    f"host's telemetry reader to {tel_writers} of {count} writers")
         w_readers = self.w_pubs[h].get_subscription_count()
         tel_writers = self.tel_subs[h].get_publisher_count()
         return (f"{state}; here: its node {'in' if node in nodes else 'not in'} the graph, "
@@ -543,7 +663,7 @@ class SupervisorNode(Node):
         dt = clock.dt(k)
         times = node_times(clock.t(k), dt, self.substeps)
         w_nodes = np.stack([self.disturbance.sample_all(tau) for tau in times], axis=1)
-        for pub, wire, index in zip(self.w_pubs, self.w_wires, self.group_index, strict=True):
+        for pub, wire, index in zip(self.w_pubs, self.w_wires, self.w_index, strict=True):
             values = w_nodes[index]
             if self.adaptive:
                 values = np.concatenate([values.ravel(), [dt]])
@@ -596,9 +716,11 @@ class SupervisorNode(Node):
                     if everyone or count != matched[h]:
                         matched[h] = count
                         pub.publish(wire.hello())
-                    if count and h not in reader_since:
+                    if count and h not in reader_since and not self.shared:
                         reader_since[h] = now
-                if everyone:
+                if everyone and self.shared:
+                    self._order_participant_rejoins(now)
+                elif everyone:
                     self._order_rejoins(reader_since, now, heard)
                 count = self.control_pub.get_subscription_count()
                 if everyone or count != matched[-1]:
@@ -655,8 +777,13 @@ class SupervisorNode(Node):
             self.bag = bag
             startup = self.handshake()
             for h, group in enumerate(self.groups):
+                if self.shared:  # known: the handshake heard it
+                    self.tel_gids[h] = self.tel_gid_of.get(h, b"")
+                    continue
                 gid = self.writers.get(topics.group_telemetry_topic(group))
                 self.tel_gids[h] = bytes.fromhex(gid) if gid else b""
+            if self.shared:
+                self.tel_early.clear()
             if self.realtime:
                 from deltasync_ros.ros import realtime
 

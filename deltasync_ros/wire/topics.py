@@ -106,16 +106,9 @@ def signal_labels(fields) -> list:
 def group_prefix(agents) -> str:
     """agent_<i> for one agent; group_<runs> for several, runs of ids as <a>to<b> or <a>."""
     ids = sorted(int(i) for i in agents)
-    if not ids or len(set(ids)) != len(ids):
-        raise ValueError(f"agents {ids}: expected distinct ids")
     if len(ids) == 1:
         return agent_prefix(ids[0])
-    runs, start = [], ids[0]
-    for prev, cur in zip(ids, ids[1:] + [None], strict=True):
-        if cur is None or cur != prev + 1:
-            runs.append(str(start) if start == prev else f"{start}to{prev}")
-            start = cur
-    return "group_" + "_".join(runs)
+    return "group_" + _runs(ids)
 
 
 def group_disturbance_topic(agents) -> str:
@@ -137,6 +130,39 @@ def group_output_topic(agents) -> str:
 def group_xhat_topic(agents) -> str:
     """x_hat of every agent of a process at t_k (collaborative), as ``group_output_topic``."""
     return f"{group_prefix(agents)}/xhat"
+
+
+# A run across hosts: the supervisor has one w writer and one telemetry reader per *host*
+# (not per process), so that its endpoints, which SEDP announces to every participant, do not
+# grow with the number of processes. host_<runs>/w carries the w of every agent of the host
+# (the layout of ``group_disturbance_topic`` for the host's agents: each process takes its own
+# rows); host_<runs>/telemetry has one writer per process of the host, each with the layout of
+# its ``group_telemetry_topic``, told apart by writer GID.
+def host_prefix(agents) -> str:
+    """host_<runs> of the agents of one host (runs of ids as in ``group_prefix``)."""
+    return "host_" + _runs(agents)
+
+
+def _runs(agents) -> str:
+    ids = sorted(int(i) for i in agents)
+    if not ids or len(set(ids)) != len(ids):
+        raise ValueError(f"agents {ids}: expected distinct ids")
+    runs, start = [], ids[0]
+    for prev, cur in zip(ids, ids[1:] + [None], strict=True):
+        if cur is None or cur != prev + 1:
+            runs.append(str(start) if start == prev else f"{start}to{prev}")
+            start = cur
+    return "_".join(runs)
+
+
+def host_disturbance_topic(agents) -> str:
+    """w of every agent of a host at the RK4 nodes of step k, supervisor -> its processes."""
+    return f"{host_prefix(agents)}/w"
+
+
+def host_telemetry_topic(agents) -> str:
+    """The telemetry of the processes of a host at t_k (one writer each) -> supervisor."""
+    return f"{host_prefix(agents)}/telemetry"
 
 
 def group_labels(agents, labels) -> list:
