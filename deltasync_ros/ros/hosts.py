@@ -29,9 +29,16 @@ HOST_KEYS = ("name", "address", "agents", "share", "ssh", "command", "agents_per
 MAX_HOSTS = 64
 MAX_HOSTS_BYTES = 1 << 20
 # participants announce themselves every LEASE_ANNOUNCEMENT_S and are dropped by their peers
-# LEASE_S after the last announcement: the supervisor's bound on noticing a lost host or link
-LEASE_S = 4
+# LEASE_S after the last announcement. Long (Fast DDS's default): a participant starved of the
+# CPU for longer than its peers' lease drops them and rediscovers them, and Fast DDS does not
+# always resend a peer's endpoints then, which leaves the pair half matched for good (README,
+# "Running across machines"); with 4 s, 150 agent processes on 2 cores hit that in every
+# start-up. A lost host or link is noticed by the supervisor instead: while the run is
+# stalled, every live agent process says "waiting" each second, and a host's processes not
+# heard for HOST_SILENT_S are lost.
+LEASE_S = 20
 LEASE_ANNOUNCEMENT_S = 1
+HOST_SILENT_S = 4.0
 MAX_PARTICIPANTS_PER_HOST = 64  # as on one host (Fast DDS fails near 100)
 
 

@@ -149,7 +149,10 @@ class SupervisorNode(Node):
                         for g in self.w_blocks]
         self.w_index = [np.array(g) - 1 for g in self.w_blocks]
         self.group_index = [np.array(g) - 1 for g in self.groups]
-        self.process_of = {g[0]: h for h, g in enumerate(self.groups)}  # by its first agent
+        self.process_of = {i: h for h, g in enumerate(self.groups) for i in g}  # agent -> h
+        # when each process was last heard (telemetry, status): across hosts, the processes
+        # of a host silent for HOST_SILENT_S while the run is stalled are lost (_check_hosts)
+        self.heard_at = [time.monotonic()] * len(self.groups)
         self.interrupted = False
         self.w_sent_late = 0  # real time: w samples sent after their step was due
         self._notes = queue.Queue()
@@ -311,6 +314,7 @@ class SupervisorNode(Node):
                                  f"step {self.steps}", agent=group[0])
             self.tel_expected[h] = k + 1
             self.tel_hello[h] = True
+            self.heard_at[h] = time.monotonic()
             slot = self.pending.get(k)
             if slot is None:
                 slot = self.pending[k] = [np.empty((self.N, self.width)), 0]
@@ -420,6 +424,7 @@ class SupervisorNode(Node):
         agents = [i for i in agents if 1 <= i <= self.N]
         if not agents:
             return
+        self.heard_at[self.process_of[agents[0]]] = time.monotonic()
         if kind == "ready":
             for i in agents:
                 self.ready[i - 1] = True
@@ -495,27 +500,23 @@ class SupervisorNode(Node):
                          f"{detail}".rstrip(": "), kind="lost", **fields)
 
     def _check_hosts(self, k: int) -> None:
-        """A run across hosts, stalled: the agents whose DDS participants left the graph (their
-        lease ran out: the processes died, or their host's link is down) fail the run."""
-        present = {name for name, ns in self.get_node_names_and_namespaces()
-                   if ns == self.get_namespace()}
-        from deltasync_ros.ros.hosts import LEASE_S
+        """A run across hosts, stalled: the agents of processes not heard for HOST_SILENT_S
+        (neither telemetry nor status; a stalled agent process says "waiting" every second)
+        fail the run: the processes died or hung, or their host's link is down. Not the DDS
+        lease: that is long (hosts.LEASE_S), so that a starved participant is not dropped by
+        its peers during a start-up (README, "Running across machines")."""
+        from deltasync_ros.ros.hosts import HOST_SILENT_S
 
-        why = (f"its DDS participants left the graph (not heard for {LEASE_S} s: its "
-               f"processes died or its link is down)")
-        absent = set()  # a process's node: agent_<i> alone, group_<ids> for several
-        for group in self.groups:
-            node = topics.agent_prefix(group[0]) if len(group) == 1 else \
-                topics.group_prefix(group)
-            if node not in present:
-                absent |= set(group)
+        now = time.monotonic()
+        why = (f"its processes not heard for {HOST_SILENT_S:g} s (they died or hung, or its "
+               f"link is down)")
+        absent = {i for h, group in enumerate(self.groups)
+                  if now - self.heard_at[h] > HOST_SILENT_S for i in group}
         for host, agents in self.host_agents.items():
             gone = [i for i in agents if i in absent]
             if gone:
                 self._lost(gone, why if len(gone) == len(agents) else
-                           why.replace("its DDS", "their DDS").replace("its processes",
-                                                                        "their processes"),
-                           host, k)
+                           why.replace("its processes", "their processes"), host, k)
 
     def _startup_failure(self, when: str, heard) -> None:
         """Fail the start-up: the agents not ready (or whose telemetry is not heard), what the

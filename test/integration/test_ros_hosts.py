@@ -129,17 +129,13 @@ def test_n121_over_4_emulated_hosts_is_bit_identical(ros_runner, paper, tmp_path
 
 
 @needs_netns
-@pytest.mark.skipif(not os.environ.get("DELTASYNC_HEAVY_TESTS"),
-                    reason="150 agent processes on 2 cores: passed in one fresh-clone CI run "
-                           "(50.9 s) and failed the next (49/150 agents ready at the 300 s "
-                           "start-up timeout; README, 'Running across machines'): set "
-                           "DELTASYNC_HEAVY_TESTS=1")
 def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp_path, emu):
     """150 DDS participants (one process per agent), more than Fast DDS manages on one host
     (the one-host layout refuses more than 64), over 3 emulated hosts of 50 each: bit-identical
     to the reference, every agent process niced (the emulated hosts' agents share the cores
     with the supervisor, README "Running across machines"). The test that caught discovery
-    DDS does not repair (agents that rejoin, README) and, twice in ~15 runs, a forked agent
+    DDS does not repair (a participant starved past its peers' lease; now long, and the
+    supervisor's endpoints are per host, not per process) and, twice in ~15 runs, a forked agent
     process killed by SIGSEGV at start-up (cause not established)."""
     path = tmp_path / "n150.yaml"
     text = open(paper("noncollab_circulant_n25"), encoding="utf-8").read()
