@@ -37,7 +37,14 @@ from deltasync_ros.kernel import (
     weighted_sum,
 )
 from deltasync_ros.ros.checks import SampleError, check_step_sample
-from deltasync_ros.ros.faults import copies_to_publish, parse_fault, stay_mute
+from deltasync_ros.ros.faults import (
+    REJOIN_FAULT_AFTER_S,
+    REJOIN_FAULT_PAUSE_S,
+    REJOIN_FAULT_WAIT_MAX_S,
+    copies_to_publish,
+    parse_fault,
+    stay_mute,
+)
 from deltasync_ros.ros.inbox import Inbox, own_writer_gid, publisher_gid
 from deltasync_ros.ros.params import (
     ParameterError,
@@ -70,12 +77,18 @@ HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits
 # from another agent process has had a writer matched for REJOIN_SILENT_S without a hello
 # (every writer says hello to every reader it matches within ~1 s: the writer's side lost
 # us), or no writer at all for REJOIN_UNSEEN_S (we may have lost it), or an input from the
-# supervisor (w, control) has waited for REJOIN_SUPERVISOR_S in either state (its discovery
-# of 150 processes lags by tens of seconds on 2 loaded cores: at 20 s, 81 of 150 processes
-# rejoined in a run that needed none); at most REJOIN_MAX times.
+# supervisor (w, control) has waited for REJOIN_SUPERVISOR_S in either state, or nothing of
+# the supervisor has been discovered (none of its writers matched by our inputs, none of its
+# readers by our writers) for REJOIN_DEAF_S while peers' endpoints were (that participant
+# pair is half done: the supervisor, up first and with a few endpoints per host, is otherwise
+# discovered within seconds, and this state was seen to last for the whole start-up); at most
+# REJOIN_MAX times. (The supervisor's bound was 60 s while it had two endpoints per process,
+# whose discovery lagged by tens of seconds at N = 150: at 20 s, 81 of 150 processes rejoined
+# in a run that needed none.)
 REJOIN_SILENT_S = 30.0
 REJOIN_UNSEEN_S = 45.0
-REJOIN_SUPERVISOR_S = 60.0
+REJOIN_SUPERVISOR_S = 30.0
+REJOIN_DEAF_S = 15.0
 REJOIN_MAX = 3
 
 
@@ -289,14 +302,15 @@ def _flatten(tree: dict, prefix: str = "") -> dict:
 class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
-    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "gid", "early",
-                 "intruders", "stamps", "sub")
+    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "hello_gid", "gid",
+                 "early", "intruders", "stamps", "sub")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
         self.listeners, self.label, self.wire = list(listeners), label, wire
         self.expected = 0
         self.queue = deque()
         self.hello = False
+        self.hello_gid = None  # the writer (GID) whose hello we heard, before the start
         # the legitimate writer's GID, from "start" (ANY_WRITER: not known, not filtered);
         # None before the start: step samples wait in ``early`` until it is known
         self.gid = None
@@ -631,7 +645,7 @@ class AgentHost:
         foreign writer's sample is dropped and logged. True: the sample is to be used."""
         if entry.gid is None:
             if self._is_hello(entry, buf):
-                entry.hello = True
+                entry.hello, entry.hello_gid = True, gid
             else:
                 entry.early.append((buf, gid))
             return False
@@ -740,6 +754,27 @@ class AgentHost:
         self.status_pub.publish(msg)
 
     # -- handshake ---------------------------------------------------------------------------
+    def _fault(self, kind: str) -> bool:
+        return any(fault[0] == kind for fault in self.faults.values())
+
+    def _drop_stale_hellos(self) -> None:
+        """Before the start: forget the hello of a peer's writer that has left our graph (the
+        peer rejoined with a new participant, or is gone), so that "ready" waits for a hello
+        of its new writer; a hello proves delivery from that writer only."""
+        for entry in self.inputs.values():
+            if not entry.hello or entry.hello_gid is None or entry.sub is None:
+                continue
+            try:
+                known = {bytes(info.endpoint_gid) for info in
+                         self.node.get_publishers_info_by_topic(entry.sub.topic_name)}
+            except Exception:  # the graph is a hint here
+                continue
+            if entry.hello_gid not in known:
+                entry.hello, entry.hello_gid = False, None
+                print(f"agent_node: agents {self._id_text()}: the writer whose hello we heard "
+                      f"on {entry.label} has left (a new participant?): waiting for a hello "
+                      f"from its new one", file=sys.stderr, flush=True)
+
     def _missing(self) -> list:
         """The inputs that have not said hello yet."""
         missing = [e.label for e in list(self.inputs.values()) + [self.w_input] if not e.hello]
@@ -781,9 +816,11 @@ class AgentHost:
         began = last_heard = time.monotonic()
         next_log = began + HANDSHAKE_LOG_S
         ready = False
-        if any(fault[0] == "mute" for fault in self.faults.values()):  # testing only
+        if self._fault("mute"):  # testing only
             stay_mute(lambda: self.interrupted)
             raise KeyboardInterrupt
+        heard_all = None  # testing only (rejoin@0): when every input had said hello
+        next_check = began + 1.0
         stuck = {}  # input label -> (matched writers > 0, since when), while without a hello
         while not self.started:
             self._check_signals()
@@ -798,8 +835,23 @@ class AgentHost:
             if self.inbox.poll(min(self.hello_period, max(0.0, next_hello - now))):
                 last_heard = time.monotonic()
             now = time.monotonic()
+            if now >= next_check:  # a peer's writer whose hello we heard may have left
+                next_check = now + 1.0
+                self._drop_stale_hellos()
+                if ready and self._missing():  # "ready" withdrawn: the supervisor waits again
+                    ready = False
+                    next_waiting = 0.0
             if not ready:
                 missing = self._missing()
+                if not missing and self._fault("rejoin") and self.rejoins == 0 \
+                        and self.new_node is not None:  # testing only: rejoin once now
+                    heard_all = heard_all or now
+                    pubs = [*self.out_pubs.values(), self.telemetry_pub]
+                    if now - heard_all >= REJOIN_FAULT_AFTER_S and (
+                            all(pub.get_subscription_count() for pub in pubs)
+                            or now - heard_all >= REJOIN_FAULT_WAIT_MAX_S):
+                        raise _Rejoin("injected fault (rejoin@0) after every hello was heard")
+                    missing = ["(rejoin@0)"]
                 if not missing:
                     CLOCK.mark("ready")
                     self._status("ready", writers=self.writers, startup=CLOCK.marks)
@@ -821,19 +873,37 @@ class AgentHost:
     def _check_stuck(self, stuck: dict, missing: list, discovery: dict, now: float) -> None:
         """Raise _Rejoin when an input has waited too long in one discovery state: a writer
         matched without a hello (REJOIN_SILENT_S), or no writer at all (REJOIN_UNSEEN_S); the
-        supervisor's inputs (w, control) REJOIN_SUPERVISOR_S in either."""
+        supervisor's inputs (w, control) REJOIN_SUPERVISOR_S in either, or nothing of the
+        supervisor while some of our peers is discovered REJOIN_DEAF_S."""
         writers = discovery.get("writers", {})
         for label in list(stuck):
-            if label not in missing:
+            if label is not None and label not in missing:  # None: the deaf rule's, below
                 del stuck[label]
         for label in missing:
             matched = writers.get(label, 0) > 0
             if stuck.get(label, (None,))[0] != matched:
                 stuck[label] = (matched, now)
+        supervisor = {self.w_input.label, topics.CONTROL_TOPIC}
+        readers = discovery.get("readers", {})
+        prefix = self.node.get_namespace().rstrip("/") + "/"
+        to_supervisor = {self.telemetry_pub.topic_name.removeprefix(prefix),
+                         topics.STATUS_TOPIC}
+        deaf = (supervisor <= set(missing) and not any(writers.get(t, 0) for t in supervisor)
+                and not any(readers.get(t, 0) for t in to_supervisor)
+                and (any(n for t, n in writers.items() if t not in supervisor)
+                     or any(n for t, n in readers.items() if t not in to_supervisor)))
+        if not deaf:
+            stuck.pop(None, None)
+        elif None not in stuck:
+            stuck[None] = (False, now)  # None: the supervisor as a whole
         if self.rejoins >= REJOIN_MAX or self.new_node is None:
             return
-        supervisor = {self.w_input.label, topics.CONTROL_TOPIC}
+        if None in stuck and now - stuck[None][1] > REJOIN_DEAF_S:
+            raise _Rejoin(f"nothing of the supervisor discovered for {now - stuck[None][1]:.0f} "
+                          f"s while our peers' endpoints are")
         for label, (matched, since) in stuck.items():
+            if label is None:
+                continue
             limit = (REJOIN_SUPERVISOR_S if label in supervisor else
                      REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S)
             if now - since > limit:
@@ -846,7 +916,10 @@ class AgentHost:
         self.rejoins += 1
         print(f"agent_node: agents {self._id_text()}: {why}: rejoining with a new DDS "
               f"participant ({self.rejoins}/{REJOIN_MAX})", file=sys.stderr, flush=True)
+        self.inbox.close()
         self.node.destroy_node()
+        if self._fault("rejoin"):  # testing only: the peers see the old participant leave
+            time.sleep(REJOIN_FAULT_PAUSE_S)
         self.node = self.new_node()
         self.control_hello = False
         self._open_endpoints()

@@ -57,6 +57,14 @@ class Inbox:
                 delivered += 1
         return delivered
 
+    def close(self) -> None:
+        """Release the wait set (this Inbox is not used again: a process that rejoins makes a
+        new one with its new subscriptions)."""
+        if self._wait_set is not None:
+            self._wait_set.destroy_when_not_in_use()
+            self._wait_set = None
+        self._entries = []
+
     def drain(self) -> int:
         """Deliver what is ready now, without waiting."""
         return self.poll(0.0)

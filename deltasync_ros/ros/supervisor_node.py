@@ -442,6 +442,9 @@ class SupervisorNode(Node):
         elif kind == "intrusion":
             self._record_intrusion({**data, "agents": agents})
         elif kind == "waiting":
+            if "k" not in data:  # before the start: not (or no longer: a stale hello) ready
+                for i in agents:
+                    self.ready[i - 1] = False
             self.waiting[agents[0]] = list(data.get("missing", []))
             if isinstance(data.get("matched"), dict):
                 self.matched[agents[0]] = data["matched"]

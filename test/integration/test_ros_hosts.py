@@ -172,6 +172,54 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
           f"{summary['ros']['startup_s']:.1f} s")
 
 
+@needs_netns
+def test_an_agent_process_that_rejoins_and_its_peers_stale_hello(ros_runner, paper, tmp_path,
+                                                                  emu):
+    """The rejoin end to end, on demand (test-only fault rejoin@0, one process per agent, N = 5
+    over 3 emulated hosts): agent 1's process (the root of the directed star: agents 2-5
+    read it, on every host) hears every hello, waits until its peers have
+    heard its writers' hellos, then makes a new DDS participant. Its out-neighbours, ready on
+    the old writer's hello, see that writer leave their graph and wait for the new one's; the
+    supervisor takes the new telemetry writer on host h1's shared topic. The run is bit-identical
+    to the reference."""
+    import glob
+    import shutil
+
+    from deltasync_ros.graphs import in_neighbours
+    from deltasync_ros.scenario import load_scenario
+
+    run_id = f"{emu}_0"
+    bag_path = tmp_path / "run.mcap"
+    proc = _launch(ros_runner, paper(FAULT_STEM), run_id, "--emulate-hosts", 3,
+                   "--agents-per-process", 1, "--t-final", 0.5, "--json", "--out", bag_path,
+                   "--inject-fault", "1:rejoin@0", "--keep-logs")
+    try:
+        out, err = proc.communicate(timeout=300)
+        logs = {os.path.basename(path): open(path, encoding="utf-8").read()
+                for path in glob.glob(f"/tmp/deltasync-{run_id}-*/agents_*.log")}
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        for folder in glob.glob(f"/tmp/deltasync-{run_id}-*"):
+            shutil.rmtree(folder, ignore_errors=True)
+    assert proc.returncode == 0, err[-2000:]
+    assert "injected fault (rejoin@0) after every hello was heard: rejoining with a new DDS " \
+           "participant (1/3)" in logs["agents_1.log"], logs.get("agents_1.log")
+    graph = load_scenario(paper(FAULT_STEM)).build_graph()
+    readers = [j for j in range(1, 6) if 1 in [i for i, _ in in_neighbours(graph, j)]]
+    stale = [j for j in readers if "the writer whose hello we heard on agent_1/y has left"
+             in logs[f"agents_{j}.log"]]
+    assert readers and stale, (readers, {j: logs[f"agents_{j}.log"] for j in readers})
+    expected, recorder = reference(paper(FAULT_STEM), 0.5)
+    summary = json.loads(out)
+    assert_summary_matches(summary, expected.summary)
+    bag = assert_bag_matches(bag_path, recorder, expected.summary["steps"])
+    assert not [e for e in bag.events if e.get("kind") == "intrusion"]
+    print(f"\nagent 1 rejoined (rejoin@0); out-neighbours {stale} of {readers} dropped its old "
+          f"writer's hello; exact, startup {summary['ros']['startup_s']:.1f} s")
+
+
 def _agent_niceness(spaces: list, proc, count: int, timeout: float = 120.0) -> list:
     """The nice values of the agent processes (``ds-agents-<id>``) in the emulated hosts,
     once ``count`` of them run."""

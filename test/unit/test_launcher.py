@@ -99,15 +99,19 @@ def test_a_forked_agent_process_reports_like_a_popen_child(tmp_path):
 def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_three_times():
     """An input from another agent process matched to a writer but without a hello (the
     writer's side lost us) rejoins after REJOIN_SILENT_S, one with no writer after
-    REJOIN_UNSEEN_S, the supervisor's inputs (w, control) after REJOIN_SUPERVISOR_S; the clock
-    restarts when the state changes, and after REJOIN_MAX rejoins the process waits (the
-    supervisor's stall rule)."""
+    REJOIN_UNSEEN_S, the supervisor's inputs (w, control) after REJOIN_SUPERVISOR_S, and one
+    that has discovered nothing of the supervisor while it has some of its peers after
+    REJOIN_DEAF_S; the clock restarts when the state changes, and after REJOIN_MAX rejoins the
+    process waits (the supervisor's stall rule)."""
     from types import SimpleNamespace
 
     from deltasync_ros.ros import agent_node as A
 
     host = SimpleNamespace(rejoins=0, new_node=object(),
-                           w_input=SimpleNamespace(label="agent_3/w"))
+                           w_input=SimpleNamespace(label="agent_3/w"),
+                           node=SimpleNamespace(get_namespace=lambda: "/deltasync/t"),
+                           telemetry_pub=SimpleNamespace(
+                               topic_name="/deltasync/t/agent_3/telemetry"))
     check = A.AgentHost._check_stuck
 
     def state(writers):
@@ -127,16 +131,43 @@ def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_thre
     # a writer matched late: its clock starts then, not at the first report
     assert run("agent_1/y", [(0, 0.0), (1, 30.0), (1, 30.0 + silent - 1)]) is None
     assert run("agent_1/y", [(0, 0.0), (0, unseen - 0.5), (0, unseen + 0.5)]) == unseen + 0.5
-    for label in ("agent_3/w", "control"):  # the supervisor lags: its own, longer bound
-        assert run(label, [(1, 0.0), (1, silent + 1), (1, sup - 0.5), (1, sup + 0.5)]) == \
-            sup + 0.5
-        assert run(label, [(0, 0.0), (0, unseen + 1), (0, sup + 0.5)]) == sup + 0.5
+    for label in ("agent_3/w", "control"):  # the supervisor's inputs: one bound for both
+        assert run(label, [(1, 0.0), (1, sup - 0.5), (1, sup + 0.5)]) == sup + 0.5
+        assert run(label, [(0, 0.0), (0, sup - 0.5), (0, sup + 0.5)]) == sup + 0.5
     with pytest.raises(A._Rejoin, match="no hello on agent_1/y for 3.* with 1 writer"):
         check(host, {"agent_1/y": (True, 0.0)}, ["agent_1/y"], state({"agent_1/y": 1}),
               silent + 0.5)
+    deaf = A.REJOIN_DEAF_S
+    inputs = ["agent_1/y", "agent_3/w", "control"]
+
+    def deaf_run(reports):  # (writers, readers, time) reports; (time, reason) of the rejoin
+        stuck = {}
+        for writers, readers, now in reports:
+            try:
+                check(host, stuck, inputs, {"writers": writers, "readers": readers}, now)
+            except A._Rejoin as why:
+                return now, str(why)
+        return None
+
+    nothing = {"agent_1/y": 0, "agent_3/w": 0, "control": 0}
+    peer = {**nothing, "agent_1/y": 1}  # a peer's writer matched, nothing of the supervisor
+    quiet = {"agent_3/y": 0, "agent_3/telemetry": 0, "status": 0}
+    known = {**quiet, "agent_3/y": 2}  # a peer has matched our writer
+    heard = {**quiet, "status": 1}  # the supervisor's status reader matched
+    assert deaf_run([(peer, quiet, 0.0), (peer, quiet, deaf - 0.5), (peer, quiet, deaf + 0.5)]) \
+        == (deaf + 0.5, f"nothing of the supervisor discovered for {deaf + 0.5:.0f} s while "
+                        f"our peers' endpoints are")
+    assert deaf_run([(nothing, known, 0.0), (nothing, known, deaf + 0.5)])[0] == deaf + 0.5
+    # nothing discovered at all (starved, not half done), or some of the supervisor: not deaf
+    assert deaf_run([(nothing, quiet, 0.0), (nothing, quiet, deaf + 0.5)]) is None
+    assert deaf_run([(peer, heard, 0.0), (peer, heard, deaf + 0.5)]) is None
+    # the clock restarts when something of the supervisor was seen in between
+    assert deaf_run([(peer, quiet, 0.0), (peer, heard, 5.0), (peer, quiet, 6.0),
+                     (peer, quiet, deaf + 0.5)]) is None
     host.rejoins = A.REJOIN_MAX  # spent: no more rejoins
     assert run("agent_1/y", [(1, 0.0), (1, 1e6)]) is None
-    assert silent < unseen < sup
+    assert deaf_run([(peer, quiet, 0.0), (peer, quiet, 1e6)]) is None
+    assert deaf < silent <= sup < unseen
     from deltasync_ros.ros.supervisor_node import STARTUP_STALL_S
 
     assert STARTUP_STALL_S > sup + 30  # a rejoin gets its chance before the stall
