@@ -513,13 +513,13 @@ class SupervisorNode(Node):
         now = time.monotonic()
         why = (f"its processes not heard for {HOST_SILENT_S:g} s (they died or hung, or its "
                f"link is down)")
+        some = f"not heard for {HOST_SILENT_S:g} s (died or hung, or unreachable)"
         absent = {i for h, group in enumerate(self.groups)
                   if now - self.heard_at[h] > HOST_SILENT_S for i in group}
         for host, agents in self.host_agents.items():
             gone = [i for i in agents if i in absent]
             if gone:
-                self._lost(gone, why if len(gone) == len(agents) else
-                           why.replace("its processes", "their processes"), host, k)
+                self._lost(gone, why if len(gone) == len(agents) else some, host, k)
 
     def _startup_failure(self, when: str, heard) -> None:
         """Fail the start-up: the agents not ready (or whose telemetry is not heard), what the
@@ -780,6 +780,9 @@ class SupervisorNode(Node):
                 threading.Thread(target=self._stdin_reader, daemon=True).start()
             self.bag = bag
             startup = self.handshake()
+            # silence counts from the start: a process that said "ready" long ago and has had
+            # nothing to say since is not silent (_check_hosts)
+            self.heard_at = [time.monotonic()] * len(self.groups)
             for h, group in enumerate(self.groups):
                 if self.shared:  # known: the handshake heard it
                     self.tel_gids[h] = self.tel_gid_of.get(h, b"")
