@@ -9,8 +9,10 @@ removes them after failing). Each test prints what it measured."""
 
 from __future__ import annotations
 
+import glob
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -145,22 +147,27 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
         bag_path = tmp_path / f"run{attempt}.mcap"
         proc = _launch(ros_runner, path, f"{emu}_{attempt}", "--emulate-hosts", 3,
                        "--agents-per-process", 1, "--t-final", 0.2, "--json", "--out", bag_path,
-                       "--startup-timeout", 300)
+                       "--startup-timeout", 300, "--keep-logs")
+        crashed = ""
         try:
             niceness = _agent_niceness(_wait_for_netns(f"{emu}_{attempt}", 3, proc), proc, 150)
             out, err = proc.communicate(timeout=420)
+            crashed = _crashed_agent_log(f"{emu}_{attempt}", err)
         finally:
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
+            for folder in glob.glob(f"/tmp/deltasync-{emu}_{attempt}-*"):  # --keep-logs'
+                shutil.rmtree(folder, ignore_errors=True)
         # the one failure retried, once and loudly (README "Running across machines"): a forked
-        # agent process killed by SIGSEGV at start-up, seen in 2 of ~15 runs, cause unknown
+        # agent process killed by SIGSEGV at start-up, seen in 3 of ~40 runs, cause unknown;
+        # the crashed agent's log (faulthandler's stack) is shown
         if proc.returncode == 0 or attempt == 1 or "killed by SIGSEGV" not in err:
             break
         warnings.warn(f"N = 150: a forked agent process was killed by SIGSEGV (the known, "
-                      f"unexplained start-up crash); retrying once: {err[-600:]}",
-                      stacklevel=1)
-    assert proc.returncode == 0, err[-2000:]
+                      f"unexplained start-up crash); retrying once: {err[-600:]}; its log: "
+                      f"{crashed}", stacklevel=1)
+    assert proc.returncode == 0, err[-2000:] + crashed
     assert set(niceness) == {19}, niceness  # README: emulated hosts' agents run at nice 19
     summary = json.loads(out)
     assert summary["ros"]["processes"] == 151
@@ -182,9 +189,6 @@ def test_an_agent_process_that_rejoins_and_its_peers_stale_hello(ros_runner, pap
     the old writer's hello, see that writer leave their graph and wait for the new one's; the
     supervisor takes the new telemetry writer on host h1's shared topic. The run is bit-identical
     to the reference."""
-    import glob
-    import shutil
-
     from deltasync_ros.graphs import in_neighbours
     from deltasync_ros.scenario import load_scenario
 
@@ -218,6 +222,23 @@ def test_an_agent_process_that_rejoins_and_its_peers_stale_hello(ros_runner, pap
     assert not [e for e in bag.events if e.get("kind") == "intrusion"]
     print(f"\nagent 1 rejoined (rejoin@0); out-neighbours {stale} of {readers} dropped its old "
           f"writer's hello; exact, startup {summary['ros']['startup_s']:.1f} s")
+
+
+def _crashed_agent_log(run_id: str, err: str) -> str:
+    """The end of the log of the agent process that a run's failure names as killed by a
+    signal (kept by --keep-logs; a forked agent enables faulthandler), or ""."""
+    import re
+
+    found = re.search(r"agents? (\d+)[^(]* \(host (\w+)\) lost at step k=\d+: host \w+: its "
+                      r"process \(pid \d+\) killed by SIG", err)
+    if not found:
+        return ""
+    agent, host = found.groups()
+    logs = glob.glob(f"/tmp/deltasync-{run_id}-{host}-*/agents_{agent}.log")
+    if not logs:
+        return ""
+    with open(logs[0], encoding="utf-8", errors="replace") as handle:
+        return handle.read()[-3000:]
 
 
 def _agent_niceness(spaces: list, proc, count: int, timeout: float = 120.0) -> list:

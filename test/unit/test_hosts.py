@@ -142,6 +142,39 @@ def test_the_fastdds_profile_is_unicast_only_on_the_hosts_address():
     assert peers == [("10.1.0.1", 11660), ("10.1.0.12", 11662)]
     user = rtps.find("d:defaultUnicastLocatorList/d:locator/d:udpv4/d:port", ns)
     assert user.text == "11665"
+    lease = builtin.find("d:discovery_config/d:leaseDuration/d:sec", ns)
+    assert int(lease.text) == H.LEASE_S > H.HOST_SILENT_S  # a starved peer is not dropped
+
+
+def test_a_stalled_run_loses_the_hosts_whose_processes_went_silent():
+    """While stalled, the supervisor fails the agents of processes not heard (telemetry,
+    status) for HOST_SILENT_S, naming the host when all of it is silent; a process heard
+    within the bound is not lost."""
+    import time
+    from types import SimpleNamespace
+
+    from deltasync_ros.ros.supervisor_node import RunFailure, SupervisorNode
+
+    now = time.monotonic()
+    silent = H.HOST_SILENT_S
+
+    def check(heard_ago):  # seconds since each of 3 processes ([1, 2], [3], [4]) was heard
+        sup = SimpleNamespace(groups=[[1, 2], [3], [4]], host_agents={"a": [1, 2, 3], "b": [4]},
+                              heard_at=[now - ago for ago in heard_ago], tel_expected=[5] * 3)
+        sup._lost = lambda *args: SupervisorNode._lost(sup, *args)
+        try:
+            SupervisorNode._check_hosts(sup, 5)
+        except RunFailure as failure:
+            return str(failure)
+        return None
+
+    assert check([silent - 1, silent - 1, 0.0]) is None
+    assert check([silent + 1, silent + 1, 0.0]) == (
+        f"host a lost (agents 1, 2, 3) at step k=5: its processes not heard for {silent:g} s "
+        f"(they died or hung, or its link is down)")
+    assert check([0.0, silent + 1, 0.0]) == (
+        f"agent 3 (host a) lost at step k=5: not heard for {silent:g} s (died or hung, or "
+        f"unreachable)")
 
 
 def test_a_plan_names_what_is_wrong(tmp_path):
