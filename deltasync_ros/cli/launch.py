@@ -90,7 +90,7 @@ def add_parser(verbs) -> None:
                              "forked from the launcher once it has imported and designed what "
                              "they share, which saves each ~1.5 s of CPU and ~30 MB)")
     parser.add_argument("--inject-fault", action="append", default=[], metavar="I:KIND@K",
-                        help=argparse.SUPPRESS)  # testing: crash|hang|drop|duplicate|nostart
+                        help=argparse.SUPPRESS)  # testing: ros/faults.py FAULT_KINDS
     parser.set_defaults(run=run)
 
 
