@@ -17,6 +17,7 @@ import os
 import signal
 import struct
 import sys
+import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -87,9 +88,18 @@ HANDSHAKE_LOG_S = 10.0  # a process not ready after this long logs what it waits
 # in a run that needed none.)
 REJOIN_SILENT_S = 30.0
 REJOIN_UNSEEN_S = 45.0
+# These two shorter bounds hold across hosts only (host_agents set), where the supervisor has
+# a few endpoints per host; on one host it still has two per process, so its bound stays
+# REJOIN_SUPERVISOR_ONE_HOST_S and there is no deaf rule.
 REJOIN_SUPERVISOR_S = 30.0
 REJOIN_DEAF_S = 15.0
+REJOIN_SUPERVISOR_ONE_HOST_S = 60.0
 REJOIN_MAX = 3
+# Across hosts the supervisor notices a lost host by silence (supervisor_node._check_hosts):
+# after the start, a process that has said nothing (telemetry, status) for ALIVE_EVERY_S says
+# {"kind": "alive", "k": k, "done": bool} on status, from a thread, so that a process busy with
+# one long step or done with its last one (waiting for stop) is never silent.
+ALIVE_EVERY_S = 1.0
 
 
 def describe_waiting(missing: list, discovery: dict) -> str:
@@ -489,7 +499,10 @@ class AgentHost:
         self.faults = {c.agent_id: c.fault for c in configs if c.fault}
         self.new_node = None  # makes this process's node again (a new participant): rejoin
         self.rejoins = 0
-        self.rejoin_orders = set()  # the supervisor's rejoin orders carried out
+        self.rejoin_orders = set()  # the rejoin orders carried out: (participant, order)
+        self._status_lock = threading.Lock()
+        self.said_at = time.monotonic()  # the last telemetry or status sent
+        self.done = False  # the last step is delivered (waiting for stop)
         self.realtime, self.rtf = first.realtime, first.rtf
         self.epoch = None  # real time: the wall time of t = 0, from "start"
         CLOCK.mark("designed")
@@ -743,19 +756,43 @@ class AgentHost:
             named = (self.ids[0] in agents
                      or (self.participant and self.participant in (data.get("participants")
                                                                    or [])))
-            if named and order not in self.rejoin_orders:
-                self.rejoin_orders.add(order)  # the latched sample comes again after it
+            if agents:  # one host: by agents; across hosts the order is re-sent every
+                key = ("agents", order)  # round and names this participant until it rejoins
+            else:
+                key = (self.participant, order)
+            self.control_hello = True  # a control sample: the supervisor's control is heard
+            if named and key not in self.rejoin_orders:
+                self.rejoin_orders.add(key)  # the latched sample comes again after it
                 raise _Rejoin("the supervisor has matched our readers but none of our "
                               "writers: told to rejoin")
 
     def _status(self, kind: str, agents=None, **fields) -> None:
         msg = String()
         msg.data = json.dumps({"kind": kind, "agents": list(agents or self.ids), **fields})
-        self.status_pub.publish(msg)
+        with self._status_lock:  # the alive thread publishes too
+            self.status_pub.publish(msg)
+            self.said_at = time.monotonic()
+
+    def _alive_loop(self, stop: threading.Event) -> None:
+        """Across hosts, after the start: "alive" on status whenever nothing was said for
+        ALIVE_EVERY_S (see ALIVE_EVERY_S)."""
+        while not stop.wait(ALIVE_EVERY_S / 4):
+            if time.monotonic() - self.said_at >= ALIVE_EVERY_S:
+                try:
+                    self._status("alive", k=self.k, done=self.done)
+                except Exception:  # the node is being torn down
+                    return
 
     # -- handshake ---------------------------------------------------------------------------
     def _fault(self, kind: str) -> bool:
         return any(fault[0] == kind for fault in self.faults.values())
+
+    def _heard_gids(self) -> dict:
+        """Topic -> hex GID of the writer whose hello each input from another process heard,
+        in "ready": the supervisor holds the start while one is not the producing process's
+        current writer (a peer's rejoin that this process has not seen yet)."""
+        return {entry.label: entry.hello_gid.hex() for entry in self.inputs.values()
+                if entry.hello and entry.hello_gid is not None}
 
     def _drop_stale_hellos(self) -> None:
         """Before the start: forget the hello of a peer's writer that has left our graph (the
@@ -816,6 +853,7 @@ class AgentHost:
         began = last_heard = time.monotonic()
         next_log = began + HANDSHAKE_LOG_S
         ready = False
+        heard_sent = {}  # the hellos our last "ready" named
         if self._fault("mute"):  # testing only
             stay_mute(lambda: self.interrupted)
             raise KeyboardInterrupt
@@ -841,6 +879,10 @@ class AgentHost:
                 if ready and self._missing():  # "ready" withdrawn: the supervisor waits again
                     ready = False
                     next_waiting = 0.0
+                elif ready and self._heard_gids() != heard_sent:  # a new writer's hello
+                    heard_sent = self._heard_gids()
+                    self._status("ready", writers=self.writers, startup=CLOCK.marks,
+                                 heard=heard_sent)
             if not ready:
                 missing = self._missing()
                 if not missing and self._fault("rejoin") and self.rejoins == 0 \
@@ -854,7 +896,9 @@ class AgentHost:
                     missing = ["(rejoin@0)"]
                 if not missing:
                     CLOCK.mark("ready")
-                    self._status("ready", writers=self.writers, startup=CLOCK.marks)
+                    heard_sent = self._heard_gids()
+                    self._status("ready", writers=self.writers, startup=CLOCK.marks,
+                                 heard=heard_sent)
                     ready = True
                 elif now >= next_waiting:  # what it waits for (the supervisor's startup error)
                     discovery = self._discovery()
@@ -898,13 +942,16 @@ class AgentHost:
             stuck[None] = (False, now)  # None: the supervisor as a whole
         if self.rejoins >= REJOIN_MAX or self.new_node is None:
             return
+        if not self.host_agents:  # one host: no deaf rule (REJOIN_SUPERVISOR_S, above)
+            stuck.pop(None, None)
         if None in stuck and now - stuck[None][1] > REJOIN_DEAF_S:
             raise _Rejoin(f"nothing of the supervisor discovered for {now - stuck[None][1]:.0f} "
                           f"s while our peers' endpoints are")
         for label, (matched, since) in stuck.items():
             if label is None:
                 continue
-            limit = (REJOIN_SUPERVISOR_S if label in supervisor else
+            bound = REJOIN_SUPERVISOR_S if self.host_agents else REJOIN_SUPERVISOR_ONE_HOST_S
+            limit = (bound if label in supervisor else
                      REJOIN_SILENT_S if matched else REJOIN_UNSEEN_S)
             if now - since > limit:
                 raise _Rejoin(f"no hello on {label} for {now - since:.0f} s with "
@@ -1011,6 +1058,7 @@ class AgentHost:
             rows = pack_telemetry(self.fields, telemetry, outputs)
             self.telemetry_pub.publish(
                 self.telemetry_wire.encode(k, stamp_ns(self.step_time(k)), rows))
+            self.said_at = time.monotonic()
             if not self.adaptive and k == self.steps:
                 return
             # to t_k+1 once w of step k is in
@@ -1086,6 +1134,7 @@ class AgentHost:
 
     def run(self) -> int:
         """Handshake, steps, then wait for stop; the process exit code."""
+        alive_stop = threading.Event()
         try:
             while True:
                 try:
@@ -1093,6 +1142,9 @@ class AgentHost:
                     break
                 except _Rejoin as why:
                     self._rejoin(str(why))
+            if self.host_agents:
+                threading.Thread(target=self._alive_loop, args=(alive_stop,),
+                                 daemon=True).start()
             if self.stopped is None:
                 if self.realtime:
                     from deltasync_ros.ros.realtime import AgentLoop
@@ -1100,6 +1152,7 @@ class AgentHost:
                     AgentLoop(self, self.epoch).run()
                 else:
                     self.run_steps()
+                self.done = True
                 self.wait_for_stop()
             return EXIT_OK
         except _Stopped:
@@ -1110,6 +1163,8 @@ class AgentHost:
                          message=str(fault), **fault.fields)
             self.wait_for_stop(STOP_LINGER_S)
             return EXIT_FAILED
+        finally:
+            alive_stop.set()
 
 
 def _parse_agents(text: str) -> list:

@@ -268,11 +268,14 @@ class SupervisorNode(Node):
         self.inbox.add(self.status_sub, self._on_status, raw=False)
         self.ready = [False] * self.N
         self.startups = {}  # first agent of a process -> its StartupClock marks at "ready"
+        self.heard_gids = {}  # first agent -> {topic: writer GID whose hello it counted}
         self.waiting = {}  # the inputs a process still waits for (diagnostics), by first agent
         self.matched = {}  # and what its DDS discovery has matched (diagnostics)
         self.rejoin_orders = {}  # process -> how many times it was told to rejoin
         self.reader_seen = {}  # across hosts: participant (GUID prefix) -> its w reader seen
         self.rejoin_ordered = set()  # across hosts: the participants told to rejoin
+        self.rejoin_pending = []  # of those, the ones still in the graph without a writer
+        self.rejoin_sent = 0  # rejoin samples sent (each one's order)
         self.stalled = {}  # first agent -> (k, inputs it waits for) of a stalled process
         self.errors = []  # (agent, status dict), in arrival order
         self.divergences = []  # (step, agent, status dict)
@@ -281,7 +284,7 @@ class SupervisorNode(Node):
     # -- inputs ------------------------------------------------------------------------------
     def _telemetry_handler(self, h: int):
         group = self.groups[h]
-        label = topics.group_telemetry_topic(group)
+        label = self._telemetry_topic(h)  # across hosts: the host's topic it writes to
         wire, index, clock = self.telemetry_wires[h], self.group_index[h], self.clock
         shape = (len(group), self.width)
 
@@ -430,6 +433,8 @@ class SupervisorNode(Node):
                 self.ready[i - 1] = True
             if isinstance(data.get("startup"), dict):
                 self.startups[agents[0]] = data["startup"]
+            if isinstance(data.get("heard"), dict):
+                self.heard_gids[agents[0]] = {str(t): str(g) for t, g in data["heard"].items()}
             writers = data.get("writers")
             if isinstance(writers, dict):
                 writers = {str(t): str(g) for t, g in writers.items()}
@@ -445,6 +450,7 @@ class SupervisorNode(Node):
             if "k" not in data:  # before the start: not (or no longer: a stale hello) ready
                 for i in agents:
                     self.ready[i - 1] = False
+                self.heard_gids.pop(agents[0], None)
             self.waiting[agents[0]] = list(data.get("missing", []))
             if isinstance(data.get("matched"), dict):
                 self.matched[agents[0]] = data["matched"]
@@ -503,31 +509,33 @@ class SupervisorNode(Node):
                          f"{detail}".rstrip(": "), kind="lost", **fields)
 
     def _check_hosts(self, k: int) -> None:
-        """A run across hosts, stalled: the agents of processes not heard for HOST_SILENT_S
-        (neither telemetry nor status; a stalled agent process says "waiting" every second)
-        fail the run: the processes died or hung, or their host's link is down. Not the DDS
-        lease: that is long (hosts.LEASE_S), so that a starved participant is not dropped by
-        its peers during a start-up (README, "Running across machines")."""
-        from deltasync_ros.ros.hosts import HOST_SILENT_S
+        """A run across hosts, stalled at step k: a process that owes telemetry (it has not
+        delivered step k) and has not been heard for HOST_SILENT_S (neither telemetry nor
+        status: a live agent process says "waiting" every second while stalled and "alive"
+        every second while busy with a long step or done, agent_node.ALIVE_EVERY_S) fails the
+        run: it died or hung, or its host's link is down. A process that is done or ahead
+        owes nothing and is never named. Not the DDS lease: that is long (hosts.LEASE_S), so
+        that a starved participant is not dropped by its peers during a start-up (README,
+        "Running across machines")."""
+        for host, gone, whole in silent_hosts(self.host_agents, self.groups, self.heard_at,
+                                              self.tel_expected, k, time.monotonic()):
+            from deltasync_ros.ros.hosts import HOST_SILENT_S
 
-        now = time.monotonic()
-        why = (f"its processes not heard for {HOST_SILENT_S:g} s (they died or hung, or its "
-               f"link is down)")
-        some = f"not heard for {HOST_SILENT_S:g} s (died or hung, or unreachable)"
-        absent = {i for h, group in enumerate(self.groups)
-                  if now - self.heard_at[h] > HOST_SILENT_S for i in group}
-        for host, agents in self.host_agents.items():
-            gone = [i for i in agents if i in absent]
-            if gone:
-                self._lost(gone, why if len(gone) == len(agents) else some, host, k)
+            why = (f"its processes not heard for {HOST_SILENT_S:g} s (they died or hung, or "
+                   f"its link is down)" if whole else
+                   f"not heard for {HOST_SILENT_S:g} s (died or hung, or unreachable)")
+            self._lost(gone, why, host, k)
 
     def _startup_failure(self, when: str, heard) -> None:
         """Fail the start-up: the agents not ready (or whose telemetry is not heard), what the
         first few wait for, and their hosts."""
         missing = [i + 1 for i in range(self.N) if not self.ready[i]]
         silent = [g[0] for h, g in enumerate(self.groups) if not heard(h)]
+        stale = stale_hellos(self.heard_gids, self.writers)
         what = (f"no 'ready' from agents {_ids(missing)}" if missing else
-                f"no telemetry hello from agents {_ids(silent)}")
+                f"no telemetry hello from agents {_ids(silent)}" if silent else
+                "ready on the hello of a writer that has been replaced (a rejoin): "
+                + ", ".join(f"agent {i} on {t}" for i, t in stale[:4]))
         if missing:
             nodes = self._graph_nodes()
             what += f" ({'; '.join(self._startup_state(h, nodes) for h in self._not_ready()[:3])})"
@@ -557,35 +565,37 @@ class SupervisorNode(Node):
                   f"matched here but none of their writers after {REJOIN_ORDER_S:g} s: told "
                   f"to rejoin with a new DDS participant", file=sys.stderr, flush=True)
 
-    def _order_participant_rejoins(self, now: float) -> None:
+    def _order_participant_rejoins(self, now: float, resend: bool = False) -> None:
         """Across hosts, where our w writers and telemetry readers are per host: the rule of
         ``_order_rejoins`` by DDS participant (the first 12 bytes of an endpoint's GID, its
         GUID prefix). A participant with a reader on a w topic of ours, known here for
         REJOIN_ORDER_S, with no writer known here (telemetry, status) is half discovered; it
-        is told to rejoin, once (a rejoin makes a new participant, with a new prefix)."""
-        try:
-            writers = {bytes(info.endpoint_gid)[:12]
-                       for sub in [*self.tel_subs, self.status_sub]
-                       for info in self.get_publishers_info_by_topic(sub.topic_name)}
-            readers = {bytes(info.endpoint_gid)[:12] for pub in self.w_pubs
-                       for info in self.get_subscriptions_info_by_topic(pub.topic_name)}
-        except Exception:  # the graph is a hint here, never a failure
-            return
-        due = []
-        for prefix in readers:
-            since = self.reader_seen.setdefault(prefix, now)
-            if (prefix not in writers and prefix not in self.rejoin_ordered
-                    and now - since >= REJOIN_ORDER_S):
-                due.append(prefix)
-        if not due:
-            return
-        self.rejoin_ordered.update(due)
-        self._control("rejoin", participants=[p.hex() for p in due],
-                      order=len(self.rejoin_ordered))
-        print(f"supervisor_node: {len(due)} participant(s) ({', '.join(p.hex() for p in due)})"
-              f": their readers are known here but none of their writers after "
-              f"{REJOIN_ORDER_S:g} s: told to rejoin with a new DDS participant",
-              file=sys.stderr, flush=True)
+        is told to rejoin (a rejoin makes a new participant, with a new prefix). control is
+        latched with depth 1, so a later sample (a hello) replaces an order before a
+        half-discovered reader may have it: the order is cumulative (every participant
+        ordered and still in the graph without a known writer, rejoin_pending) and is sent
+        again every round while one remains, and after every hello (``resend``: only that)."""
+        if not resend:
+            try:
+                writers = {bytes(info.endpoint_gid)[:12]
+                           for sub in [*self.tel_subs, self.status_sub]
+                           for info in self.get_publishers_info_by_topic(sub.topic_name)}
+                readers = {bytes(info.endpoint_gid)[:12] for pub in self.w_pubs
+                           for info in self.get_subscriptions_info_by_topic(pub.topic_name)}
+            except Exception:  # the graph is a hint here, never a failure
+                return
+            due, self.rejoin_pending = rejoin_due(readers, writers, self.reader_seen,
+                                                  self.rejoin_ordered, now, REJOIN_ORDER_S)
+            self.rejoin_ordered.update(due)
+            if due:
+                print(f"supervisor_node: {len(due)} participant(s) "
+                      f"({', '.join(p.hex() for p in due)}): their readers are known here "
+                      f"but none of their writers after {REJOIN_ORDER_S:g} s: told to rejoin "
+                      f"with a new DDS participant", file=sys.stderr, flush=True)
+        if self.rejoin_pending:
+            self.rejoin_sent += 1
+            self._control("rejoin", participants=[p.hex() for p in self.rejoin_pending],
+                          order=self.rejoin_sent)
 
     def _missing_hosts_up(self) -> bool:
         """True when every agent not ready yet is on a host that is up (one of its agents is
@@ -688,7 +698,8 @@ class SupervisorNode(Node):
 
         progress, last_progress, next_progress = 0, None, start
         reader_since = {}  # process -> when our w writer first matched its reader
-        while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))):
+        while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))
+                   and not stale_hellos(self.heard_gids, self.writers)):
             self._check_notes(0)
             now = time.monotonic()
             if now - start > self.startup_timeout:
@@ -722,14 +733,15 @@ class SupervisorNode(Node):
                         pub.publish(wire.hello())
                     if count and h not in reader_since and not self.shared:
                         reader_since[h] = now
-                if everyone and self.shared:
-                    self._order_participant_rejoins(now)
-                elif everyone:
+                if everyone and not self.shared:
                     self._order_rejoins(reader_since, now, heard)
                 count = self.control_pub.get_subscription_count()
-                if everyone or count != matched[-1]:
+                hello = everyone or count != matched[-1]
+                if hello:
                     matched[-1] = count
                     self._control("hello")
+                if self.shared and (everyone or hello):  # a pending rejoin after the hello
+                    self._order_participant_rejoins(now, resend=not everyone)
                 if everyone:
                     next_round = now + HELLO_ROUND_S
                 next_hello = now + self.hello_period
@@ -967,6 +979,48 @@ class SupervisorNode(Node):
                 raise RunFailure(f"no progress for {self.progress_timeout:g} s at step "
                                  f"k={next_k}: no telemetry from agents {_ids(missing)} "
                                  f"({why})", kind="timeout", agents=missing, step=next_k)
+
+
+def stale_hellos(heard: dict, writers: dict) -> list:
+    """(agent, topic) of every hello an agent process counted in its "ready" ({first agent:
+    {topic: GID}}) from a writer that is not the topic's current one (``writers``, from the
+    producers' latest "ready"): the producer rejoined and this reader may not be matched to its
+    new writer, so a start now could lose its step 0; the start waits."""
+    return [(first, topic) for first, gids in sorted(heard.items())
+            for topic, gid in sorted(gids.items())
+            if topic in writers and writers[topic] and gid != writers[topic]]
+
+
+def silent_hosts(host_agents: dict, groups: list, heard_at: list, tel_expected: list,
+                 k: int, now: float) -> list:
+    """(host, agents, whole host) for every host with processes that owe the telemetry of
+    step k (tel_expected <= k) and have not been heard for hosts.HOST_SILENT_S (the rule of
+    SupervisorNode._check_hosts)."""
+    from deltasync_ros.ros.hosts import HOST_SILENT_S
+
+    absent = {i for h, group in enumerate(groups)
+              if tel_expected[h] <= k and now - heard_at[h] > HOST_SILENT_S for i in group}
+    out = []
+    for host, agents in host_agents.items():
+        gone = [i for i in agents if i in absent]
+        if gone:
+            out.append((host, gone, len(gone) == len(agents)))
+    return out
+
+
+def rejoin_due(readers: set, writers: set, seen: dict, ordered: set, now: float,
+               after: float) -> tuple:
+    """The rejoin orders by participant prefix: (the prefixes due now, every prefix to name
+    in the order). A prefix with a reader on our w topics (first seen, into ``seen``) and no
+    writer known here for ``after`` s is due, once (``ordered``); it is named in every order
+    while it stays in the graph (``readers``) without a writer."""
+    due = []
+    for prefix in readers:
+        since = seen.setdefault(prefix, now)
+        if prefix not in writers and prefix not in ordered and now - since >= after:
+            due.append(prefix)
+    pending = sorted(p for p in readers if p not in writers and (p in ordered or p in due))
+    return sorted(due), pending
 
 
 def parse_hosts(text: str, n_agents: int) -> dict:

@@ -158,9 +158,11 @@ def test_a_stalled_run_loses_the_hosts_whose_processes_went_silent():
     now = time.monotonic()
     silent = H.HOST_SILENT_S
 
-    def check(heard_ago):  # seconds since each of 3 processes ([1, 2], [3], [4]) was heard
+    def check(heard_ago, expected=(5, 5, 5)):  # seconds since each of 3 processes ([1, 2],
+        # [3], [4]) was heard; the step each owes next (the run waits for step 5)
         sup = SimpleNamespace(groups=[[1, 2], [3], [4]], host_agents={"a": [1, 2, 3], "b": [4]},
-                              heard_at=[now - ago for ago in heard_ago], tel_expected=[5] * 3)
+                              heard_at=[now - ago for ago in heard_ago],
+                              tel_expected=list(expected))
         sup._lost = lambda *args: SupervisorNode._lost(sup, *args)
         try:
             SupervisorNode._check_hosts(sup, 5)
@@ -175,6 +177,32 @@ def test_a_stalled_run_loses_the_hosts_whose_processes_went_silent():
     assert check([0.0, silent + 1, 0.0]) == (
         f"agent 3 (host a) lost at step k=5: not heard for {silent:g} s (died or hung, or "
         f"unreachable)")
+    # done (or ahead) and silent: owes nothing, never named; the host that owes is
+    assert check([silent + 1, silent + 1, 0.0], expected=(6, 6, 5)) is None
+    assert check([silent + 1, silent + 1, silent + 1], expected=(6, 6, 5)) == (
+        f"host b lost (agents 4) at step k=5: its processes not heard for {silent:g} s "
+        f"(they died or hung, or its link is down)")
+    assert check([silent + 1, 0.0, 0.0], expected=(5, 6, 6)) == (
+        f"agents 1, 2 (host a) lost at step k=5: not heard for {silent:g} s (died or hung, "
+        f"or unreachable)")
+
+
+def test_rejoin_orders_are_cumulative_until_the_participant_has_a_writer_or_left():
+    """A half-discovered participant (a reader on our w, no writer known) is due once after
+    the bound; every order names every ordered participant still in the graph without a
+    writer, so a lost latched sample is repaired by the next round's."""
+    from deltasync_ros.ros.supervisor_node import rejoin_due
+
+    a, b, c = b"a" * 12, b"b" * 12, b"c" * 12
+    seen, ordered = {}, set()
+    assert rejoin_due({a, b}, set(), seen, ordered, 0.0, 5.0) == ([], [])
+    assert rejoin_due({a, b, c}, {b}, seen, ordered, 5.0, 5.0) == ([a], [a])
+    ordered.add(a)
+    assert rejoin_due({a, b, c}, {b}, seen, ordered, 8.0, 5.0) == ([], [a])  # sent again
+    assert rejoin_due({a, b, c}, {b}, seen, ordered, 10.0, 5.0) == ([c], [a, c])
+    ordered.add(c)
+    assert rejoin_due({a, b, c}, {b, c}, seen, ordered, 11.0, 5.0) == ([], [a])  # c has one
+    assert rejoin_due({b, c}, {b, c}, seen, ordered, 12.0, 5.0) == ([], [])  # a left
 
 
 def test_a_plan_names_what_is_wrong(tmp_path):
@@ -242,3 +270,20 @@ def test_a_preloaded_design_is_used_only_while_its_file_is_unchanged(paper, tmp_
         assert design2 is not design and design2.d == 0.25
     finally:
         agent_node._DESIGNED.pop(str(path), None)
+
+
+def test_the_start_waits_while_a_ready_counted_a_replaced_writers_hello():
+    """A "ready" names the writer GID of every hello it counted; while one is not the
+    producer's current writer (its latest "ready": it rejoined), the start is held."""
+    from deltasync_ros.ros.supervisor_node import stale_hellos
+
+    writers = {"agent_1/y": "aa01", "agent_2/y": "bb02", "host_1to2/telemetry": "cc"}
+    heard = {2: {"agent_1/y": "aa01"}, 3: {"agent_1/y": "aa01", "agent_2/y": "bb02"}}
+    assert stale_hellos(heard, writers) == []
+    writers["agent_1/y"] = "aa09"  # agent 1 rejoined: a new participant, a new writer
+    assert stale_hellos(heard, writers) == [(2, "agent_1/y"), (3, "agent_1/y")]
+    heard[2]["agent_1/y"] = "aa09"  # agent 2's process heard the new one's hello
+    assert stale_hellos(heard, writers) == [(3, "agent_1/y")]
+    del heard[3]  # agent 3's process withdrew its ready ("waiting")
+    assert stale_hellos(heard, writers) == []
+    assert stale_hellos({4: {"agent_5/y": "ee"}}, {"agent_5/y": None}) == []  # no GID known
