@@ -698,10 +698,17 @@ class SupervisorNode(Node):
 
         progress, last_progress, next_progress = 0, None, start
         reader_since = {}  # process -> when our w writer first matched its reader
+        held = False  # the start held for a stale hello (stale_hellos), said once
         while not (all(self.ready) and all(heard(h) for h in range(len(self.groups)))
                    and not stale_hellos(self.heard_gids, self.writers)):
             self._check_notes(0)
             now = time.monotonic()
+            if not held and all(self.ready) and stale_hellos(self.heard_gids, self.writers):
+                held = True  # said once: the start waits for those readers' new "ready"
+                print(f"supervisor_node: start held: "
+                      f"{stale_hellos(self.heard_gids, self.writers)[:4]} (agent, input) "
+                      f"counted the hello of a writer that has since been replaced (a rejoin)",
+                      file=sys.stderr, flush=True)
             if now - start > self.startup_timeout:
                 self._startup_failure(f"after {self.startup_timeout:g} s", heard)
             if now >= next_progress:  # a start-up that stopped moving fails now, not at the end
