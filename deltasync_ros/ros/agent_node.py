@@ -312,7 +312,8 @@ def _flatten(tree: dict, prefix: str = "") -> dict:
 class _Input:
     """One input subscription: its expected next step and the samples waiting for their step."""
 
-    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "hello_gid", "gid",
+    __slots__ = ("listeners", "label", "wire", "expected", "queue", "hello", "hello_gid",
+                 "hello_gids", "gid",
                  "early", "intruders", "stamps", "sub")
 
     def __init__(self, listeners, label: str, wire: JointStateWire):
@@ -321,6 +322,7 @@ class _Input:
         self.queue = deque()
         self.hello = False
         self.hello_gid = None  # the writer (GID) whose hello we heard, before the start
+        self.hello_gids = set()  # every writer whose hello we heard (a foreign one's too)
         # the legitimate writer's GID, from "start" (ANY_WRITER: not known, not filtered);
         # None before the start: step samples wait in ``early`` until it is known
         self.gid = None
@@ -659,6 +661,8 @@ class AgentHost:
         if entry.gid is None:
             if self._is_hello(entry, buf):
                 entry.hello, entry.hello_gid = True, gid
+                if gid is not None:
+                    entry.hello_gids.add(gid)
             else:
                 entry.early.append((buf, gid))
             return False
@@ -788,11 +792,11 @@ class AgentHost:
         return any(fault[0] == kind for fault in self.faults.values())
 
     def _heard_gids(self) -> dict:
-        """Topic -> hex GID of the writer whose hello each input from another process heard,
-        in "ready": the supervisor holds the start while one is not the producing process's
-        current writer (a peer's rejoin that this process has not seen yet)."""
-        return {entry.label: entry.hello_gid.hex() for entry in self.inputs.values()
-                if entry.hello and entry.hello_gid is not None}
+        """Topic -> hex GIDs of the writers whose hellos each input from another process has
+        heard, in "ready": the supervisor holds the start while the producing process's current
+        writer is not among them (a peer's rejoin that this process has not seen yet)."""
+        return {entry.label: sorted(gid.hex() for gid in entry.hello_gids)
+                for entry in self.inputs.values() if entry.hello and entry.hello_gids}
 
     def _drop_stale_hellos(self) -> None:
         """Before the start: forget the hello of a peer's writer that has left our graph (the
@@ -808,6 +812,7 @@ class AgentHost:
                 continue
             if entry.hello_gid not in known:
                 entry.hello, entry.hello_gid = False, None
+                entry.hello_gids &= known
                 print(f"agent_node: agents {self._id_text()}: the writer whose hello we heard "
                       f"on {entry.label} has left (a new participant?): waiting for a hello "
                       f"from its new one", file=sys.stderr, flush=True)

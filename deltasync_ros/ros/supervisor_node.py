@@ -434,7 +434,9 @@ class SupervisorNode(Node):
             if isinstance(data.get("startup"), dict):
                 self.startups[agents[0]] = data["startup"]
             if isinstance(data.get("heard"), dict):
-                self.heard_gids[agents[0]] = {str(t): str(g) for t, g in data["heard"].items()}
+                self.heard_gids[agents[0]] = {str(t): [str(g) for g in gids]
+                                              for t, gids in data["heard"].items()
+                                              if isinstance(gids, list)}
             writers = data.get("writers")
             if isinstance(writers, dict):
                 writers = {str(t): str(g) for t, g in writers.items()}
@@ -989,13 +991,14 @@ class SupervisorNode(Node):
 
 
 def stale_hellos(heard: dict, writers: dict) -> list:
-    """(agent, topic) of every hello an agent process counted in its "ready" ({first agent:
-    {topic: GID}}) from a writer that is not the topic's current one (``writers``, from the
+    """(agent, topic) of every input whose "ready" ({first agent: {topic: [GIDs whose hellos
+    it heard]}}) lacks the hello of the topic's current writer (``writers``, from the
     producers' latest "ready"): the producer rejoined and this reader may not be matched to its
-    new writer, so a start now could lose its step 0; the start waits."""
-    return [(first, topic) for first, gids in sorted(heard.items())
-            for topic, gid in sorted(gids.items())
-            if topic in writers and writers[topic] and gid != writers[topic]]
+    new writer, so a start now could lose its step 0; the start waits. (A foreign writer's
+    hello among them is harmless.)"""
+    return [(first, topic) for first, by_topic in sorted(heard.items())
+            for topic, gids in sorted(by_topic.items())
+            if topic in writers and writers[topic] and writers[topic] not in gids]
 
 
 def silent_hosts(host_agents: dict, groups: list, heard_at: list, tel_expected: list,

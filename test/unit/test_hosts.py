@@ -273,17 +273,17 @@ def test_a_preloaded_design_is_used_only_while_its_file_is_unchanged(paper, tmp_
 
 
 def test_the_start_waits_while_a_ready_counted_a_replaced_writers_hello():
-    """A "ready" names the writer GID of every hello it counted; while one is not the
-    producer's current writer (its latest "ready": it rejoined), the start is held."""
+    """A "ready" names the writer GIDs of the hellos it counted; while the producer's current
+    writer (its latest "ready": it rejoined) is not among them, the start is held."""
     from deltasync_ros.ros.supervisor_node import stale_hellos
 
     writers = {"agent_1/y": "aa01", "agent_2/y": "bb02", "host_1to2/telemetry": "cc"}
-    heard = {2: {"agent_1/y": "aa01"}, 3: {"agent_1/y": "aa01", "agent_2/y": "bb02"}}
-    assert stale_hellos(heard, writers) == []
+    heard = {2: {"agent_1/y": ["aa01"]}, 3: {"agent_1/y": ["aa01", "ff"], "agent_2/y": ["bb02"]}}
+    assert stale_hellos(heard, writers) == []  # a foreign writer's hello (ff) is harmless
     writers["agent_1/y"] = "aa09"  # agent 1 rejoined: a new participant, a new writer
     assert stale_hellos(heard, writers) == [(2, "agent_1/y"), (3, "agent_1/y")]
-    heard[2]["agent_1/y"] = "aa09"  # agent 2's process heard the new one's hello
+    heard[2]["agent_1/y"] = ["aa01", "aa09"]  # agent 2's process heard the new one's hello
     assert stale_hellos(heard, writers) == [(3, "agent_1/y")]
     del heard[3]  # agent 3's process withdrew its ready ("waiting")
     assert stale_hellos(heard, writers) == []
-    assert stale_hellos({4: {"agent_5/y": "ee"}}, {"agent_5/y": None}) == []  # no GID known
+    assert stale_hellos({4: {"agent_5/y": ["ee"]}}, {"agent_5/y": None}) == []  # no GID known
