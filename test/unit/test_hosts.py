@@ -287,3 +287,69 @@ def test_the_start_waits_while_a_ready_counted_a_replaced_writers_hello():
     del heard[3]  # agent 3's process withdrew its ready ("waiting")
     assert stale_hellos(heard, writers) == []
     assert stale_hellos({4: {"agent_5/y": ["ee"]}}, {"agent_5/y": None}) == []  # no GID known
+
+
+def test_an_agent_carries_out_a_resent_rejoin_order_once_per_participant():
+    """Across hosts the supervisor sends its cumulative rejoin order again every round: the
+    participant it names rejoins once per (participant, order); after the rejoin (a new
+    prefix) the orders naming the old one do not apply; any control sample is control heard."""
+    import json
+    from types import SimpleNamespace
+
+    from deltasync_ros.ros.agent_node import AgentHost, _Rejoin
+
+    agent = SimpleNamespace(started=False, ids=[7], participant="aa", rejoin_orders=set(),
+                            control_hello=False)
+
+    def control(**data):
+        try:
+            AgentHost._on_control(agent, SimpleNamespace(data=json.dumps(data)))
+        except _Rejoin:
+            return True
+        return False
+
+    assert not control(kind="rejoin", participants=["bb"], order=1)
+    assert agent.control_hello  # the latched order may be the first control sample we get
+    assert control(kind="rejoin", participants=["bb", "aa"], order=2)
+    assert not control(kind="rejoin", participants=["bb", "aa"], order=2)  # the same sample
+    agent.participant = "cc"  # rejoined: a new participant
+    assert not control(kind="rejoin", participants=["aa"], order=3)
+    assert control(kind="rejoin", participants=["cc"], order=4)
+    assert control(kind="rejoin", agents=[7], order=1)  # one host: by agents
+    assert not control(kind="rejoin", agents=[7], order=1)
+
+
+def test_a_done_or_busy_agent_process_says_alive_after_a_second_without_a_word():
+    """After the start (across hosts) a process that has sent nothing for ALIVE_EVERY_S says
+    "alive" with its step and whether it is done; one that spoke recently says nothing."""
+    import threading
+    import time
+    from types import SimpleNamespace
+
+    from deltasync_ros.ros import agent_node
+    from deltasync_ros.ros.agent_node import AgentHost
+
+    said = []
+    agent = SimpleNamespace(k=12, done=True, said_at=time.monotonic() + 3600)  # spoke "now"
+
+    def status(kind, **fields):
+        said.append((time.monotonic(), kind, fields))
+        agent.said_at = time.monotonic()
+
+    agent._status = status
+    stop = threading.Event()
+    thread = threading.Thread(target=AgentHost._alive_loop, args=(agent, stop))
+    thread.start()
+    try:
+        time.sleep(agent_node.ALIVE_EVERY_S)
+        assert said == []  # it spoke less than ALIVE_EVERY_S ago
+        agent.said_at = time.monotonic() - agent_node.ALIVE_EVERY_S  # silent since
+        deadline = time.monotonic() + 30
+        while len(said) < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        stop.set()
+        thread.join()
+    assert [(kind, fields) for _, kind, fields in said[:2]] == [
+        ("alive", {"k": 12, "done": True})] * 2
+    assert said[1][0] - said[0][0] >= agent_node.ALIVE_EVERY_S  # not more than once a second
