@@ -101,13 +101,14 @@ def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_thre
     writer's side lost us) rejoins after REJOIN_SILENT_S, one with no writer after
     REJOIN_UNSEEN_S, the supervisor's inputs (w, control) after REJOIN_SUPERVISOR_S, and one
     that has discovered nothing of the supervisor while it has some of its peers after
-    REJOIN_DEAF_S; the clock restarts when the state changes, and after REJOIN_MAX rejoins the
+    REJOIN_DEAF_S (those two across hosts; on one host REJOIN_SUPERVISOR_ONE_HOST_S and no
+    deaf rule); the clock restarts when the state changes, and after REJOIN_MAX rejoins the
     process waits (the supervisor's stall rule)."""
     from types import SimpleNamespace
 
     from deltasync_ros.ros import agent_node as A
 
-    host = SimpleNamespace(rejoins=0, new_node=object(),
+    host = SimpleNamespace(rejoins=0, new_node=object(), host_agents=[3],  # across hosts
                            w_input=SimpleNamespace(label="agent_3/w"),
                            node=SimpleNamespace(get_namespace=lambda: "/deltasync/t"),
                            telemetry_pub=SimpleNamespace(
@@ -164,6 +165,17 @@ def test_a_start_up_stuck_in_discovery_rejoins_after_its_bounds_and_at_most_thre
     # the clock restarts when something of the supervisor was seen in between
     assert deaf_run([(peer, quiet, 0.0), (peer, heard, 5.0), (peer, quiet, 6.0),
                      (peer, quiet, deaf + 0.5)]) is None
+    # one host (the supervisor's endpoints per process): its inputs' bound is the long one,
+    # and there is no deaf rule
+    host.host_agents = []
+    one = A.REJOIN_SUPERVISOR_ONE_HOST_S
+    assert one > sup
+    for label in ("agent_3/w", "control"):
+        assert run(label, [(1, 0.0), (1, sup + 0.5), (1, one - 0.5), (1, one + 0.5)]) \
+            == one + 0.5
+    assert deaf_run([(peer, quiet, 0.0), (peer, quiet, deaf + 0.5)]) is None
+    assert run("agent_1/y", [(1, 0.0), (1, silent - 0.5), (1, silent + 0.5)]) == silent + 0.5
+    host.host_agents = [3]
     host.rejoins = A.REJOIN_MAX  # spent: no more rejoins
     assert run("agent_1/y", [(1, 0.0), (1, 1e6)]) is None
     assert deaf_run([(peer, quiet, 0.0), (peer, quiet, 1e6)]) is None
