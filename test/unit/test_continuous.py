@@ -458,19 +458,24 @@ SAWTOOTH = "config/paper/noncollab_vicsek_n25_sawtooth.yaml"
 SAWTOOTHS = [SAWTOOTH, "config/paper/collab_vicsek_n25_sawtooth.yaml"]
 
 
-def _recorded_integrators(monkeypatch):
-    """The _Integrator instances the runs after this call build, in order."""
+def _recorded(monkeypatch, name: str) -> list:
+    """The instances of ``continuous.<name>`` the runs after this call build, in order."""
     from deltasync_ros.run import continuous
 
     made = []
 
-    class Recorded(continuous._Integrator):
+    class Recorded(getattr(continuous, name)):
         def __init__(self, *args, **kwargs):
             super().__init__(*args, **kwargs)
             made.append(self)
 
-    monkeypatch.setattr(continuous, "_Integrator", Recorded)
+    monkeypatch.setattr(continuous, name, Recorded)
     return made
+
+
+def _recorded_integrators(monkeypatch):
+    """The _Integrator instances the runs after this call build, in order."""
+    return _recorded(monkeypatch, "_Integrator")
 
 
 def test_next_jump_is_the_sawtooths_first_jump_after_t():
@@ -605,16 +610,7 @@ def test_the_jump_patch_is_a_restart_up_to_rounding(monkeypatch, path, method):
 def test_a_split_run_leaves_w_as_defined(monkeypatch):
     """The branch a split run holds w on between two jumps ends with the run: afterwards the
     field's w is the sawtooth as defined again (i t - round(i t)) at every t."""
-    from deltasync_ros.run import continuous
-
-    fields = []
-
-    class Recorded(continuous.NetworkField):
-        def __init__(self, *args, **kwargs):
-            super().__init__(*args, **kwargs)
-            fields.append(self)
-
-    monkeypatch.setattr(continuous, "NetworkField", Recorded)
+    fields = _recorded(monkeypatch, "NetworkField")
     scenario, design = load_and_design(SAWTOOTH, "test")
     result = run_continuous(scenario, design, t_final=0.05, keep_trajectory=False)
     assert result.summary["jumps_split"] > 0
