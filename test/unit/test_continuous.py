@@ -63,18 +63,25 @@ def test_the_field_with_its_own_modes_is_the_kernels_field(path):
     assert not np.array_equal(field.rates(0.3, Z, flipped), expected)
 
 
-def test_the_fused_noncollaborative_field_is_the_kernels_up_to_rounding():
-    """blas=True builds the noncollaborative network field as a dozen whole-network products:
-    the same rates and switching values as the kernel's field, to rounding, for any modes."""
-    scenario, design = load_and_design(NONCOLLAB, "test")
+def _exact_and_fused(path, seed: int, near: int):
+    """A random state of the scenario (the first ``near`` agents near agreement, ρ_i > 0) and
+    its network field built both ways: the kernel's and the fused one (blas=True)."""
+    scenario, design = load_and_design(path, "test")
     run = RunSetup.build(scenario, design, 1.0)
-    rng = np.random.default_rng(4)
+    rng = np.random.default_rng(seed)
     Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
-    Z[:, :3] *= 1e-3
+    Z[:, :near] *= 1e-3
     Z[run.kernel.rho_row] = 5 * np.abs(Z[run.kernel.rho_row])
     exact = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape)
     fused = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape, blas=True)
     assert fused.fused is not None
+    return run, Z, exact, fused
+
+
+def test_the_fused_noncollaborative_field_is_the_kernels_up_to_rounding():
+    """blas=True builds the noncollaborative network field as a dozen whole-network products:
+    the same rates and switching values as the kernel's field, to rounding, for any modes."""
+    _, Z, exact, fused = _exact_and_fused(NONCOLLAB, seed=4, near=3)
     modes = exact.natural_modes(Z)
     assert np.array_equal(fused.natural_modes(Z)["rho"], modes["rho"])
     assert 0 < modes["rho"].sum() < Z.shape[1]
@@ -110,16 +117,8 @@ def test_the_fused_collaborative_field_is_the_kernels_up_to_rounding(path):
     intervals, alpha_i in two disjoint ranges (the table grows inside the K evaluation), again
     with alpha_i back in the first range, and twice with the same alpha_i (K kept between
     calls while no alpha_i moves). On the paper's N = 5 and on the precompensated example."""
-    scenario, design = load_and_design(path, "test")
-    run = RunSetup.build(scenario, design, 1.0)
+    run, Z, exact, fused = _exact_and_fused(path, seed=5, near=2)
     layout, N = run.kernel.layout, run.state0.Z.shape[1]
-    rng = np.random.default_rng(5)
-    Z = run.state0.Z + 0.5 * rng.standard_normal(run.state0.Z.shape)
-    Z[:, :2] *= 1e-3
-    Z[run.kernel.rho_row] = 5 * np.abs(Z[run.kernel.rho_row])
-    exact = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape)
-    fused = NetworkField(run.kernel, run.wiring, run.disturbance, Z.shape, blas=True)
-    assert fused.fused is not None
     alpha0 = run.kernel.design.alpha0
     cases = ([0.0] + [alpha0] * (N - 1),  # the table's one node: no interval yet
              [0.0, 0.9, 1.0, 1.25, 1.6], [0.0, 0.91, 1.1, 1.25, 1.7],
