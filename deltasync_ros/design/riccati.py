@@ -15,6 +15,11 @@ from deltasync_ros.linalg import batch_matmul
 
 NEWTON_RTOL = 1e-13
 NEWTON_MAX_ITER = 50
+# Below this relative change Newton-Kleinman is in its quadratic phase: the next change would be
+# of the order of its square, so a change that does not decrease any more is roundoff (the
+# floor of the Lyapunov solves, about cond(L_F) * machine eps, which on ill-conditioned agents
+# lies above NEWTON_RTOL) and the iteration stops there (``PAlphaSolver.refine``).
+NEWTON_STAGNATION = 1e-8
 
 
 def care(A: np.ndarray, B: np.ndarray, Qw: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
@@ -116,15 +121,24 @@ class PAlphaSolver:
         gain = batch_matmul(self.BBt, P)  # B B^T P
         return _lyapunov_batch(self.A_eps[None] - a3 * gain, -batch_matmul(P, gain))
 
-    def refine(self, alpha: np.ndarray, P_start: np.ndarray) -> np.ndarray:
+    def refine(self, alpha: np.ndarray, P_start: np.ndarray, stats: bool = False):
         """Newton-Kleinman for a batch: alpha shape (k,), P_start shape (k, n, n).
 
-        Each agent's iterates depend only on its own alpha and P_start, so a batch of one gives
-        the same bits as the same agent inside a batch of many.
+        An agent stops when its relative change max|P_k+1 - P_k| / max|P_k+1| is at most
+        NEWTON_RTOL, or when the change has stopped decreasing after falling below
+        NEWTON_STAGNATION: quadratic convergence would have squared it, so what is left is the
+        roundoff floor of the Lyapunov solves (about cond(L_F) u, L_F(X) = F^T X + X F), which
+        exceeds NEWTON_RTOL on ill-conditioned agents; more iterations only wander on the
+        floor. Each agent's iterates depend only on its own alpha and P_start, so a batch of
+        one gives the same bits as the same agent inside a batch of many. ``stats=True`` also
+        returns each agent's number of Lyapunov solves and its last relative change, shapes
+        (k,): at a stop on the floor that change is the size of P_alpha's roundoff.
         """
         alpha = np.asarray(alpha, float)
         P = np.array(P_start, float)
         active = np.ones(alpha.shape[0], dtype=bool)
+        last = np.full(alpha.shape[0], np.inf)  # each agent's previous relative change
+        count = np.zeros(alpha.shape[0], dtype=int)
         a3 = alpha[:, None, None]
         for _ in range(NEWTON_MAX_ITER):
             idx = np.flatnonzero(active)
@@ -139,10 +153,14 @@ class PAlphaSolver:
             change = np.max(np.abs(Pn - Pk), axis=(1, 2))
             scale = np.max(np.abs(Pn), axis=(1, 2))
             P[idx] = Pn
-            done = ~(change > NEWTON_RTOL * scale)
+            count[idx] += 1
+            relative = change / scale
+            floor = (last[idx] <= NEWTON_STAGNATION) & (relative >= last[idx])
+            last[idx] = relative
+            done = ~(change > NEWTON_RTOL * scale) | floor
             bad = ~np.isfinite(scale)
             if np.any(bad):
                 for b in idx[bad]:
                     P[b] = self.cold(float(alpha[b]))
             active[idx[done | bad]] = False
-        return P
+        return (P, count, last) if stats else P

@@ -27,6 +27,9 @@ from deltasync_ros.run.lockstep import RunResult, RunSetup, Trajectory
 RTOL, ATOL = 1e-10, 1e-12
 METHODS = ("auto", "DOP853", "RK45", "Radau")
 TABLE_RTOL = 1e-10  # PAlphaTable: Hermite interpolant vs exact P_alpha at interval midpoints
+# PAlphaTable: where the exact P_alpha is only known to a roundoff r > TABLE_RTOL (Newton-Kleinman
+# stopped on its floor), the midpoint test accepts TABLE_FLOOR * r instead: it cannot resolve less
+TABLE_FLOOR = 10.0
 STIFF_CHECK_EVERY = 200  # DOP853 steps between two spectral-radius estimates (method auto)
 STABILITY = {"DOP853": 6.0, "RK45": 3.3}  # stability intervals on the negative real axis
 SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 steps ended in a switch
@@ -59,23 +62,25 @@ class PAlphaTable:
     def __init__(self, solver, alpha0: float, rtol: float = TABLE_RTOL, step: float = 0.02):
         self.solver, self.rtol, self.step = solver, rtol, step
         u0 = math.log(alpha0 if alpha0 > 0 else 1.0)
-        P, D = self._exact(u0)
+        P, D, _ = self._exact(u0)
         self.u = np.array([u0])
         self.P = P[None]
         self.D = D[None]
         self.exact_solves = 1
 
     def _exact(self, u: float, below=None):
-        """P_alpha and dP/du at u: Newton-Kleinman from the P_alpha' of a node below (alpha' <=
-        alpha, so stabilizing, as in the kernel), else scipy's CARE."""
+        """P_alpha, dP/du and P_alpha's relative roundoff at u: Newton-Kleinman from the
+        P_alpha' of a node below (alpha' <= alpha, so stabilizing, as in the kernel), its last
+        relative change as the roundoff, else scipy's CARE (roundoff 0: not estimated)."""
         alpha = math.exp(u)
         if below is None:
-            P = self.solver.cold(alpha)
+            P, noise = self.solver.cold(alpha), 0.0
         else:
-            P = self.solver.refine(np.array([alpha]), below[None])[0]
+            P, _, change = self.solver.refine(np.array([alpha]), below[None], stats=True)
+            P, noise = P[0], float(change[0])
         F = self.solver.A_eps - alpha * self.solver.BBt @ P
         X = sla.solve_continuous_lyapunov(F.T, P @ self.solver.BBt @ P)
-        return P, alpha * 0.5 * (X + X.T)
+        return P, alpha * 0.5 * (X + X.T), noise
 
     @staticmethod
     def _hermite(s, width, P0, D0, P1, D1):
@@ -87,10 +92,11 @@ class PAlphaTable:
     def _interval(self, ua: float, Pa, Da, ub: float, Pb, Db, depth: int = 0) -> list:
         """Nodes strictly after ua up to ub, splitting [ua, ub] until the midpoint is exact."""
         um = 0.5 * (ua + ub)
-        Pm, Dm = self._exact(um, Pa)
+        Pm, Dm, noise = self._exact(um, Pa)
         self.exact_solves += 1
         guess = self._hermite(0.5, ub - ua, Pa, Da, Pb, Db)
-        if np.max(np.abs(guess - Pm)) <= self.rtol * np.max(np.abs(Pm)) or depth > 30:
+        rtol = max(self.rtol, TABLE_FLOOR * noise)
+        if np.max(np.abs(guess - Pm)) <= rtol * np.max(np.abs(Pm)) or depth > 30:
             return [(ub, Pb, Db)]
         return (self._interval(ua, Pa, Da, um, Pm, Dm, depth + 1)
                 + self._interval(um, Pm, Dm, ub, Pb, Db, depth + 1))
@@ -99,7 +105,7 @@ class PAlphaTable:
         u, P, D = list(self.u), list(self.P), list(self.D)
         while u[-1] < hi:
             ub = u[-1] + self.step
-            Pb, Db = self._exact(ub, P[-1])
+            Pb, Db, _ = self._exact(ub, P[-1])
             self.exact_solves += 1
             for node in self._interval(u[-1], P[-1], D[-1], ub, Pb, Db):
                 u.append(node[0])
@@ -107,7 +113,7 @@ class PAlphaTable:
                 D.append(node[2])
         while u[0] > lo:
             ua = u[0] - self.step
-            Pa, Da = self._exact(ua)
+            Pa, Da, _ = self._exact(ua)
             self.exact_solves += 1
             nodes = [(ua, Pa, Da)] + self._interval(ua, Pa, Da, u[0], P[0], D[0])[:-1]
             u[:0] = [n[0] for n in nodes]

@@ -30,7 +30,7 @@ from deltasync_ros.design.collaborative import (
     smallest_eta,
     synthesize_collaborative,
 )
-from deltasync_ros.design.riccati import PAlphaSolver
+from deltasync_ros.design.riccati import NEWTON_RTOL, PAlphaSolver
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import AgentModel, analyze, system_structure
 from deltasync_ros.scenario import load_scenario
@@ -263,6 +263,52 @@ def test_p_alpha_refinement_of_an_augmented_agent_is_exact_and_batch_independent
     assert np.array_equal(batch, single)
     for a, P in zip(alphas, batch, strict=True):
         assert np.max(np.abs(P - solver.cold(a))) < 1e-9 * np.max(np.abs(P))
+
+
+def _ill_conditioned_refinement():
+    """Bank agent 33 without the precompensator: its P_alpha(20) has cond 1.8e6 and the
+    Lyapunov solves of Newton-Kleinman a roundoff floor of 1e-11 to 1e-10 in relative change,
+    above NEWTON_RTOL (before the floor stop the refinement ran all NEWTON_MAX_ITER solves)."""
+    design = synthesize_collaborative(nonuniform_rank_system(33), d=1.0, alpha0=20.0,
+                                      precompensator="none")
+    return design, design.p_alpha_solver()
+
+
+def test_newton_kleinman_stops_on_its_roundoff_floor():
+    design, solver = _ill_conditioned_refinement()
+    A_eps, BBt, CtC = solver.A_eps, solver.BBt, solver.CtC
+    P0 = solver.cold(20.0)
+    alphas = 20.0 * np.exp(np.array([0.001, 0.01, 0.02, 0.1]))  # the table's step is 0.02 in u
+    P, count, change = solver.refine(alphas, np.repeat(P0[None], alphas.size, axis=0),
+                                     stats=True)
+    assert np.all(count <= 12), count  # quadratic convergence, then one step on the floor
+    assert np.any(change > NEWTON_RTOL)  # the tolerance alone was never met here
+    for a, Pa in zip(alphas, P, strict=True):
+        residual = A_eps.T @ Pa + Pa @ A_eps - a * Pa @ BBt @ Pa + CtC
+        scale = np.max(np.abs(Pa))
+        assert np.max(np.abs(residual)) < 1e-9 * scale  # (are) at its roundoff
+        assert np.max(np.abs(Pa - solver.cold(a))) < 1e-8 * scale  # scipy's CARE agrees
+    # a well-conditioned agent still stops on the tolerance, with the same iterates as before
+    design6 = synthesize_collaborative(nonuniform_rank_system(6), d=1.0, alpha0=20.0,
+                                       precompensator="none")
+    solver6 = design6.p_alpha_solver()
+    P6, count6, change6 = solver6.refine(alphas, np.repeat(solver6.cold(20.0)[None],
+                                                           alphas.size, axis=0), stats=True)
+    assert np.all(change6 <= NEWTON_RTOL) and np.all(count6 <= 6)
+
+
+def test_p_alpha_table_of_an_ill_conditioned_agent_resolves_only_its_roundoff():
+    # the continuous engine's table: its midpoint test at TABLE_RTOL = 1e-10 chased the
+    # roundoff of the exact solves (745 nodes on [20, 23] instead of 8, ~4 s of CPU)
+    from deltasync_ros.run.continuous import PAlphaTable
+
+    design, solver = _ill_conditioned_refinement()
+    table = PAlphaTable(solver, 20.0)
+    table(np.array([23.0]))
+    assert table.u.size <= 16, table.u.size
+    for a in (20.3, 21.7, 22.95):
+        exact = solver.cold(a)
+        assert np.max(np.abs(table(np.array([a]))[0] - exact)) < 1e-8 * np.max(np.abs(exact))
 
 
 def _dc_gain(design, alpha=20.0):
