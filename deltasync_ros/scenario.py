@@ -221,7 +221,7 @@ class ProtocolSpec:
     S: np.ndarray | None = None
     T: np.ndarray | None = None
     H1: np.ndarray | None = None
-    eta: float | None = None
+    eta: float | str | None = None  # a number, "loop" (collaborative.loop_eta) or the default
     epsilon: float | None = None
     Q: np.ndarray | None = None
     precompensator: Any = "auto"  # "auto", "none" or (A_p, B_p, C_p), collaborative only
@@ -371,16 +371,31 @@ def _parse_protocol(section: Any, model) -> ProtocolSpec:
             H1 = matrix(section["H1"], "protocol.H1", (n - m, p - m))
         return ProtocolSpec(kind, d, delta, rho0=rho0, S=S, T=T, H1=H1)
     alpha0 = _number(section.get("alpha0", 1.0), "protocol.alpha0", nonnegative=True)
-    eta = _number(section["eta"], "protocol.eta", positive=True) if "eta" in section else None
+    eta = _parse_eta(section["eta"]) if "eta" in section else None
     epsilon = None
     if "epsilon" in section:
         epsilon = _number(section["epsilon"], "protocol.epsilon", positive=True)
     Q = matrix(section["Q"], "protocol.Q", (n, n)) if "Q" in section else None
     if Q is not None and eta is None:
         raise ScenarioError("protocol.Q: an override of Q needs protocol.eta, the eta it is for")
+    if Q is not None and isinstance(eta, str):
+        raise ScenarioError(f"protocol.Q: an override of Q needs a numeric protocol.eta, the eta "
+                            f"it is for, found {eta}")
     precompensator = _parse_precompensator(section.get("precompensator", "auto"), m)
     return ProtocolSpec(kind, d, delta, rho0=rho0, alpha0=alpha0, eta=eta, epsilon=epsilon, Q=Q,
                         precompensator=precompensator)
+
+
+ETA_RULES = ("loop",)  # protocol.eta given by name: collaborative.loop_eta
+
+
+def _parse_eta(value: Any):
+    """protocol.eta: a number > 0, or ``loop`` (eta chosen by collaborative.loop_eta)."""
+    if isinstance(value, str):
+        if value not in ETA_RULES:
+            raise _fail("protocol.eta", f"a number > 0 or {' or '.join(ETA_RULES)}", value)
+        return value
+    return _number(value, "protocol.eta", positive=True)
 
 
 PRECOMPENSATOR_KEYS = ("A_p", "B_p", "C_p")

@@ -159,6 +159,14 @@ def run(args) -> int:
     else:
         lines.append(_matrix_text("Q", data["Q"]))
         lines.append(f"  eta = {design.eta:g} (Q: {design.Q_source}), eps = {design.epsilon:g}")
+        if design.eta_loop is not None:
+            choice = design.eta_loop
+            lines.append(
+                f"  eta: loop (loop_eta): the (are) loop at alpha0 has speed "
+                f"{choice.loop_speed:.4g}, target {choice.target:.4g}, limited by "
+                f"{choice.limited_by}; Q's eigenvalues in [{choice.q_range[0]:.3g}, "
+                f"{choice.q_range[1]:.3g}]"
+            )
         lines.append(_matrix_text("Q C^T", data["QCt"]))
         lines.append(
             f"  (are0) largest residual entry = {design.are0_residual:.3g}, "

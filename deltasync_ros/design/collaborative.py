@@ -71,6 +71,10 @@ class CollaborativeDesign:
     warnings: tuple = field(default=())
     Q_source: str = "are0"
     delta_requested: float | None = None
+    # how eta was chosen: "margin" (smallest_eta + ETA_MARGIN), "given" or "loop" (loop_eta,
+    # whose outcome is then eta_loop)
+    eta_rule: str = "margin"
+    eta_loop: LoopEta | None = None
 
     kind = "collaborative"
 
@@ -114,6 +118,12 @@ class CollaborativeDesign:
         }
         if self.delta_requested is not None:
             out["delta_requested"] = self.delta_requested
+        if self.eta_loop is not None:  # only then: bags of the other designs keep their bytes
+            out["eta_rule"] = self.eta_rule
+            out["eta_loop"] = {"target": self.eta_loop.target,
+                               "loop_speed": self.eta_loop.loop_speed,
+                               "limited_by": self.eta_loop.limited_by,
+                               "q_range": list(self.eta_loop.q_range)}
         return out
 
 
@@ -365,8 +375,10 @@ def synthesize_collaborative(
     d, delta : float
         Exactly one; (dchoice2) 0 < 4 d < delta^2, and delta = 2 sqrt(d) is reported. Given
         delta, d = (0.9 delta / 2)^2.
-    eta : float, optional
+    eta : float or "loop", optional
         eta of (are0). Default: smallest_eta(A) + 1, the rule documented in ``smallest_eta``.
+        ``"loop"``: chosen by :func:`loop_eta` for the agent as designed (augmented when it
+        has a precompensator), at this design's eps and alpha0.
     epsilon : float, optional
         eps of (are), validated; default from ``choose_epsilon``.
     Q : ndarray, optional
@@ -424,7 +436,20 @@ def synthesize_collaborative(
             )
         model = precomp.augment(plant, pre.A_p, pre.B_p, pre.C_p)
     A, C = model.A, model.C
+    zeros = list(report.invariant_zeros if pre is None else pre.zeros_after)
+    if epsilon is None:
+        epsilon = choose_epsilon(model, zeros)
+    else:
+        _validate_epsilon(model, float(epsilon))
     source = "are0"
+    eta_rule, eta_loop = ("margin" if eta is None else "given"), None
+    if isinstance(eta, str):
+        if eta != "loop":
+            raise DesignError(f"protocol.eta: expected a number > 0 or loop, found {eta!r}")
+        if Q is not None:
+            raise DesignError("protocol.Q: an override of Q needs a numeric protocol.eta")
+        eta_rule, eta_loop = "loop", loop_eta(A, model.B, C, float(epsilon), float(alpha0))
+        eta = eta_loop.eta
     if Q is None:
         if eta is None:
             eta = smallest_eta(A) + ETA_MARGIN
@@ -469,11 +494,6 @@ def synthesize_collaborative(
             source = "override (solves are0)"
     res = are0_residual(A, C, Q, eta)
     res_max_eig = float(np.linalg.eigvalsh(0.5 * (res + res.T))[-1])
-    zeros = list(report.invariant_zeros if pre is None else pre.zeros_after)
-    if epsilon is None:
-        epsilon = choose_epsilon(model, zeros)
-    else:
-        _validate_epsilon(model, float(epsilon))
     if alpha0 == 0 and max_real_eig(A + epsilon * np.eye(model.n)) >= 0:
         raise DesignError(
             "protocol.alpha0: alpha0 = 0 needs A + eps I Hurwitz (P_0 of (are) is then a Lyapunov "
@@ -505,6 +525,8 @@ def synthesize_collaborative(
         warnings=tuple(warnings),
         Q_source=source,
         delta_requested=delta_requested,
+        eta_rule=eta_rule,
+        eta_loop=eta_loop,
     )
     if alpha0 > 0:  # the first P_alpha must exist: (A + eps I, sqrt(alpha) B) stabilizable
         solver = design.p_alpha_solver()

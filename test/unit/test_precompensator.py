@@ -33,7 +33,7 @@ from deltasync_ros.design.collaborative import (
 from deltasync_ros.design.riccati import NEWTON_RTOL, PAlphaSolver
 from deltasync_ros.errors import AssumptionError, DesignError
 from deltasync_ros.model import AgentModel, analyze, system_structure
-from deltasync_ros.scenario import load_scenario
+from deltasync_ros.scenario import ScenarioError, load_scenario, parse_scenario
 
 BANK_SIZE = 50
 WIDE_BANK_SIZE = 20
@@ -466,6 +466,44 @@ def test_the_loop_eta_rule(model, way, alpha0, limited_by):
     else:  # the largest eta below the target that keeps Q inside (to the bisection's 0.2 %)
         assert rule.eta < rule.target and slowest < LOOP_ETA_FACTOR * rule.loop_speed
         assert eigs_of_q(rule.eta * 1.002)[-1] > high
+
+
+def test_protocol_eta_loop_selects_the_loop_rule():
+    """protocol.eta: loop designs with collaborative.loop_eta for the agent as designed (the
+    augmented one here), at the design's eps and alpha0; the default stays the margin rule and
+    its design --json (hence its bags) has no eta_rule key; bad values are refused."""
+    import os
+
+    import yaml
+
+    path = os.path.join(os.path.dirname(__file__), "..", "..", "config", "examples",
+                        "collab_mixed_degrees_n4.yaml")
+    with open(path) as handle:
+        data = yaml.safe_load(handle)
+    default = load_scenario(path)
+    plain = synthesize(default.model, default.protocol)
+    data["protocol"]["eta"] = "loop"
+    scenario = parse_scenario(data, name="loop")
+    assert scenario.protocol.eta == "loop"
+    design = synthesize(scenario.model, scenario.protocol)
+    A, B, C = design.model.A, design.model.B, design.model.C
+    rule = loop_eta(A, B, C, design.epsilon, design.alpha0)
+    assert design.eta == rule.eta > plain.eta == smallest_eta(A) + ETA_MARGIN
+    assert design.eta_rule == "loop" and design.eta_loop == rule
+    assert design.epsilon == plain.epsilon and design.model.n == plain.model.n
+    out = design.to_json()
+    assert out["eta_rule"] == "loop" and out["eta_loop"]["limited_by"] == rule.limited_by
+    assert "eta_rule" not in plain.to_json() and plain.eta_rule == "margin"
+    for bad, message in (("fast", "protocol.eta: expected a number > 0 or loop, found"),
+                         (-1.0, "protocol.eta: expected a number > 0")):
+        data["protocol"]["eta"] = bad
+        with pytest.raises(ScenarioError, match=message):
+            parse_scenario(data, name="bad")
+    data["protocol"].update(eta="loop", Q=np.eye(4).tolist())
+    with pytest.raises(ScenarioError, match="protocol.Q: an override of Q needs a numeric"):
+        parse_scenario(data, name="bad")
+    with pytest.raises(DesignError, match="protocol.eta: expected a number > 0 or loop"):
+        synthesize_collaborative(_paper_agent(), d=1.0, eta="fast")
 
 
 def test_the_bench_prints_the_pass_count(tmp_path):
