@@ -15,11 +15,20 @@ from deltasync_ros.linalg import batch_matmul
 
 NEWTON_RTOL = 1e-13
 NEWTON_MAX_ITER = 50
-# Below this relative change Newton-Kleinman is in its quadratic phase: the next change would be
-# of the order of its square, so a change that does not decrease any more is roundoff (the
-# floor of the Lyapunov solves, about cond(L_F) * machine eps, which on ill-conditioned agents
-# lies above NEWTON_RTOL) and the iteration stops there (``PAlphaSolver.refine``).
+# Newton-Kleinman's roundoff floor (``PAlphaSolver.refine``): once an agent's relative change is
+# at most NEWTON_STAGNATION and has stopped decreasing for NEWTON_FLAT_STEPS steps in a row, each
+# step at most NEWTON_FLAT_GROWTH times the smallest change so far (flat, not a jump), the
+# iteration stops there, provided the (are) residual of the kept iterate is at most
+# NEWTON_RESIDUAL relative; otherwise that agent falls back to scipy's CARE.
 NEWTON_STAGNATION = 1e-8
+NEWTON_FLAT_STEPS = 2
+NEWTON_FLAT_GROWTH = 10.0
+NEWTON_RESIDUAL = 1e-9
+# refine's stop reasons (stats=True): on the tolerance, on the floor, NEWTON_MAX_ITER solves
+# spent (the last iterate returned as is), scipy's CARE (a non-finite iterate, or a floor stop
+# whose residual exceeded NEWTON_RESIDUAL)
+STOP_TOLERANCE, STOP_FLOOR, STOP_MAXITER, STOP_COLD = 0, 1, 2, 3
+STOP_NAMES = ("tolerance", "floor", "maxiter", "cold")
 
 
 def care(A: np.ndarray, B: np.ndarray, Qw: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
@@ -121,24 +130,50 @@ class PAlphaSolver:
         gain = batch_matmul(self.BBt, P)  # B B^T P
         return _lyapunov_batch(self.A_eps[None] - a3 * gain, -batch_matmul(P, gain))
 
+    def residual(self, alpha: np.ndarray, P: np.ndarray) -> np.ndarray:
+        """Relative (are) residual for a batch: max|A_eps^T P + P A_eps - alpha P B B^T P + C^T C|
+        / max|P| per agent, shape (k,)."""
+        a3 = np.asarray(alpha, float)[:, None, None]
+        AtP = np.swapaxes(self.A_eps, 0, 1)[None] @ P
+        R = AtP + np.swapaxes(AtP, 1, 2) - a3 * batch_matmul(P, batch_matmul(self.BBt, P))
+        R = R + self.CtC[None]
+        return np.max(np.abs(R), axis=(1, 2)) / np.max(np.abs(P), axis=(1, 2))
+
     def refine(self, alpha: np.ndarray, P_start: np.ndarray, stats: bool = False):
         """Newton-Kleinman for a batch: alpha shape (k,), P_start shape (k, n, n).
 
-        An agent stops when its relative change max|P_k+1 - P_k| / max|P_k+1| is at most
-        NEWTON_RTOL, or when the change has stopped decreasing after falling below
-        NEWTON_STAGNATION: quadratic convergence would have squared it, so what is left is the
-        roundoff floor of the Lyapunov solves (about cond(L_F) u, L_F(X) = F^T X + X F), which
-        exceeds NEWTON_RTOL on ill-conditioned agents; more iterations only wander on the
-        floor. Each agent's iterates depend only on its own alpha and P_start, so a batch of
-        one gives the same bits as the same agent inside a batch of many. ``stats=True`` also
-        returns each agent's number of Lyapunov solves and its last relative change, shapes
-        (k,): at a stop on the floor that change is the size of P_alpha's roundoff.
+        Each agent stops on the first of:
+
+        - tolerance: its relative change max|P_k+1 - P_k| / max|P_k+1| is at most NEWTON_RTOL;
+          P_k+1 is returned (the rule, and the bits, of the plain iteration);
+        - floor: the change is at most NEWTON_STAGNATION and has not decreased for
+          NEWTON_FLAT_STEPS consecutive steps, each at most NEWTON_FLAT_GROWTH times the
+          smallest change so far (a jump is not a floor: the iteration goes on). The iterate
+          with the smallest incoming change is returned, and only if its (are) residual
+          (``residual``: max-norm, relative to max|P|) is at most NEWTON_RESIDUAL; otherwise
+          the agent's P is scipy's CARE (``cold``) and its reason STOP_COLD;
+        - maxiter: NEWTON_MAX_ITER solves; the last iterate is returned as is (no residual is
+          guaranteed: a caller that needs one checks the reason);
+        - cold: a non-finite iterate, replaced by ``cold``.
+
+        Guaranteed: a tolerance stop's last change is <= NEWTON_RTOL relative; a floor stop's
+        returned P satisfies (are) to NEWTON_RESIDUAL relative (checked, not assumed); a cold
+        stop is scipy's solve. Nothing is claimed for a maxiter stop. Each agent's iterates
+        depend only on its own alpha and P_start, so a batch of one gives the same bits as the
+        same agent inside a batch of many. ``stats=True`` also returns, shapes (k,), each
+        agent's number of Lyapunov solves, the incoming relative change of the returned iterate
+        (0 for a cold stop) and its stop reason (STOP_TOLERANCE ... STOP_COLD, STOP_NAMES).
         """
         alpha = np.asarray(alpha, float)
         P = np.array(P_start, float)
-        active = np.ones(alpha.shape[0], dtype=bool)
-        last = np.full(alpha.shape[0], np.inf)  # each agent's previous relative change
-        count = np.zeros(alpha.shape[0], dtype=int)
+        k = alpha.shape[0]
+        active = np.ones(k, dtype=bool)
+        last = np.full(k, np.inf)  # each agent's previous relative change
+        best = np.full(k, np.inf)  # the smallest relative change so far, that of P_best
+        P_best = P.copy()
+        flat = np.zeros(k, dtype=int)  # consecutive flat non-decreasing steps below the floor
+        count = np.zeros(k, dtype=int)
+        reason = np.full(k, STOP_MAXITER)
         a3 = alpha[:, None, None]
         for _ in range(NEWTON_MAX_ITER):
             idx = np.flatnonzero(active)
@@ -155,12 +190,31 @@ class PAlphaSolver:
             P[idx] = Pn
             count[idx] += 1
             relative = change / scale
-            floor = (last[idx] <= NEWTON_STAGNATION) & (relative >= last[idx])
+            prev = last[idx]
+            candidate = ((prev <= NEWTON_STAGNATION) & (relative >= prev)
+                         & (relative <= NEWTON_FLAT_GROWTH * best[idx]))
+            flat[idx] = np.where(candidate, flat[idx] + 1, 0)
+            better = relative < best[idx]
+            best[idx[better]] = relative[better]
+            P_best[idx[better]] = Pn[better]
             last[idx] = relative
-            done = ~(change > NEWTON_RTOL * scale) | floor
+            tol = ~(change > NEWTON_RTOL * scale)
+            floor = ~tol & (flat[idx] >= NEWTON_FLAT_STEPS)
             bad = ~np.isfinite(scale)
+            reason[idx[tol]] = STOP_TOLERANCE
+            if np.any(floor):
+                f = idx[floor & ~bad]
+                P[f] = P_best[f]
+                last[f] = best[f]
+                reason[f] = STOP_FLOOR
+                if f.size:
+                    off = f[~(self.residual(alpha[f], P[f]) <= NEWTON_RESIDUAL)]
+                    for b in off:
+                        P[b] = self.cold(float(alpha[b]))
+                    last[off], reason[off] = 0.0, STOP_COLD
             if np.any(bad):
                 for b in idx[bad]:
                     P[b] = self.cold(float(alpha[b]))
-            active[idx[done | bad]] = False
-        return (P, count, last) if stats else P
+                last[idx[bad]], reason[idx[bad]] = 0.0, STOP_COLD
+            active[idx[tol | floor | bad]] = False
+        return (P, count, last, reason) if stats else P

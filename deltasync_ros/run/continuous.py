@@ -19,6 +19,7 @@ from scipy.integrate._ivp.radau import RadauDenseOutput
 from scipy.integrate._ivp.rk import Dop853DenseOutput, RkDenseOutput
 from scipy.optimize import brentq
 
+from deltasync_ros.design.riccati import STOP_FLOOR, STOP_MAXITER
 from deltasync_ros.errors import DivergenceError, RunInterrupted
 from deltasync_ros.kernel import AgentState, step_time, weighted_sum
 from deltasync_ros.linalg import colsum
@@ -28,8 +29,10 @@ RTOL, ATOL = 1e-10, 1e-12
 METHODS = ("auto", "DOP853", "RK45", "Radau")
 TABLE_RTOL = 1e-10  # PAlphaTable: Hermite interpolant vs exact P_alpha at interval midpoints
 # PAlphaTable: where the exact P_alpha is only known to a roundoff r > TABLE_RTOL (Newton-Kleinman
-# stopped on its floor), the midpoint test accepts TABLE_FLOOR * r instead: it cannot resolve less
+# stopped on its floor, riccati.STOP_FLOOR, residual checked), the midpoint test accepts
+# min(TABLE_FLOOR * r, TABLE_FLOOR_CAP) instead: it cannot resolve less. No other stop loosens it
 TABLE_FLOOR = 10.0
+TABLE_FLOOR_CAP = 1e-8
 STIFF_CHECK_EVERY = 200  # DOP853 steps between two spectral-radius estimates (method auto)
 STABILITY = {"DOP853": 6.0, "RK45": 3.3}  # stability intervals on the negative real axis
 SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 steps ended in a switch
@@ -70,14 +73,20 @@ class PAlphaTable:
 
     def _exact(self, u: float, below=None):
         """P_alpha, dP/du and P_alpha's relative roundoff at u: Newton-Kleinman from the
-        P_alpha' of a node below (alpha' <= alpha, so stabilizing, as in the kernel), its last
-        relative change as the roundoff, else scipy's CARE (roundoff 0: not estimated)."""
+        P_alpha' of a node below (alpha' <= alpha, so stabilizing, as in the kernel), else
+        scipy's CARE. The roundoff is the last relative change of a floor stop only; any other
+        stop gives 0, and a maxiter stop (no residual guaranteed) is replaced by scipy's CARE."""
         alpha = math.exp(u)
         if below is None:
             P, noise = self.solver.cold(alpha), 0.0
         else:
-            P, _, change = self.solver.refine(np.array([alpha]), below[None], stats=True)
-            P, noise = P[0], float(change[0])
+            P, _, change, reason = self.solver.refine(np.array([alpha]), below[None],
+                                                      stats=True)
+            P, noise = P[0], 0.0
+            if reason[0] == STOP_FLOOR:
+                noise = float(change[0])
+            elif reason[0] == STOP_MAXITER:
+                P = self.solver.cold(alpha)
         F = self.solver.A_eps - alpha * self.solver.BBt @ P
         X = sla.solve_continuous_lyapunov(F.T, P @ self.solver.BBt @ P)
         return P, alpha * 0.5 * (X + X.T), noise
@@ -95,7 +104,7 @@ class PAlphaTable:
         Pm, Dm, noise = self._exact(um, Pa)
         self.exact_solves += 1
         guess = self._hermite(0.5, ub - ua, Pa, Da, Pb, Db)
-        rtol = max(self.rtol, TABLE_FLOOR * noise)
+        rtol = max(self.rtol, min(TABLE_FLOOR * noise, TABLE_FLOOR_CAP))
         if np.max(np.abs(guess - Pm)) <= rtol * np.max(np.abs(Pm)) or depth > 30:
             return [(ub, Pb, Db)]
         return (self._interval(ua, Pa, Da, um, Pm, Dm, depth + 1)

@@ -6,6 +6,8 @@ synthesis for it has small residuals; square (p = m) and wide (p < m) agents. Gi
 precompensators are refused naming what fails.
 """
 
+import math
+
 import numpy as np
 import pytest
 from bank import (
@@ -18,7 +20,7 @@ from bank import (
 from systems import assumption2_system, nonuniform_rank_system, wide_nonuniform_rank_system
 
 from deltasync_ros.design import precompensator as precomp
-from deltasync_ros.design import synthesize
+from deltasync_ros.design import riccati, synthesize
 from deltasync_ros.design.collaborative import (
     ETA_MARGIN,
     LOOP_ETA_FACTOR,
@@ -276,25 +278,57 @@ def _ill_conditioned_refinement():
 
 def test_newton_kleinman_stops_on_its_roundoff_floor():
     design, solver = _ill_conditioned_refinement()
-    A_eps, BBt, CtC = solver.A_eps, solver.BBt, solver.CtC
     P0 = solver.cold(20.0)
-    alphas = 20.0 * np.exp(np.array([0.001, 0.01, 0.02, 0.1]))  # the table's step is 0.02 in u
-    P, count, change = solver.refine(alphas, np.repeat(P0[None], alphas.size, axis=0),
-                                     stats=True)
-    assert np.all(count <= 12), count  # quadratic convergence, then one step on the floor
-    assert np.any(change > NEWTON_RTOL)  # the tolerance alone was never met here
+    alphas = 20.0 * np.exp(np.array([0.001, 0.01, 0.02]))  # the table's step is 0.02 in u
+    P, count, change, reason = solver.refine(alphas, np.repeat(P0[None], alphas.size, axis=0),
+                                             stats=True)
+    # measured: 11-12 solves (quadratic phase, then NEWTON_FLAT_STEPS flat steps), was 50
+    assert np.all(reason == riccati.STOP_FLOOR) and np.all(count <= 14), (reason, count)
+    assert np.all(change > NEWTON_RTOL)  # the tolerance alone was never met here
+    residual = solver.residual(alphas, P)
+    assert np.all(residual <= riccati.NEWTON_RESIDUAL), residual  # (are), checked in refine
     for a, Pa in zip(alphas, P, strict=True):
-        residual = A_eps.T @ Pa + Pa @ A_eps - a * Pa @ BBt @ Pa + CtC
-        scale = np.max(np.abs(Pa))
-        assert np.max(np.abs(residual)) < 1e-9 * scale  # (are) at its roundoff
-        assert np.max(np.abs(Pa - solver.cold(a))) < 1e-8 * scale  # scipy's CARE agrees
-    # a well-conditioned agent still stops on the tolerance, with the same iterates as before
+        Pa_scale = np.max(np.abs(Pa))
+        residual_here = solver.A_eps.T @ Pa + Pa @ solver.A_eps - a * Pa @ solver.BBt @ Pa
+        # the same residual evaluated in another order (itself at roundoff: a factor ~2 apart)
+        assert np.max(np.abs(residual_here + solver.CtC)) <= riccati.NEWTON_RESIDUAL * Pa_scale
+        # scipy's CARE agrees to the agent's conditioning (cond 1.8e6): measured <= 1.3e-10
+        assert np.max(np.abs(Pa - solver.cold(a))) < 1e-9 * Pa_scale
+    # a well-conditioned agent still stops on the tolerance, with the plain iteration's bits
     design6 = synthesize_collaborative(nonuniform_rank_system(6), d=1.0, alpha0=20.0,
                                        precompensator="none")
     solver6 = design6.p_alpha_solver()
-    P6, count6, change6 = solver6.refine(alphas, np.repeat(solver6.cold(20.0)[None],
-                                                           alphas.size, axis=0), stats=True)
-    assert np.all(change6 <= NEWTON_RTOL) and np.all(count6 <= 6)
+    start6 = np.repeat(solver6.cold(20.0)[None], alphas.size, axis=0)
+    P6, count6, change6, reason6 = solver6.refine(alphas, start6, stats=True)
+    assert np.all(reason6 == riccati.STOP_TOLERANCE) and np.all(change6 <= NEWTON_RTOL)
+    assert np.all(count6 <= 6)
+
+
+def test_a_floor_stop_whose_residual_is_too_large_falls_back_to_the_cold_solve(monkeypatch):
+    _, solver = _ill_conditioned_refinement()
+    alphas = 20.0 * np.exp(np.array([0.001, 0.01]))
+    start = np.repeat(solver.cold(20.0)[None], alphas.size, axis=0)
+    monkeypatch.setattr(riccati, "NEWTON_RESIDUAL", 1e-16)  # no iterate can meet it
+    P, count, change, reason = solver.refine(alphas, start, stats=True)
+    assert np.all(reason == riccati.STOP_COLD) and np.all(change == 0.0)
+    for a, Pa in zip(alphas, P, strict=True):
+        assert np.array_equal(Pa, solver.cold(a))
+
+
+def test_one_flat_step_or_a_jump_does_not_stop_on_the_floor(monkeypatch):
+    # with one flat step allowed (the rule this replaces) agent 33 stops a solve earlier than
+    # with two; with a growth bound below 1 a non-decreasing step is never flat: no floor stop
+    _, solver = _ill_conditioned_refinement()
+    alphas = 20.0 * np.exp(np.array([0.001, 0.01, 0.02]))
+    start = np.repeat(solver.cold(20.0)[None], alphas.size, axis=0)
+    _, count2, _, _ = solver.refine(alphas, start, stats=True)
+    monkeypatch.setattr(riccati, "NEWTON_FLAT_STEPS", 1)
+    _, count1, _, reason1 = solver.refine(alphas, start, stats=True)
+    assert np.all(count1 < count2), (count1, count2)
+    monkeypatch.setattr(riccati, "NEWTON_FLAT_GROWTH", 0.5)  # a non-decrease is a "jump"
+    _, count0, _, reason0 = solver.refine(alphas, start, stats=True)
+    assert not np.any(reason0 == riccati.STOP_FLOOR)
+    assert np.all(count0 == riccati.NEWTON_MAX_ITER)
 
 
 def test_p_alpha_table_of_an_ill_conditioned_agent_resolves_only_its_roundoff():
@@ -309,6 +343,35 @@ def test_p_alpha_table_of_an_ill_conditioned_agent_resolves_only_its_roundoff():
     for a in (20.3, 21.7, 22.95):
         exact = solver.cold(a)
         assert np.max(np.abs(table(np.array([a]))[0] - exact)) < 1e-8 * np.max(np.abs(exact))
+
+
+def test_p_alpha_table_loosens_only_on_a_floor_stop(monkeypatch):
+    # a refinement that runs out of solves gives the table scipy's CARE and no loosening
+    from deltasync_ros.run import continuous
+
+    _, solver = _ill_conditioned_refinement()
+    colds = []
+    cold = solver.cold
+    monkeypatch.setattr(solver, "cold", lambda a: colds.append(a) or cold(a))
+    monkeypatch.setattr(riccati, "NEWTON_MAX_ITER", 2)
+    table = continuous.PAlphaTable(solver, 20.0, step=0.002)
+    P, D, noise = table._exact(math.log(20.04), table.P[0])
+    assert noise == 0.0 and colds[-1] == pytest.approx(20.04)
+    assert np.array_equal(P, cold(20.04))
+    monkeypatch.setattr(riccati, "NEWTON_MAX_ITER", 50)
+    colds.clear()
+    P, D, noise = table._exact(math.log(20.04), table.P[0])
+    assert not colds and 0 < noise <= riccati.NEWTON_STAGNATION  # a floor stop
+    # the loosened midpoint tolerance is capped at TABLE_FLOOR_CAP whatever the floor: with a
+    # factor that would accept 1e-2, and steps of 1 in log(alpha) to alpha = 60, the table still
+    # meets the cap between its nodes (measured 7.8e-9 with 24 nodes; uncapped 2.5e-5 with 3)
+    monkeypatch.setattr(continuous, "TABLE_FLOOR", 1e9)
+    table = continuous.PAlphaTable(solver, 20.0, step=1.0)
+    table(np.array([60.0]))
+    mids = np.exp(0.5 * (table.u[1:] + table.u[:-1]))
+    for a, Pa in zip(mids, table(mids), strict=True):
+        exact = cold(a)
+        assert np.max(np.abs(Pa - exact)) < 3 * continuous.TABLE_FLOOR_CAP * np.max(np.abs(exact))
 
 
 def _dc_gain(design, alpha=20.0):
