@@ -164,3 +164,53 @@ def test_random_invalid_agents_are_refused_naming_the_assumption(item, label, se
         assert "precompensator" in str(info.value)
     if item == "minimum_phase":
         assert "invariant zero at +0.5" in str(info.value)
+
+
+def test_the_paper_agents_refine_on_the_tolerance_only(monkeypatch):
+    """Newton-Kleinman's floor stop and the P_alpha table's loosening are never reached by the
+    paper's collaborative agents: over alpha0 to 100 at the table's steps every refinement
+    stops on NEWTON_RTOL (no floor stop, no maxiter, no cold fallback), and the table has the
+    same nodes and bits with TABLE_FLOOR off. The config/paper/collab_*.yaml designs share
+    one (A_eps, B, C) and alpha0; the test checks that and runs each distinct one."""
+    import glob
+
+    from deltasync_ros.design import riccati, synthesize
+    from deltasync_ros.run import continuous
+    from deltasync_ros.scenario import load_scenario
+
+    paths = sorted(glob.glob("config/paper/collab_*.yaml"))
+    assert len(paths) >= 8
+    distinct = {}
+    for path in paths:
+        scenario = load_scenario(path)
+        design = synthesize(scenario.model, scenario.protocol)
+        solver = design.p_alpha_solver()
+        key = (solver.A_eps.tobytes(), solver.B.tobytes(), solver.CtC.tobytes(), design.alpha0)
+        distinct.setdefault(key, (path, solver, design.alpha0))
+    assert len(distinct) == 1, [v[0] for v in distinct.values()]  # one agent, as said above
+    for path, solver, alpha0 in distinct.values():
+        reasons, changes = [], []
+        refine = solver.refine
+
+        def recording(alpha, P_start, stats=False, refine=refine, reasons=reasons,
+                      changes=changes):
+            P, count, change, reason = refine(alpha, P_start, stats=True)
+            reasons.extend(reason.tolist())
+            changes.extend(change.tolist())
+            return (P, count, change, reason) if stats else P
+
+        monkeypatch.setattr(solver, "refine", recording)
+        # the table's steps, each refined from the previous P_alpha as the table and kernel do
+        us = np.arange(np.log(alpha0), np.log(100.0) + 0.02, 0.02)
+        P = solver.cold(float(np.exp(us[0])))
+        for u in us[1:]:
+            P = solver.refine(np.array([np.exp(u)]), P[None])[0]
+        table = continuous.PAlphaTable(solver, alpha0)
+        table(np.array([100.0]))
+        assert reasons and set(reasons) == {riccati.STOP_TOLERANCE}, (path, set(reasons))
+        assert max(changes) <= riccati.NEWTON_RTOL
+        monkeypatch.setattr(continuous, "TABLE_FLOOR", 0.0)
+        plain = continuous.PAlphaTable(solver, alpha0)
+        plain(np.array([100.0]))
+        monkeypatch.undo()
+        assert np.array_equal(table.u, plain.u) and np.array_equal(table.P, plain.P), path
