@@ -474,3 +474,21 @@ def test_a_damaged_chunk_header_resumes_the_scan_from_the_summary(tmp_path, bag_
     bag = read_bag(tmp_path / "mutant.mcap")
     assert bag.finished and bag.cut_reason is None and bag.status == "ok"
     assert bag.signals["rho"].counts[-1].all()  # the chunks after it were read
+
+
+ETA_CASES = {
+    "eta fast": {"eta": "fast"},
+    "eta true": {"eta": True},
+    "eta '1.5' (a quoted number)": {"eta": "1.5"},
+    "eta loop with Q": {"eta": "loop", "Q": _eye(1.0)},
+}
+
+
+@pytest.mark.parametrize("name", list(ETA_CASES))
+def test_bad_protocol_eta_is_one_stderr_line_exit_2(tmp_path, name):
+    protocol = {"kind": "collaborative", "d": 0.5, **ETA_CASES[name]}
+    path = _write(tmp_path, "case", _doc(COLLAB, protocol=protocol))
+    outcome = run_cli(["design", path])
+    check_contract(outcome, allowed=(2,))
+    lines = outcome.stderr.strip().splitlines()
+    assert len(lines) == 1 and "protocol.eta" in lines[0], outcome.stderr
