@@ -15,12 +15,14 @@ import os
 import re
 
 import pytest
+import yaml
 from conftest import PAPER, REPO
 from contract import CHAIN2_HEAD, run_cli
 
 EXAMPLES = os.path.join(REPO, "config", "examples")
 # objects keyed by values, not by names: alpha, topic name, integrator method
 VALUE_KEYED = ("P_alpha_samples", "topics", "method_steps")
+ETA_LOOP = "collab_mixed_degrees_n4.yaml with protocol.eta: loop"
 
 
 @pytest.fixture(scope="module")
@@ -80,10 +82,19 @@ def _json_of(argv) -> dict:
     os.path.join(PAPER, "noncollab_vicsek_n5.yaml"),
     os.path.join(PAPER, "collab_vicsek_n5.yaml"),
     os.path.join(EXAMPLES, "collab_mixed_degrees_n4.yaml"),  # with Theorem 2a's precompensator
+    ETA_LOOP,  # that example with protocol.eta: loop (eta_rule, eta_loop and its keys)
 ])
-def test_every_design_json_key_is_in_the_readme(readme_names, scenario):
+def test_every_design_json_key_is_in_the_readme(readme_names, scenario, tmp_path):
+    if scenario == ETA_LOOP:
+        with open(os.path.join(EXAMPLES, "collab_mixed_degrees_n4.yaml"), encoding="utf-8") as f:
+            doc = yaml.safe_load(f)
+        doc["protocol"]["eta"] = "loop"
+        scenario = tmp_path / "eta_loop.yaml"
+        scenario.write_text(yaml.safe_dump(doc, sort_keys=False))
     out = _json_of(["design", scenario, "--json"])
     keys = _keys(out)
+    if scenario == tmp_path / "eta_loop.yaml":
+        assert out["eta_rule"] == "loop" and isinstance(out["eta_loop"], dict), out.get("eta_rule")
     # the assumptions' names and the precompensator's keys are part of the contract too
     assert "assumptions" in keys and keys >= set(out["assumptions"])
     missing = sorted(keys - readme_names)
