@@ -448,7 +448,11 @@ def synthesize_collaborative(
             raise DesignError(f"protocol.eta: expected a number > 0 or loop, found {eta!r}")
         if Q is not None:
             raise DesignError("protocol.Q: an override of Q needs a numeric protocol.eta")
-        eta_rule, eta_loop = "loop", loop_eta(A, model.B, C, float(epsilon), float(alpha0))
+        try:
+            eta_loop = loop_eta(A, model.B, C, float(epsilon), float(alpha0))
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+            raise DesignError(f"protocol.eta: loop: {exc}") from exc
+        eta_rule = "loop"
         eta = eta_loop.eta
     if Q is None:
         if eta is None:

@@ -569,6 +569,17 @@ def test_protocol_eta_loop_selects_the_loop_rule():
         synthesize_collaborative(_paper_agent(), d=1.0, eta="fast")
 
 
+def test_a_failure_inside_loop_eta_names_protocol_eta_loop(monkeypatch):
+    # loop_eta runs before the design's own alpha0 checks: a CARE failure in it (A_eps,
+    # sqrt(alpha0) B not stabilizable, say) is reported as the loop rule's, not as a bare CARE
+    def failing(self, alpha):
+        raise np.linalg.LinAlgError("Failed to find a finite solution.")
+
+    monkeypatch.setattr(PAlphaSolver, "cold", failing)
+    with pytest.raises(DesignError, match="^protocol.eta: loop: Failed to find a finite"):
+        synthesize_collaborative(_paper_agent(), d=1.0, eta="loop")
+
+
 def test_the_bench_prints_the_pass_count(tmp_path):
     """scripts/bench_precompensator on one short agent (32: m = 2, orders (1, 2), A stable; the
     continuous engine, 3 s): its line, its --out record, and the pass count they give."""
