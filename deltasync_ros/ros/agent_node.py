@@ -1139,7 +1139,7 @@ class AgentHost:
 
     def run(self) -> int:
         """Handshake, steps, then wait for stop; the process exit code."""
-        alive_stop = threading.Event()
+        alive_stop, alive = threading.Event(), None
         try:
             while True:
                 try:
@@ -1148,8 +1148,9 @@ class AgentHost:
                 except _Rejoin as why:
                     self._rejoin(str(why))
             if self.host_agents:
-                threading.Thread(target=self._alive_loop, args=(alive_stop,),
-                                 daemon=True).start()
+                alive = threading.Thread(target=self._alive_loop, args=(alive_stop,),
+                                         daemon=True)
+                alive.start()
             if self.stopped is None:
                 if self.realtime:
                     from deltasync_ros.ros.realtime import AgentLoop
@@ -1164,12 +1165,21 @@ class AgentHost:
             return EXIT_OK
         except AgentFault as fault:
             print(f"agent_node: {fault}", file=sys.stderr, flush=True)
+            # status keeps one sample: no "alive" may replace the error before it is read
+            _stop_thread(alive_stop, alive)
             self._status("error", agents=[fault.agent], agent=fault.agent, fault=fault.kind,
                          message=str(fault), **fault.fields)
             self.wait_for_stop(STOP_LINGER_S)
             return EXIT_FAILED
         finally:
-            alive_stop.set()
+            _stop_thread(alive_stop, alive)  # before the node is destroyed
+
+
+def _stop_thread(stop: threading.Event, thread) -> None:
+    """Stop the "alive" thread and wait for it (it wakes every ALIVE_EVERY_S / 4)."""
+    stop.set()
+    if thread is not None:
+        thread.join(timeout=ALIVE_EVERY_S)
 
 
 def _parse_agents(text: str) -> list:
