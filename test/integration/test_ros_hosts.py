@@ -16,6 +16,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import uuid
 import warnings
@@ -29,6 +30,7 @@ from deltasync_ros.bag import read_bag
 from deltasync_ros.ros import netns
 
 WHY = netns.unavailable()
+TMP = tempfile.gettempdir()  # where the launcher and the hosts make their run folders (TMPDIR)
 needs_netns = pytest.mark.skipif(WHY is not None, reason=WHY or "")
 
 
@@ -157,7 +159,7 @@ def test_one_process_per_agent_n150_over_3_emulated_hosts(ros_runner, paper, tmp
             if proc.poll() is None:
                 proc.kill()
                 proc.communicate()
-            for folder in glob.glob(f"/tmp/deltasync-{emu}_{attempt}-*"):  # --keep-logs'
+            for folder in glob.glob(f"{TMP}/deltasync-{emu}_{attempt}-*"):  # --keep-logs'
                 shutil.rmtree(folder, ignore_errors=True)
         # the one failure retried, once and loudly (README "Running across machines"): a forked
         # agent process killed by SIGSEGV at start-up, seen in 3 of ~40 runs, cause unknown;
@@ -200,12 +202,12 @@ def test_an_agent_process_that_rejoins_and_its_peers_stale_hello(ros_runner, pap
     try:
         out, err = proc.communicate(timeout=300)
         logs = {os.path.basename(path): open(path, encoding="utf-8").read()
-                for path in glob.glob(f"/tmp/deltasync-{run_id}-*/agents_*.log")}
+                for path in glob.glob(f"{TMP}/deltasync-{run_id}-*/agents_*.log")}
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
-        for folder in glob.glob(f"/tmp/deltasync-{run_id}-*"):
+        for folder in glob.glob(f"{TMP}/deltasync-{run_id}-*"):
             shutil.rmtree(folder, ignore_errors=True)
     assert proc.returncode == 0, err[-2000:]
     assert "injected fault (rejoin@0) after every hello was heard: rejoining with a new DDS " \
@@ -234,7 +236,7 @@ def _crashed_agent_log(run_id: str, err: str) -> str:
     if not found:
         return ""
     agent, host = found.groups()
-    logs = glob.glob(f"/tmp/deltasync-{run_id}-{host}-*/agents_{agent}.log")
+    logs = glob.glob(f"{TMP}/deltasync-{run_id}-{host}-*/agents_{agent}.log")
     if not logs:
         return ""
     with open(logs[0], encoding="utf-8", errors="replace") as handle:
@@ -525,7 +527,7 @@ def test_a_host_without_ssh_gets_its_command_printed(ros_runner, paper, tmp_path
     hosts.write_text("launcher: 127.0.0.1\nhosts:\n  - {name: here, address: 127.0.0.2, "
                      "agents: 3}\n  - {name: far, address: 192.0.2.7, share: 1}\n")
     result = ros_runner.launch(paper("noncollab_vicsek_n5"), "--hosts", hosts, "--t-final",
-                               0.5, "--startup-timeout", 30, timeout=240)
+                               0.5, "--startup-timeout", 15, timeout=240)
     assert result.returncode == 1, result.stderr[-2000:]
     printed = [line for line in result.stderr.splitlines() if "host far (192.0.2.7)" in line]
     assert printed and "waiting for it; copy " in printed[0]
