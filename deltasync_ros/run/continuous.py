@@ -43,6 +43,12 @@ SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimate
 CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
 VARIATION_CHECK = False  # corrected switches: estimate J's variation over the step (delta2)
+# corrected switches (explicit throughout): every STABLE_CHECK_EVERY steps the Jacobian's spectral
+# radius r is estimated and the step capped at STABLE_CAP times the method's stability interval
+# over r. At the stability limit the error control otherwise overshoots it and rejects ~1 step
+# in 3 (12 right-hand sides each, for DOP853)
+STABLE_CHECK_EVERY = 100
+STABLE_CAP = 0.95
 
 
 class PAlphaTable:
@@ -990,6 +996,9 @@ class _Integrator:
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
         self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
+        self.h_stable = np.inf  # corrected: STABLE_CAP x the stability interval / r
+        self.radius = None  # corrected: the last estimate of the spectral radius r
+        self._since_radius = 0
         self.lu_reused = 0  # Radau restarts that kept the last step's factorizations
         self.switch_rtol = switch_rtol
         self.corrected = 0  # switches accounted for inside a step (no cut)
@@ -1068,13 +1077,13 @@ class _Integrator:
             self.field.hold_branch(t0, bound)
         self.bound = bound
         if first_step is not None:
-            first_step = min(first_step, bound - t0, self.h_cap)
+            first_step = min(first_step, bound - t0, self._max_step())
         old = getattr(self, "solver", None)
         self.solver = _SOLVERS[self.method](
             self.fun, t0, y0, bound, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
-        self.solver.max_step = self.h_cap
+        self.solver.max_step = self._max_step()
         if (reuse_jacobian and isinstance(old, Radau) and self.method == "Radau"
                 and old.LU_real is not None and self.solver.h_abs == old.h_abs):
             # Radau after a restart at a switch: the last step's factorizations are those of
@@ -1084,6 +1093,21 @@ class _Integrator:
             new.LU_real, new.LU_complex, new.current_jac = old.LU_real, old.LU_complex, False
             new.h_abs_old, new.error_norm_old = old.h_abs_old, old.error_norm_old
             self.lu_reused += 1
+
+    def _restart(self, t0, y0, first_step):
+        """``_start(t0, y0, first_step, reuse_jacobian=True)`` after a corrected step: an
+        explicit solver that stands inside its jump interval goes on from (t0, y0) with the
+        rates there (one right-hand side, as the constructor's) without a new solver
+        (``_continue_explicit``: the constructor's validation cost ~0.5 ms a step at N = 1000,
+        where every step is corrected)."""
+        solver = self.solver
+        if self.method == "Radau" or solver.status != "running" or not t0 < self.bound:
+            self._start(t0, y0, first_step, reuse_jacobian=True)
+            return
+        solver.t, solver.y = t0, y0
+        cap = self._max_step()
+        _continue_explicit(solver, self.fun(t0, y0), self.bound,
+                           min(first_step, self.bound - t0, cap), cap)
 
     def _across_jump(self):
         """``_start`` at the jump of w the last step ended at, without a new solver: the
@@ -1100,8 +1124,8 @@ class _Integrator:
         self.across += 1
         self.bound = min(self.horizon, self.field.next_jump(t0))
         _continue_explicit(solver, self.field.across_jump(t0, self.bound, solver.f),
-                           self.bound, min(self._h_free, self.bound - t0, self.h_cap),
-                           self.h_cap)
+                           self.bound, min(self._h_free, self.bound - t0, self._max_step()),
+                           self._max_step())
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of
@@ -1183,6 +1207,8 @@ class _Integrator:
                 self._across_jump()
             else:
                 self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
+        if self.correct and self.method in STABILITY:
+            self._cap_stable()
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
         # (fun replaces, never writes into, the arrays of _seen: no copies needed)
@@ -1238,7 +1264,7 @@ class _Integrator:
         if not changed and not returns:
             if self.h_cap < np.inf:
                 self._relax_cap()
-                solver.max_step = self.h_cap
+                solver.max_step = self._max_step()
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
@@ -1283,7 +1309,7 @@ class _Integrator:
             self.cuts[-1] = False
         self._relax_cap()
         if t_new < self.horizon:
-            self._start(t_new, y_new, self.solver.h_abs, reuse_jacobian=True)
+            self._restart(t_new, y_new, self.solver.h_abs)
         return t_new, y_new, dense, None
 
     def _returns(self, dense, t_old, t_new, returns):
@@ -1471,7 +1497,7 @@ class _Integrator:
         if self.cuts:
             self.cuts[-1] = False
         if t_new < self.horizon:
-            self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
+            self._restart(t_new, y_corr, solver.h_abs)
             self._maybe_go_stiff(t_new, y_corr)
         begins = np.where(sw.side0 == sw.frozen, starts, 0.0)  # as ``first``, moved roots
         t_first = t_old + h * (float(np.min(begins)) if begins.size else 0.0)
@@ -1488,6 +1514,28 @@ class _Integrator:
         coupled = sum(terms[1:]).ravel()
         return t_new, y_corr, _Corrected(dense, t_old, t_first, t_new, y_corr, local,
                                          coupled), None
+
+    def _max_step(self) -> float:
+        return min(self.h_cap, self.h_stable)
+
+    def _cap_stable(self):
+        """corrected: every STABLE_CHECK_EVERY steps, the step cap STABLE_CAP x the method's
+        stability interval over the Jacobian's spectral radius r at the solver's point (power
+        iteration, 12 right-hand sides). Near coherence at N = 1000 DOP853's step sits at its
+        stability limit (h r ~ 6); without the cap its error control steps beyond it after
+        each accepted step and rejects. The cap only removes those rejections: the error
+        control still decides every step, and an r estimated low costs a rejection again."""
+        self._since_radius += 1
+        if self._since_radius < STABLE_CHECK_EVERY:
+            return
+        self._since_radius = 0
+        solver = self.solver
+        self.radius = _spectral_radius(self.fun, solver.t, solver.y, solver.f)
+        self.h_stable = (STABLE_CAP * STABILITY[self.method] / self.radius if self.radius > 0
+                         else np.inf)
+        solver.max_step = self._max_step()
+        if solver.h_abs > solver.max_step:
+            solver.h_abs = solver.max_step
 
     def _relax_cap(self):
         """The step cap grows by CAP_RELAX per accepted step; beyond the horizon it is gone."""
@@ -1683,6 +1731,7 @@ def run_continuous(
     summary["worst_remainder"] = float(integrator.worst_remainder)
     summary["crossings_shifted"] = int(integrator.shifts)
     summary["jacobians"] = int(integrator.jacobians)
+    summary["spectral_radius"] = integrator.radius
     summary["jumps_split"] = int(integrator.jumps)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
