@@ -422,6 +422,7 @@ class NetworkField:
 
         ids = self._agents.astype(np.float64)
         self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
+        self._chirp_last = (None, None)  # _w: (t, w(t)) of the last call
         self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
         self._branch = None  # split jumps: round(i t) of the sawtooth between two of its jumps
         self._schedule = (math.inf, -math.inf, None)  # next_jump's window of jump times
@@ -610,7 +611,12 @@ class NetworkField:
         ``_evaluate`` (so the same values, bit for bit)."""
         t = float(t)
         if self._chirp is not None:  # (w_i): sin(0.1 i t + 0.01 t^2)
-            return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
+            # the last time's values are kept: a corrected step's J products all evaluate
+            # the field at one time (callers do not write into the array)
+            if self._chirp_last[0] != t:
+                self._chirp_last = (t, self._components(np.sin(self._chirp * t
+                                                               + 0.01 * (t * t))))
+            return self._chirp_last[1]
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
             return self._components(it - (np.round(it) if self._branch is None
@@ -802,6 +808,25 @@ def _clenshaw(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
     return coef[0] + 0.5 * s2 * b1 - b2
 
 
+_DERIVATIVE = {}
+
+
+def _derivative(size: int) -> np.ndarray:
+    """The (size - 1, size) matrix taking a Chebyshev series in 2 x - 1 to that of its
+    derivative in x."""
+    if size not in _DERIVATIVE:
+        _DERIVATIVE[size] = 2.0 * chebyshev.chebder(np.eye(size), axis=0)
+    return _DERIVATIVE[size]
+
+
+def _vander(x: np.ndarray, degree: int) -> np.ndarray:
+    """T_j(2 x - 1), j = 0..degree, for x in [0, 1] of any shape (degree last), as
+    cos(j arccos(2 x - 1)): one vectorized call where chebyshev.chebvander loops over the
+    degree (the same values to a few ulps; near x = 0 and 1 to ~degree^2 ulps)."""
+    theta = np.arccos(np.clip(2.0 * np.asarray(x, float) - 1.0, -1.0, 1.0))
+    return np.cos(theta[..., None] * np.arange(degree + 1))
+
+
 def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
     """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
     by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
@@ -836,23 +861,30 @@ def _roots(coef, a, b, fa, fb, xtol, iterations: int = 8):
     derivative's series) while the iterate stays in its bracket; then a bracket of width
     ``xtol`` around each converged iterate is checked to hold the sign change, and its end
     where the series is >= 0 is the root. Columns where that fails go to ``_illinois``. The
-    polynomials are smooth on the grid's brackets, so two or three iterations converge."""
+    polynomials are smooth on the grid's brackets, so two or three iterations converge.
+    The series and its derivative are evaluated from one T_j(2 x - 1) = cos(j arccos(2 x - 1))
+    matrix per iteration (``_vander``: ~5 numpy calls where Clenshaw's recurrence takes ~3 per
+    degree; the roots agree with Clenshaw's to ~1e-16 of the step)."""
     coef = np.asarray(coef, float)
     a, b = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
     fa, fb = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
-    der = 2.0 * chebyshev.chebder(coef, axis=0)  # d/dx of the series in 2 x - 1
+    degree = coef.shape[0] - 1
+    der = _derivative(coef.shape[0]) @ coef  # d/dx of the series in 2 x - 1
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(fb != fa, (a * fb - b * fa) / (fb - fa), 0.5 * (a + b))
         x = np.where((a < x) & (x < b), x, 0.5 * (a + b))
         good = np.ones(x.shape, dtype=bool)
         for _ in range(iterations):
-            step = _clenshaw(coef, x) / _clenshaw(der, x)
+            T = _vander(x, degree).T  # (M, k)
+            step = (coef * T).sum(axis=0) / (der * T[:-1]).sum(axis=0)
             x = x - np.where(np.isfinite(step), step, 0.0)
             good &= np.isfinite(step) & (a <= x) & (x <= b)
             if not np.any(good & (np.abs(step) > 0.25 * xtol)):
                 break
     lo, hi = np.maximum(a, x - 0.5 * xtol), np.minimum(b, x + 0.5 * xtol)
-    f_lo, f_hi = _clenshaw(coef, lo), _clenshaw(coef, hi)
+    ends = (np.concatenate([coef, coef], axis=1)
+            * _vander(np.concatenate([lo, hi]), degree).T).sum(axis=0)
+    f_lo, f_hi = ends[: lo.size], ends[lo.size :]
     ok = good & (f_hi >= 0) & ((f_lo < 0) | (lo == a))
     out = hi.copy()
     bad = np.flatnonzero(~ok)
@@ -931,9 +963,8 @@ class _Switchers:
                                  - 1, top)  # (P, R + 1, n + 2, top + 1)
         G = np.einsum("pqnt,tp->pqn", V, self.antider[:, c])
         inc = jump * (G[..., -1] - G[..., -2])  # each piece's share of P0
-        before = np.zeros_like(inc)  # P0 at each piece's start
-        for q in range(1, inc.shape[1]):
-            before[:, q] = before[:, q - 1] + inc[:, q - 1]
+        before = np.zeros_like(inc)  # P0 at each piece's start (the loop's sums, in order)
+        np.cumsum(inc[:, :-1], axis=1, out=before[:, 1:])
         P0 = before[..., None] + jump[..., None] * (G[..., :-2] - G[..., -2:-1])
         gx = np.einsum("pqnt,ptm->pqnm", V[..., :-2, :top], self.coef_g[c])
         weights = width[..., None] * self.gl_w * P0  # (P, R + 1, n)
@@ -1433,9 +1464,9 @@ class _Integrator:
             both = field.switching_pairs(np.concatenate([moved, Yr], axis=2), cols,
                                          np.concatenate([who, who]))["rho"]
             change = both[: moving.size] - both[moving.size :]
-            slope_coef = chebyshev.chebder(coef_gap[:, keep[s_c[moving]]], axis=0)
-            slope = 2.0 * np.einsum("st,ts->s", chebyshev.chebvander(
-                2 * s_r[moving] - 1, slope_coef.shape[0] - 1), slope_coef)
+            slope_coef = _derivative(coef_gap.shape[0]) @ coef_gap[:, keep[s_c[moving]]]
+            slope = np.einsum("st,ts->s", _vander(s_r[moving], slope_coef.shape[0] - 1),
+                              slope_coef)
             with np.errstate(divide="ignore", invalid="ignore"):
                 shifted = np.where(slope != 0, s_r[moving] - change / slope, s_r[moving])
             self.shifts += moving.size

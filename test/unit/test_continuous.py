@@ -247,6 +247,40 @@ def test_illinois_finds_a_known_root_of_a_chebyshev_series():
     x = _illinois(C, [c[1] for c in cols], [c[2] for c in cols], [c[3] for c in cols],
                   [c[4] for c in cols], 1e-14)
     np.testing.assert_allclose(x, roots, rtol=0, atol=2e-14)
+    # the corrected steps' Newton roots (series evaluated as cos(j arccos(2 x - 1))): the
+    # same roots, and none of these columns falls back to Illinois
+    from deltasync_ros.run import continuous
+
+    args = (C, [c[1] for c in cols], [c[2] for c in cols], [c[3] for c in cols],
+            [c[4] for c in cols], 1e-14)
+    calls = []
+    illinois = continuous._illinois
+    continuous._illinois = lambda *a, **k: calls.append(a) or illinois(*a, **k)
+    try:
+        newton = continuous._roots(*args)
+    finally:
+        continuous._illinois = illinois
+    assert calls == []
+    np.testing.assert_allclose(newton, roots, rtol=0, atol=2e-14)
+    np.testing.assert_allclose(newton, x, rtol=0, atol=2e-14)
+
+
+def test_the_cosine_vandermonde_is_chebvanders():
+    """_vander's T_j(2 x - 1) = cos(j arccos(2 x - 1)) against numpy's recurrence, the ends
+    included (where arccos is least accurate), and the derivative matrix against chebder."""
+    from numpy.polynomial import chebyshev
+
+    from deltasync_ros.run.continuous import _derivative, _vander
+
+    x = np.concatenate([[0.0, 1e-12, 0.5, 1.0 - 1e-12, 1.0],
+                        np.random.default_rng(2).random(200)])
+    for degree in (1, 8, 14, 22):
+        np.testing.assert_allclose(_vander(x, degree), chebyshev.chebvander(2 * x - 1, degree),
+                                   rtol=0, atol=50 * degree ** 2 * np.finfo(float).eps)
+        coef = np.random.default_rng(degree).standard_normal((degree + 1, 3))
+        expected = 2.0 * chebyshev.chebder(coef, axis=0)
+        np.testing.assert_allclose(_derivative(degree + 1) @ coef, expected, rtol=0,
+                                   atol=1e-14 * np.max(np.abs(expected)))
 
 
 def test_the_batched_switching_values_are_those_of_each_state():
@@ -383,6 +417,47 @@ def test_corrected_switches_agree_with_exact_location_and_do_not_end_the_step():
     assert runs[60, "located"]["mode_switches"] > 1.6 * runs[30, "located"]["mode_switches"]
     assert grown["located"] > 20
     assert grown["corrected"] <= 0.5 * grown["located"]
+
+
+def test_the_stability_cap_keeps_corrected_steps_inside_the_stability_interval(monkeypatch):
+    """corrected switches on a network stiff from the start (rho_i(0) = 3000, N = 100): once
+    the spectral radius r is estimated, no accepted step exceeds STABLE_CAP times DOP853's
+    stability interval over r, the error control rejects fewer steps (fewer right-hand sides
+    than the uncapped run), and the final gains are exact location's."""
+    import dataclasses
+
+    from deltasync_ros.run import continuous
+
+    scenario, design = _circulant(100, 0.1)
+    scenario = dataclasses.replace(scenario, protocol=dataclasses.replace(scenario.protocol,
+                                                                          rho0=3000.0))
+    steps = []
+    step = continuous._Integrator.step
+
+    def watched(self):
+        t0 = self.solver.t
+        out = step(self)  # the cap of this step was set at its start
+        steps.append((t0, out[0], self.h_stable))
+        return out
+
+    monkeypatch.setattr(continuous._Integrator, "step", watched)
+    capped = run_continuous(scenario, design, keep_trajectory=False).summary
+    capped_steps = steps[:]
+    monkeypatch.setattr(continuous, "STABLE_CHECK_EVERY", 10 ** 9)
+    free = run_continuous(scenario, design, keep_trajectory=False).summary
+    monkeypatch.undo()
+    exact = run_continuous(scenario, design, keep_trajectory=False, switching="located",
+                           method="DOP853").summary
+    assert capped["switching"] == "corrected" and capped["mode_switches"] > 50
+    assert capped["spectral_radius"] > 10_000 and free["spectral_radius"] is None
+    bound = continuous.STABLE_CAP * continuous.STABILITY["DOP853"] / capped["spectral_radius"]
+    capped_h = [(t1 - t0) / cap for t0, t1, cap in capped_steps if np.isfinite(cap)]
+    assert len(capped_h) > 100 and max(capped_h) <= 1 + 1e-9
+    assert abs(capped_steps[-1][2] / bound - 1) < 1e-12
+    # measured: 5694 right-hand sides against 6000 (447 and 421 steps)
+    assert capped["rhs_evaluations"] < free["rhs_evaluations"]
+    for summary in (capped, free):  # measured 2.0e-15 both
+        assert _rel(summary["rho_final"], exact["rho_final"]) < 1e-10
 
 
 def test_a_corrected_step_ends_where_exact_location_ends_it():
