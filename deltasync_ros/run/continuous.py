@@ -1574,9 +1574,10 @@ class _Integrator:
 
     def _maybe_go_stiff(self, t, y):
         if not self.auto or self.method == "Radau" or self.correct:
-            # corrected (large N) stays explicit: there the chirp's top frequency (0.1 N rad/s)
-            # sets Radau's step at rtol 1e-10 below DOP853's stability-limited one (N = 1000,
-            # t = 11.9 s: 1.7e-4 s against ~5e-4 s, at ~50x the cost per step)
+            # corrected (large N) stays explicit: at rtol 1e-10 scipy's Radau takes steps far
+            # below DOP853's stability-limited ones (N = 1000, t = 17.7 s: 4.6e-5 s against
+            # 5.5e-4 s, at ~8x the cost per step), set by its own third-order error estimate
+            # (the step grows as rtol^(1/4); the same with the modes frozen and w = 0)
             return
         self._since_check += 1
         if self._since_check < STIFF_CHECK_EVERY:
