@@ -1494,12 +1494,21 @@ class _Integrator:
             x_star = float(np.mean(starts)) + 0.75 * (1.0 - float(np.mean(starts)))
         t_star = t_old + x_star * h
         y_star = (y_new if x_star >= 1.0 else dense(t_star)).reshape(shape)
-        f_star = field.rates(t_star, y_star, modes)
+        f_star = None
         terms = [w[1]]
         for k in range(2, K + 1):  # delta_k = J^(k-1) w_k
             v = w[k]
             for _ in range(k - 1):
-                v = field.rates(t_star, y_star + v, modes) - f_star
+                moved = y_star + v
+                if np.array_equal(moved, y_star):
+                    # v vanishes next to Y(t*) in floating point: the difference would be
+                    # rates(Y(t*)) - rates(Y(t*)) = 0 exactly, without its right-hand side
+                    # (near coherence at N = 1000 the later terms mostly do)
+                    v = np.zeros_like(v)
+                    break
+                if f_star is None:
+                    f_star = field.rates(t_star, y_star, modes)
+                v = field.rates(t_star, moved, modes) - f_star
             terms.append(v)
         scale = self.atol + self.switch_rtol * np.max(np.abs(y_new.reshape(shape)), axis=1,
                                                       keepdims=True)
