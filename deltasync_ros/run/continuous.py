@@ -43,6 +43,12 @@ SWITCH_RTOL = 1e-8  # corrected switches: the bound on the correction's estimate
 CORRECTION_TERMS = 3  # corrected switches: delta1 .. delta_K of the Picard series
 CAP_RELAX = 1.2  # corrected switches: the step cap grows by this after every accepted step
 VARIATION_CHECK = False  # corrected switches: estimate J's variation over the step (delta2)
+# corrected switches (explicit throughout): every STABLE_CHECK_EVERY steps the Jacobian's spectral
+# radius r is estimated and the step capped at STABLE_CAP times the method's stability interval
+# over r. At the stability limit the error control otherwise overshoots it and rejects ~1 step
+# in 3 (12 right-hand sides each, for DOP853)
+STABLE_CHECK_EVERY = 100
+STABLE_CAP = 0.95
 
 
 class PAlphaTable:
@@ -416,6 +422,7 @@ class NetworkField:
 
         ids = self._agents.astype(np.float64)
         self._chirp = 0.1 * ids if type(disturbance) is ChirpDisturbance else None
+        self._chirp_last = (None, None)  # _w: (t, w(t)) of the last call
         self._sawtooth = ids if type(disturbance) is SawtoothDisturbance else None
         self._branch = None  # split jumps: round(i t) of the sawtooth between two of its jumps
         self._schedule = (math.inf, -math.inf, None)  # next_jump's window of jump times
@@ -604,7 +611,12 @@ class NetworkField:
         ``_evaluate`` (so the same values, bit for bit)."""
         t = float(t)
         if self._chirp is not None:  # (w_i): sin(0.1 i t + 0.01 t^2)
-            return self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
+            # the last time's values are kept: a corrected step's J products all evaluate
+            # the field at one time (callers do not write into the array)
+            if self._chirp_last[0] != t:
+                self._chirp_last = (t, self._components(np.sin(self._chirp * t
+                                                               + 0.01 * (t * t))))
+            return self._chirp_last[1]
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
             return self._components(it - (np.round(it) if self._branch is None
@@ -796,6 +808,25 @@ def _clenshaw(coef: np.ndarray, x: np.ndarray) -> np.ndarray:
     return coef[0] + 0.5 * s2 * b1 - b2
 
 
+_DERIVATIVE = {}
+
+
+def _derivative(size: int) -> np.ndarray:
+    """The (size - 1, size) matrix taking a Chebyshev series in 2 x - 1 to that of its
+    derivative in x."""
+    if size not in _DERIVATIVE:
+        _DERIVATIVE[size] = 2.0 * chebyshev.chebder(np.eye(size), axis=0)
+    return _DERIVATIVE[size]
+
+
+def _vander(x: np.ndarray, degree: int) -> np.ndarray:
+    """T_j(2 x - 1), j = 0..degree, for x in [0, 1] of any shape (degree last), as
+    cos(j arccos(2 x - 1)): one vectorized call where chebyshev.chebvander loops over the
+    degree (the same values to a few ulps; near x = 0 and 1 to ~degree^2 ulps)."""
+    theta = np.arccos(np.clip(2.0 * np.asarray(x, float) - 1.0, -1.0, 1.0))
+    return np.cos(theta[..., None] * np.arange(degree + 1))
+
+
 def _illinois(coef, a, b, fa, fb, xtol, iterations: int = 100):
     """Roots of the Chebyshev series ``coef`` (M, k) in x on [0, 1] (argument 2 x - 1), column
     by column, from brackets [a, b] with fa < 0 <= fb: Illinois iterations (regula falsi that
@@ -830,23 +861,30 @@ def _roots(coef, a, b, fa, fb, xtol, iterations: int = 8):
     derivative's series) while the iterate stays in its bracket; then a bracket of width
     ``xtol`` around each converged iterate is checked to hold the sign change, and its end
     where the series is >= 0 is the root. Columns where that fails go to ``_illinois``. The
-    polynomials are smooth on the grid's brackets, so two or three iterations converge."""
+    polynomials are smooth on the grid's brackets, so two or three iterations converge.
+    The series and its derivative are evaluated from one T_j(2 x - 1) = cos(j arccos(2 x - 1))
+    matrix per iteration (``_vander``: ~5 numpy calls where Clenshaw's recurrence takes ~3 per
+    degree; the roots agree with Clenshaw's to ~1e-16 of the step)."""
     coef = np.asarray(coef, float)
     a, b = np.array(a, float, ndmin=1), np.array(b, float, ndmin=1)
     fa, fb = np.array(fa, float, ndmin=1), np.array(fb, float, ndmin=1)
-    der = 2.0 * chebyshev.chebder(coef, axis=0)  # d/dx of the series in 2 x - 1
+    degree = coef.shape[0] - 1
+    der = _derivative(coef.shape[0]) @ coef  # d/dx of the series in 2 x - 1
     with np.errstate(divide="ignore", invalid="ignore"):
         x = np.where(fb != fa, (a * fb - b * fa) / (fb - fa), 0.5 * (a + b))
         x = np.where((a < x) & (x < b), x, 0.5 * (a + b))
         good = np.ones(x.shape, dtype=bool)
         for _ in range(iterations):
-            step = _clenshaw(coef, x) / _clenshaw(der, x)
+            T = _vander(x, degree).T  # (M, k)
+            step = (coef * T).sum(axis=0) / (der * T[:-1]).sum(axis=0)
             x = x - np.where(np.isfinite(step), step, 0.0)
             good &= np.isfinite(step) & (a <= x) & (x <= b)
             if not np.any(good & (np.abs(step) > 0.25 * xtol)):
                 break
     lo, hi = np.maximum(a, x - 0.5 * xtol), np.minimum(b, x + 0.5 * xtol)
-    f_lo, f_hi = _clenshaw(coef, lo), _clenshaw(coef, hi)
+    ends = (np.concatenate([coef, coef], axis=1)
+            * _vander(np.concatenate([lo, hi]), degree).T).sum(axis=0)
+    f_lo, f_hi = ends[: lo.size], ends[lo.size :]
     ok = good & (f_hi >= 0) & ((f_lo < 0) | (lo == a))
     out = hi.copy()
     bad = np.flatnonzero(~ok)
@@ -925,9 +963,8 @@ class _Switchers:
                                  - 1, top)  # (P, R + 1, n + 2, top + 1)
         G = np.einsum("pqnt,tp->pqn", V, self.antider[:, c])
         inc = jump * (G[..., -1] - G[..., -2])  # each piece's share of P0
-        before = np.zeros_like(inc)  # P0 at each piece's start
-        for q in range(1, inc.shape[1]):
-            before[:, q] = before[:, q - 1] + inc[:, q - 1]
+        before = np.zeros_like(inc)  # P0 at each piece's start (the loop's sums, in order)
+        np.cumsum(inc[:, :-1], axis=1, out=before[:, 1:])
         P0 = before[..., None] + jump[..., None] * (G[..., :-2] - G[..., -2:-1])
         gx = np.einsum("pqnt,ptm->pqnm", V[..., :-2, :top], self.coef_g[c])
         weights = width[..., None] * self.gl_w * P0  # (P, R + 1, n)
@@ -990,6 +1027,9 @@ class _Integrator:
         self.locate, self.locator = locate, locator
         self.correct = correct and locate and not field.collaborative
         self.h_cap = np.inf  # corrected: the step cap after a correction that was not trusted
+        self.h_stable = np.inf  # corrected: STABLE_CAP x the stability interval / r
+        self.radius = None  # corrected: the last estimate of the spectral radius r
+        self._since_radius = 0
         self.lu_reused = 0  # Radau restarts that kept the last step's factorizations
         self.switch_rtol = switch_rtol
         self.corrected = 0  # switches accounted for inside a step (no cut)
@@ -1068,13 +1108,13 @@ class _Integrator:
             self.field.hold_branch(t0, bound)
         self.bound = bound
         if first_step is not None:
-            first_step = min(first_step, bound - t0, self.h_cap)
+            first_step = min(first_step, bound - t0, self._max_step())
         old = getattr(self, "solver", None)
         self.solver = _SOLVERS[self.method](
             self.fun, t0, y0, bound, rtol=self.rtol, atol=self.atol,
             first_step=first_step, **options,
         )
-        self.solver.max_step = self.h_cap
+        self.solver.max_step = self._max_step()
         if (reuse_jacobian and isinstance(old, Radau) and self.method == "Radau"
                 and old.LU_real is not None and self.solver.h_abs == old.h_abs):
             # Radau after a restart at a switch: the last step's factorizations are those of
@@ -1084,6 +1124,21 @@ class _Integrator:
             new.LU_real, new.LU_complex, new.current_jac = old.LU_real, old.LU_complex, False
             new.h_abs_old, new.error_norm_old = old.h_abs_old, old.error_norm_old
             self.lu_reused += 1
+
+    def _restart(self, t0, y0, first_step):
+        """``_start(t0, y0, first_step, reuse_jacobian=True)`` after a corrected step: an
+        explicit solver that stands inside its jump interval goes on from (t0, y0) with the
+        rates there (one right-hand side, as the constructor's) without a new solver
+        (``_continue_explicit``: the constructor's validation cost ~0.5 ms a step at N = 1000,
+        where every step is corrected)."""
+        solver = self.solver
+        if self.method == "Radau" or solver.status != "running" or not t0 < self.bound:
+            self._start(t0, y0, first_step, reuse_jacobian=True)
+            return
+        solver.t, solver.y = t0, y0
+        cap = self._max_step()
+        _continue_explicit(solver, self.fun(t0, y0), self.bound,
+                           min(first_step, self.bound - t0, cap), cap)
 
     def _across_jump(self):
         """``_start`` at the jump of w the last step ended at, without a new solver: the
@@ -1100,8 +1155,8 @@ class _Integrator:
         self.across += 1
         self.bound = min(self.horizon, self.field.next_jump(t0))
         _continue_explicit(solver, self.field.across_jump(t0, self.bound, solver.f),
-                           self.bound, min(self._h_free, self.bound - t0, self.h_cap),
-                           self.h_cap)
+                           self.bound, min(self._h_free, self.bound - t0, self._max_step()),
+                           self._max_step())
 
     def _crossing(self, dense, t_old, t_new, agent, law, old, new) -> float:
         """The first version's locator (``locator="brentq"``): brentq on the switching value of
@@ -1183,6 +1238,8 @@ class _Integrator:
                 self._across_jump()
             else:
                 self._start(self.solver.t, self.solver.y, self._h_free, reuse_jacobian=True)
+        if self.correct and self.method in STABILITY:
+            self._cap_stable()
         solver = self.solver
         watch = self.locate and self.locator == "polynomial" and self.method != "Radau"
         # (fun replaces, never writes into, the arrays of _seen: no copies needed)
@@ -1238,7 +1295,7 @@ class _Integrator:
         if not changed and not returns:
             if self.h_cap < np.inf:
                 self._relax_cap()
-                solver.max_step = self.h_cap
+                solver.max_step = self._max_step()
             dense = _Lazy(solver)
             self._maybe_go_stiff(t_new, y_new)
             return t_new, y_new, dense, None
@@ -1283,7 +1340,7 @@ class _Integrator:
             self.cuts[-1] = False
         self._relax_cap()
         if t_new < self.horizon:
-            self._start(t_new, y_new, self.solver.h_abs, reuse_jacobian=True)
+            self._restart(t_new, y_new, self.solver.h_abs)
         return t_new, y_new, dense, None
 
     def _returns(self, dense, t_old, t_new, returns):
@@ -1407,9 +1464,9 @@ class _Integrator:
             both = field.switching_pairs(np.concatenate([moved, Yr], axis=2), cols,
                                          np.concatenate([who, who]))["rho"]
             change = both[: moving.size] - both[moving.size :]
-            slope_coef = chebyshev.chebder(coef_gap[:, keep[s_c[moving]]], axis=0)
-            slope = 2.0 * np.einsum("st,ts->s", chebyshev.chebvander(
-                2 * s_r[moving] - 1, slope_coef.shape[0] - 1), slope_coef)
+            slope_coef = _derivative(coef_gap.shape[0]) @ coef_gap[:, keep[s_c[moving]]]
+            slope = np.einsum("st,ts->s", _vander(s_r[moving], slope_coef.shape[0] - 1),
+                              slope_coef)
             with np.errstate(divide="ignore", invalid="ignore"):
                 shifted = np.where(slope != 0, s_r[moving] - change / slope, s_r[moving])
             self.shifts += moving.size
@@ -1437,12 +1494,21 @@ class _Integrator:
             x_star = float(np.mean(starts)) + 0.75 * (1.0 - float(np.mean(starts)))
         t_star = t_old + x_star * h
         y_star = (y_new if x_star >= 1.0 else dense(t_star)).reshape(shape)
-        f_star = field.rates(t_star, y_star, modes)
+        f_star = None
         terms = [w[1]]
         for k in range(2, K + 1):  # delta_k = J^(k-1) w_k
             v = w[k]
             for _ in range(k - 1):
-                v = field.rates(t_star, y_star + v, modes) - f_star
+                moved = y_star + v
+                if np.array_equal(moved, y_star):
+                    # v vanishes next to Y(t*) in floating point: the difference would be
+                    # rates(Y(t*)) - rates(Y(t*)) = 0 exactly, without its right-hand side
+                    # (near coherence at N = 1000 the later terms mostly do)
+                    v = np.zeros_like(v)
+                    break
+                if f_star is None:
+                    f_star = field.rates(t_star, y_star, modes)
+                v = field.rates(t_star, moved, modes) - f_star
             terms.append(v)
         scale = self.atol + self.switch_rtol * np.max(np.abs(y_new.reshape(shape)), axis=1,
                                                       keepdims=True)
@@ -1471,7 +1537,7 @@ class _Integrator:
         if self.cuts:
             self.cuts[-1] = False
         if t_new < self.horizon:
-            self._start(t_new, y_corr, solver.h_abs, reuse_jacobian=True)
+            self._restart(t_new, y_corr, solver.h_abs)
             self._maybe_go_stiff(t_new, y_corr)
         begins = np.where(sw.side0 == sw.frozen, starts, 0.0)  # as ``first``, moved roots
         t_first = t_old + h * (float(np.min(begins)) if begins.size else 0.0)
@@ -1489,15 +1555,38 @@ class _Integrator:
         return t_new, y_corr, _Corrected(dense, t_old, t_first, t_new, y_corr, local,
                                          coupled), None
 
+    def _max_step(self) -> float:
+        return min(self.h_cap, self.h_stable)
+
+    def _cap_stable(self):
+        """corrected: every STABLE_CHECK_EVERY steps, the step cap STABLE_CAP x the method's
+        stability interval over the Jacobian's spectral radius r at the solver's point (power
+        iteration, 12 right-hand sides). Near coherence at N = 1000 DOP853's step sits at its
+        stability limit (h r ~ 6); without the cap its error control steps beyond it after
+        each accepted step and rejects. The cap only removes those rejections: the error
+        control still decides every step, and an r estimated low costs a rejection again."""
+        self._since_radius += 1
+        if self._since_radius < STABLE_CHECK_EVERY:
+            return
+        self._since_radius = 0
+        solver = self.solver
+        self.radius = _spectral_radius(self.fun, solver.t, solver.y, solver.f)
+        self.h_stable = (STABLE_CAP * STABILITY[self.method] / self.radius if self.radius > 0
+                         else np.inf)
+        solver.max_step = self._max_step()
+        if solver.h_abs > solver.max_step:
+            solver.h_abs = solver.max_step
+
     def _relax_cap(self):
         """The step cap grows by CAP_RELAX per accepted step; beyond the horizon it is gone."""
         self.h_cap = self.h_cap * CAP_RELAX if self.h_cap < self.horizon else np.inf
 
     def _maybe_go_stiff(self, t, y):
         if not self.auto or self.method == "Radau" or self.correct:
-            # corrected (large N) stays explicit: there the chirp's top frequency (0.1 N rad/s)
-            # sets Radau's step at rtol 1e-10 below DOP853's stability-limited one (N = 1000,
-            # t = 11.9 s: 1.7e-4 s against ~5e-4 s, at ~50x the cost per step)
+            # corrected (large N) stays explicit: at rtol 1e-10 scipy's Radau takes steps far
+            # below DOP853's stability-limited ones (N = 1000, t = 17.7 s: 4.6e-5 s against
+            # 5.5e-4 s, at ~8x the cost per step), set by its own third-order error estimate
+            # (the step grows as rtol^(1/4); the same with the modes frozen and w = 0)
             return
         self._since_check += 1
         if self._since_check < STIFF_CHECK_EVERY:
@@ -1683,6 +1772,7 @@ def run_continuous(
     summary["worst_remainder"] = float(integrator.worst_remainder)
     summary["crossings_shifted"] = int(integrator.shifts)
     summary["jacobians"] = int(integrator.jacobians)
+    summary["spectral_radius"] = integrator.radius
     summary["jumps_split"] = int(integrator.jumps)
     if field.table is not None:
         summary["p_alpha_nodes"] = int(field.table.u.size)
