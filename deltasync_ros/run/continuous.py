@@ -35,6 +35,12 @@ TABLE_FLOOR = 10.0
 TABLE_FLOOR_CAP = 1e-8
 STIFF_CHECK_EVERY = 200  # DOP853 steps between two spectral-radius estimates (method auto)
 STABILITY = {"DOP853": 6.0, "RK45": 3.3}  # stability intervals on the negative real axis
+# method auto, collaborative: the switch to Radau is a trial of this many Radau steps; Radau stays
+# only if its right-hand sides per simulated second (its Jacobians' included) are fewer than the
+# explicit method's over its last stiffness-check window, else the explicit method resumes, and a
+# new trial waits until the spectral radius is RADAU_RETRY times the one that lost
+RADAU_TRIAL = 50
+RADAU_RETRY = 2.0
 SWITCH_WINDOW = 40  # method auto: RK45 while more than half of the last 40 steps ended in a switch
 _SOLVERS = {"DOP853": DOP853, "RK45": RK45, "Radau": Radau}
 SWITCHING = ("auto", "located", "corrected", "stepped")
@@ -1047,6 +1053,10 @@ class _Integrator:
         self.steps = 0
         self.rejected_switch_checks = 0
         self.switched_at = None
+        self.trial = None  # method auto, collaborative: the Radau trial under way (a dict)
+        self.trials_lost = []  # [t_switch, t_back] of Radau trials that lost to the explicit
+        self._window = (t0, field.evaluations)  # (t, right-hand sides) at the last stiff check
+        self._retry_radius = 0.0  # a new Radau trial only from this spectral radius on
         self._jacobian = None
         self._last_jac = None
         self._reuse = False
@@ -1582,23 +1592,55 @@ class _Integrator:
         self.h_cap = self.h_cap * CAP_RELAX if self.h_cap < self.horizon else np.inf
 
     def _maybe_go_stiff(self, t, y):
-        if not self.auto or self.method == "Radau" or self.correct:
+        if not self.auto or self.correct:
             # corrected (large N) stays explicit: at rtol 1e-10 scipy's Radau takes steps far
             # below DOP853's stability-limited ones (N = 1000, t = 17.7 s: 4.6e-5 s against
             # 5.5e-4 s, at ~8x the cost per step), set by its own third-order error estimate
             # (the step grows as rtol^(1/4); the same with the modes frozen and w = 0)
+            return
+        if self.method == "Radau":
+            if self.trial is not None:
+                self._judge_trial(t, y)
             return
         self._since_check += 1
         if self._since_check < STIFF_CHECK_EVERY:
             return
         self._since_check = 0
         h = self.solver.step_size or self.solver.h_abs  # a restarted solver: its first step
+        evaluations = self.field.evaluations
         radius = _spectral_radius(self.fun, t, y, self.fun(t, y))
-        if h * radius > 0.5 * STABILITY[self.method]:
+        t_window, e_window = self._window
+        self._window = (t, self.field.evaluations)
+        if h * radius > 0.5 * STABILITY[self.method] and radius >= self._retry_radius:
+            if self.field.collaborative:  # a trial: Radau stays only where it is cheaper
+                self.trial = {"t": t, "evaluations": self.field.evaluations,
+                              "rate": ((evaluations - e_window) / (t - t_window)
+                                       if t > t_window else math.inf),
+                              "steps": self.method_steps.get("Radau", 0), "h": h,
+                              "radius": radius, "method": self.method}
             self.method = "Radau"
             self.switched_at = t
             if t < self.horizon:
                 self._start(t, y, h)
+
+    def _judge_trial(self, t, y):
+        """A Radau trial after RADAU_TRIAL steps: Radau stays (for good) where its right-hand
+        sides per simulated second are fewer than the explicit method's before the switch;
+        otherwise the explicit method resumes at its last step size (collaborative agents with
+        a large Q: Radau's step at rtol 1e-10 fell below DOP853's stability-limited one)."""
+        trial = self.trial
+        if self.method_steps.get("Radau", 0) - trial["steps"] < RADAU_TRIAL or t <= trial["t"]:
+            return
+        self.trial = None
+        rate = (self.field.evaluations - trial["evaluations"]) / (t - trial["t"])
+        if rate < trial["rate"]:
+            return
+        self.trials_lost.append([trial["t"], t])
+        self.method, self.switched_at = trial["method"], None
+        self._retry_radius = RADAU_RETRY * trial["radius"]
+        self._window, self._since_check = (t, self.field.evaluations), 0
+        if t < self.horizon:
+            self._start(t, y, trial["h"])
 
 
 def run_continuous(
@@ -1761,6 +1803,7 @@ def run_continuous(
     summary["method"] = integrator.method
     summary["method_steps"] = dict(integrator.method_steps)
     summary["stiff_from"] = integrator.switched_at
+    summary["radau_trials_lost"] = [list(map(float, pair)) for pair in integrator.trials_lost]
     summary["rhs_evaluations"] = int(field.evaluations)
     summary["integrator_steps"] = int(integrator.steps)
     summary["mode_switches"] = int(integrator.switches)

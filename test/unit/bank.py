@@ -39,6 +39,10 @@ ENGINE = "continuous"  # the bench's default: the protocol of the theorem, witho
 ENGINES = ("lockstep", "continuous")  # the reference engine (held samples) or live sums
 STEPS = ("fixed", "adaptive")  # simulation.step of the lock-step engine
 ETA_RULES = ("margin", "loop")  # the design's rule (smallest + margin), or collaborative.loop_eta
+# the run summary's cost counters copied into a record (those the engine reports)
+ENGINE_COUNTERS = ("method", "stiff_from", "radau_trials_lost", "method_steps",
+                   "rhs_evaluations", "integrator_steps", "mode_switches", "jacobians",
+                   "p_alpha_nodes")
 
 
 def bank_scenario(seed: int, precompensator: str = "auto", t_final: float = T_FINAL,
@@ -149,6 +153,9 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
         wall_s=time.perf_counter() - start,
         cpu_s=time.process_time() - cpu,  # this process's CPU: the cost on a loaded machine
     )
+    for key in ENGINE_COUNTERS:  # what the run cost, in the engine's own counters
+        if key in summary:
+            record[key] = summary[key]
     return record
 
 

@@ -176,6 +176,31 @@ def test_radau_with_the_sparse_jacobian_agrees_with_dop853():
     assert _rel(implicit.summary["rho_final"], explicit.summary["rho_final"]) < 1e-6
 
 
+def test_a_radau_trial_that_costs_more_hands_back_to_the_explicit_method(monkeypatch):
+    """Collaborative, method auto: the switch to Radau is a trial, judged by right-hand sides
+    per simulated second. On this non-stiff run a switch forced by a tiny stability bound
+    loses: DOP853 resumes, and the run agrees with DOP853 alone. A noncollaborative run keeps
+    Radau for good, as before."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = load_and_design(COLLAB, "test")
+    explicit = run_continuous(scenario, design, t_final=3.0, keep_trajectory=False,
+                              method="DOP853")
+    monkeypatch.setattr(continuous, "STABILITY", {"DOP853": 1e-9, "RK45": 1e-9})
+    monkeypatch.setattr(continuous, "STIFF_CHECK_EVERY", 20)
+    auto = run_continuous(scenario, design, t_final=3.0, keep_trajectory=False).summary
+    lost = auto["radau_trials_lost"]
+    assert lost and auto["stiff_from"] is None and auto["method"] != "Radau"
+    assert all(0 < t_from < t_back < 3.0 for t_from, t_back in lost)
+    assert auto["method_steps"]["Radau"] >= continuous.RADAU_TRIAL * len(lost)
+    assert _rel(auto["rho_final"], explicit.summary["rho_final"]) < 1e-8
+    assert _rel(auto["alpha_final"], explicit.summary["alpha_final"]) < 1e-8
+    scenario, design = load_and_design(NONCOLLAB, "test")
+    plain = run_continuous(scenario, design, t_final=3.0, keep_trajectory=False).summary
+    assert plain["method"] == "Radau" and plain["stiff_from"] is not None
+    assert plain["radau_trials_lost"] == []
+
+
 def test_the_sparsity_pattern_covers_the_finite_difference_jacobian():
     scenario, design = load_and_design("config/paper/collab_circulant_n25.yaml", "test")
     run = RunSetup.build(scenario, design, 1.0)
