@@ -1054,7 +1054,9 @@ class _Integrator:
         self.rejected_switch_checks = 0
         self.switched_at = None
         self.trial = None  # method auto, collaborative: the Radau trial under way (a dict)
-        self.trials_lost = []  # [t_switch, t_back] of Radau trials that lost to the explicit
+        # [t_switch, t_back, explicit, Radau right-hand sides per simulated second] of the
+        # Radau trials that lost to the explicit method
+        self.trials_lost = []
         self._window = (t0, field.evaluations)  # (t, right-hand sides) at the last stiff check
         self._retry_radius = 0.0  # a new Radau trial only from this spectral radius on
         self._jacobian = None
@@ -1635,7 +1637,7 @@ class _Integrator:
         rate = (self.field.evaluations - trial["evaluations"]) / (t - trial["t"])
         if rate < trial["rate"]:
             return
-        self.trials_lost.append([trial["t"], t])
+        self.trials_lost.append([trial["t"], t, trial["rate"], rate])
         self.method, self.switched_at = trial["method"], None
         self._retry_radius = RADAU_RETRY * trial["radius"]
         self._window, self._since_check = (t, self.field.evaluations), 0
@@ -1803,7 +1805,7 @@ def run_continuous(
     summary["method"] = integrator.method
     summary["method_steps"] = dict(integrator.method_steps)
     summary["stiff_from"] = integrator.switched_at
-    summary["radau_trials_lost"] = [list(map(float, pair)) for pair in integrator.trials_lost]
+    summary["radau_trials_lost"] = [list(map(float, trial)) for trial in integrator.trials_lost]
     summary["rhs_evaluations"] = int(field.evaluations)
     summary["integrator_steps"] = int(integrator.steps)
     summary["mode_switches"] = int(integrator.switches)

@@ -191,7 +191,8 @@ def test_a_radau_trial_that_costs_more_hands_back_to_the_explicit_method(monkeyp
     auto = run_continuous(scenario, design, t_final=3.0, keep_trajectory=False).summary
     lost = auto["radau_trials_lost"]
     assert lost and auto["stiff_from"] is None and auto["method"] != "Radau"
-    assert all(0 < t_from < t_back < 3.0 for t_from, t_back in lost)
+    assert all(0 < t_from < t_back < 3.0 and radau >= explicit > 0
+               for t_from, t_back, explicit, radau in lost)
     assert auto["method_steps"]["Radau"] >= continuous.RADAU_TRIAL * len(lost)
     assert _rel(auto["rho_final"], explicit.summary["rho_final"]) < 1e-8
     assert _rel(auto["alpha_final"], explicit.summary["alpha_final"]) < 1e-8
