@@ -108,14 +108,17 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
                    dt: float = DT, d: float = D, alpha0: float = ALPHA0,
                    engine: str = ENGINE, step: str = "fixed",
                    eta_margin: float | None = None, eta_rule: str = "margin",
-                   eta_factor: float = LOOP_ETA_FACTOR) -> dict:
+                   eta_factor: float = LOOP_ETA_FACTOR, method: str = "auto") -> dict:
     """Design and simulate bank agent ``seed``; a dict of what happened (never raises).
 
     ``engine``: "lockstep" (the reference engine: the neighbours' samples held over each step
     of ``dt``, ``step`` fixed or adaptive) or "continuous" (the continuous-time closed loop
-    with live sums, summarized on the same t_k grid; ``dt`` is then only that grid)."""
+    with live sums, summarized on the same t_k grid; ``dt`` is then only that grid).
+    ``method``: the continuous engine's integrator (``run_continuous``'s; auto by default)."""
     if engine not in ENGINES or step not in STEPS:
         raise ValueError(f"engine/step: unknown {engine!r}/{step!r}")
+    if method != "auto" and engine != "continuous":
+        raise ValueError(f"method {method!r}: only for the continuous engine")
     start, cpu = time.perf_counter(), time.process_time()
     record = {"seed": seed, "structure": structure_label(nonuniform_rank_system(seed)),
               "precompensator": precompensator, "t_final": t_final, "dt": dt, "d": d,
@@ -124,6 +127,8 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
         record["eta_margin"] = eta_margin
     if eta_rule != "margin":
         record.update(eta_rule=eta_rule, eta_factor=eta_factor)
+    if method != "auto":
+        record["method_requested"] = method
     try:
         scenario = bank_scenario(seed, precompensator, t_final, dt, d, alpha0, step, eta_margin,
                                  eta_rule, eta_factor)
@@ -136,8 +141,10 @@ def run_bank_agent(seed: int, precompensator: str = "auto", t_final: float = T_F
                   residual=synthesis_residual(design),
                   orders_after=(None if design.precompensator is None
                                 else design.precompensator.orders_after))
-    run = run_continuous if engine == "continuous" else run_lockstep
-    result = run(scenario, design, keep_trajectory=False)
+    if engine == "continuous":
+        result = run_continuous(scenario, design, keep_trajectory=False, method=method)
+    else:
+        result = run_lockstep(scenario, design, keep_trajectory=False)
     summary = result.summary
     record.update(
         coherent=bool(summary["coherent"]) and result.failure is None,
