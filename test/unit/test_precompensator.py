@@ -470,7 +470,10 @@ def test_the_bench_refuses_a_bad_agent_list_in_one_line():
                          (["--quasi-static", "--frozen", "1"], "--frozen: expected a horizon"),
                          (["--eta-margin", "nan"], "--eta-margin: expected a positive number"),
                          (["--eta-margin", "3", "--eta-rule", "loop"],
-                          "--eta-margin: only with --eta-rule margin")):
+                          "--eta-margin: only with --eta-rule margin"),
+                         (["--against", "a.jsonl", "b.jsonl"], "--against: only with --readme"),
+                         (["--engine", "lockstep", "--method", "Radau"],
+                          "--method: only with --engine continuous")):
         result = subprocess.run([sys.executable, script, *bad], capture_output=True, text=True,
                                 timeout=120)
         assert result.returncode == 2 and result.stdout == "", bad
