@@ -29,12 +29,16 @@ from deltasync_ros.errors import (
 DEBUG_VARIABLE = "DELTASYNC_DEBUG"
 
 
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line usage errors (exit 2): the verb, the problem, where to look."""
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with one-line usage errors (exit 2): the verb, the problem, where to look
+    (also the scripts' parser)."""
 
     def error(self, message: str):
         self.exit(EXIT_INPUT, f"{self.prog}: error: {one_line(message)} "
                               f"(see {self.prog} --help)\n")
+
+
+_Parser = OneLineParser
 
 
 def build_parser() -> argparse.ArgumentParser:

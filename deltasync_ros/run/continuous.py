@@ -620,8 +620,9 @@ class NetworkField:
             # the last time's values are kept: a corrected step's J products all evaluate
             # the field at one time (callers do not write into the array)
             if self._chirp_last[0] != t:
-                self._chirp_last = (t, self._components(np.sin(self._chirp * t
-                                                               + 0.01 * (t * t))))
+                values = self._components(np.sin(self._chirp * t + 0.01 * (t * t)))
+                values.setflags(write=False)  # shared between calls: a write would fail loudly
+                self._chirp_last = (t, values)
             return self._chirp_last[1]
         if self._sawtooth is not None:  # (w_i2): i t - round(i t)
             it = self._sawtooth * t
@@ -1639,6 +1640,7 @@ class _Integrator:
             return
         self.trials_lost.append([trial["t"], t, trial["rate"], rate])
         self.method, self.switched_at = trial["method"], None
+        self._h_free = trial["h"]  # not Radau's last step: the explicit method resumes at its own
         self._retry_radius = RADAU_RETRY * trial["radius"]
         self._window, self._since_check = (t, self.field.evaluations), 0
         if t < self.horizon:

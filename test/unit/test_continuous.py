@@ -768,3 +768,20 @@ def test_continue_explicit_is_a_fresh_solver_bit_for_bit(method):
         mid = 0.5 * (fresh.t_old + fresh.t)
         np.testing.assert_array_equal(old.dense_output()(mid), fresh.dense_output()(mid))
     assert old.status == "finished" and steps >= 30  # max_step 0.02 set: >= 30 steps over 0.6
+
+
+def test_the_restart_after_a_corrected_step_is_a_new_solvers_start(monkeypatch):
+    """``_restart`` (the same explicit solver goes on after a corrected step) against
+    ``_start`` (a new solver, as before): the same run bit for bit."""
+    from deltasync_ros.run import continuous
+
+    scenario, design = _circulant(30, 1.0)
+    kept = run_continuous(scenario, design, keep_trajectory=False, switching="corrected",
+                          method="DOP853").summary
+    monkeypatch.setattr(continuous._Integrator, "_restart",
+                        lambda self, t0, y0, h: self._start(t0, y0, h, reuse_jacobian=True))
+    new = run_continuous(scenario, design, keep_trajectory=False, switching="corrected",
+                         method="DOP853").summary
+    assert kept["switches_corrected"] > 20
+    assert kept["rho_final"] == new["rho_final"]
+    assert kept["integrator_steps"] == new["integrator_steps"]

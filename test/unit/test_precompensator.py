@@ -466,6 +466,7 @@ def test_the_bench_refuses_a_bad_agent_list_in_one_line():
                             text=True, timeout=120)
     assert result.returncode == 2 and result.stdout == ""
     assert "--seeds: expected comma-separated integers, found '12,x'" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
     for bad, message in ((["--frozen", "100"], "--frozen: only with --quasi-static"),
                          (["--quasi-static", "--frozen", "1"], "--frozen: expected a horizon"),
                          (["--eta-margin", "nan"], "--eta-margin: expected a positive number"),
@@ -477,7 +478,7 @@ def test_the_bench_refuses_a_bad_agent_list_in_one_line():
         result = subprocess.run([sys.executable, script, *bad], capture_output=True, text=True,
                                 timeout=120)
         assert result.returncode == 2 and result.stdout == "", bad
-        assert message in result.stderr and len(result.stderr.strip().splitlines()[-1]) > 0
+        assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1, bad
 
 
 def _paper_agent():
