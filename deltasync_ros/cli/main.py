@@ -38,14 +38,11 @@ class OneLineParser(argparse.ArgumentParser):
                               f"(see {self.prog} --help)\n")
 
 
-_Parser = OneLineParser
-
-
 def build_parser() -> argparse.ArgumentParser:
     from deltasync_ros import __version__
     from deltasync_ros.cli import cleanup, design, host, inspect, launch, simulate, sweep, watch
 
-    parser = _Parser(
+    parser = OneLineParser(
         prog="deltasync",
         description="Scale-free delta-level coherent output synchronization (adaptive protocols).",
     )
